@@ -1,0 +1,193 @@
+//! `sparsedeform._core`: thin PyO3 bindings of the core crate.
+//!
+//! Only conversions live here: numpy arrays in and out, the GIL released around work that
+//! takes time, and the core's `Error` mapped one-to-one onto `sparsedeform.errors`. The
+//! Python package coerces dtypes and layouts before calling in.
+
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2};
+use pyo3::prelude::*;
+use sparsedeform::farthest_point::farthest_points;
+use sparsedeform::geodesic::{HeatGeodesic, HeatOptions};
+use sparsedeform::loop_subdivision::LoopSubdivision;
+use sparsedeform::normals::{vertex_normals as core_vertex_normals, NormalWeighting};
+use sparsedeform::rigid_alignment::{rigid_alignment, AlignOptions};
+use sparsedeform::{Error, TriMesh, Vec3};
+
+pyo3::import_exception!(sparsedeform.errors, InputError);
+pyo3::import_exception!(sparsedeform.errors, FormatError);
+pyo3::import_exception!(sparsedeform.errors, NumericalError);
+
+fn to_py(e: Error) -> PyErr {
+    let msg = e.to_string();
+    match e {
+        Error::Numerical(_) => NumericalError::new_err(msg),
+        Error::Format(_) => FormatError::new_err(msg),
+        Error::ShapeMismatch { .. }
+        | Error::IndexOutOfRange { .. }
+        | Error::NonFinite { .. }
+        | Error::InvalidInput(_) => InputError::new_err(msg),
+    }
+}
+
+fn points(a: &PyReadonlyArray2<f64>, what: &str) -> PyResult<Vec<Vec3>> {
+    let v = a.as_array();
+    if v.ncols() != 3 {
+        return Err(InputError::new_err(format!("{what} must have shape (N, 3), got (N, {})", v.ncols())));
+    }
+    Ok(v.rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect())
+}
+
+fn triangles(a: &PyReadonlyArray2<i64>) -> PyResult<Vec<[usize; 3]>> {
+    let f = a.as_array();
+    if f.ncols() != 3 {
+        return Err(InputError::new_err(format!("faces must have shape (T, 3), got (T, {})", f.ncols())));
+    }
+    f.rows()
+        .into_iter()
+        .enumerate()
+        .map(|(i, r)| {
+            if r.iter().any(|&x| x < 0) {
+                Err(InputError::new_err(format!("face {i} has a negative vertex index: {:?}", r.to_vec())))
+            } else {
+                Ok([r[0] as usize, r[1] as usize, r[2] as usize])
+            }
+        })
+        .collect()
+}
+
+fn mesh(vertices: &PyReadonlyArray2<f64>, faces: &PyReadonlyArray2<i64>) -> PyResult<TriMesh> {
+    TriMesh::new(points(vertices, "vertices")?, triangles(faces)?).map_err(to_py)
+}
+
+fn points_out<'py>(py: Python<'py>, v: &[Vec3]) -> Bound<'py, PyArray2<f64>> {
+    let flat: Vec<f64> = v.iter().flatten().copied().collect();
+    numpy::ndarray::Array2::from_shape_vec((v.len(), 3), flat).expect("N×3").into_pyarray(py)
+}
+
+fn triangles_out<'py>(py: Python<'py>, f: &[[usize; 3]]) -> Bound<'py, PyArray2<i64>> {
+    let flat: Vec<i64> = f.iter().flatten().map(|&i| i as i64).collect();
+    numpy::ndarray::Array2::from_shape_vec((f.len(), 3), flat).expect("T×3").into_pyarray(py)
+}
+
+/// Validates a mesh; raises InputError naming the problem.
+#[pyfunction]
+fn validate_mesh(vertices: PyReadonlyArray2<f64>, faces: PyReadonlyArray2<i64>) -> PyResult<()> {
+    mesh(&vertices, &faces).map(|_| ())
+}
+
+/// Sorted undirected edges (E, 2), a < b.
+#[pyfunction]
+fn mesh_edges<'py>(py: Python<'py>, vertices: PyReadonlyArray2<f64>, faces: PyReadonlyArray2<i64>) -> PyResult<Bound<'py, PyArray2<i64>>> {
+    let m = mesh(&vertices, &faces)?;
+    let flat: Vec<i64> = m.edges().iter().flatten().map(|&i| i as i64).collect();
+    Ok(numpy::ndarray::Array2::from_shape_vec((flat.len() / 2, 2), flat).expect("E×2").into_pyarray(py))
+}
+
+/// Unit vertex normals (V, 3), weighting "angle" or "area".
+#[pyfunction]
+#[pyo3(signature = (vertices, faces, weighting="angle"))]
+fn vertex_normals<'py>(
+    py: Python<'py>,
+    vertices: PyReadonlyArray2<f64>,
+    faces: PyReadonlyArray2<i64>,
+    weighting: &str,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let w = match weighting {
+        "angle" => NormalWeighting::Angle,
+        "area" => NormalWeighting::Area,
+        other => return Err(InputError::new_err(format!("normal weighting must be 'angle' or 'area', got {other:?}"))),
+    };
+    let m = mesh(&vertices, &faces)?;
+    let n = py.allow_threads(|| core_vertex_normals(&m, w));
+    Ok(points_out(py, &n))
+}
+
+/// Loop subdivision: (vertices (V', 3), faces (4^levels·T, 3)).
+#[pyfunction]
+fn loop_subdivide<'py>(
+    py: Python<'py>,
+    vertices: PyReadonlyArray2<f64>,
+    faces: PyReadonlyArray2<i64>,
+    levels: usize,
+) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<i64>>)> {
+    let m = mesh(&vertices, &faces)?;
+    let (v, f) = py.allow_threads(|| {
+        let s = LoopSubdivision::new(m.faces(), m.n_vertices(), levels)?;
+        Ok::<_, Error>((s.apply(m.vertices()), s.fine_faces().to_vec()))
+    }).map_err(to_py)?;
+    Ok((points_out(py, &v), triangles_out(py, &f)))
+}
+
+/// Least-squares `target ≈ s·R·source + t`: returns (R (3, 3), t (3,), s).
+#[pyfunction]
+#[pyo3(signature = (source, target, indices=None, weights=None, with_scale=false))]
+fn rigid_align<'py>(
+    py: Python<'py>,
+    source: PyReadonlyArray2<f64>,
+    target: PyReadonlyArray2<f64>,
+    indices: Option<Vec<usize>>,
+    weights: Option<PyReadonlyArray1<f64>>,
+    with_scale: bool,
+) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>, f64)> {
+    let (s, t) = (points(&source, "source")?, points(&target, "target")?);
+    let w = weights.as_ref().map(|w| w.as_array().to_vec());
+    let opts = AlignOptions { indices: indices.as_deref(), weights: w.as_deref(), with_scale };
+    let x = rigid_alignment(&s, &t, &opts).map_err(to_py)?;
+    let r = numpy::ndarray::Array2::from_shape_fn((3, 3), |(i, j)| x.rotation[(i, j)]);
+    Ok((r.into_pyarray(py), x.translation.as_slice().to_vec().into_pyarray(py), x.scale))
+}
+
+/// RMS vertex distance in units of the reference's largest bounding-box side (Table 2).
+#[pyfunction]
+fn rms_error(predicted: PyReadonlyArray2<f64>, truth: PyReadonlyArray2<f64>, reference: PyReadonlyArray2<f64>) -> PyResult<f64> {
+    sparsedeform::rms_error::rms_error(&points(&predicted, "predicted")?, &points(&truth, "truth")?, &points(&reference, "reference")?)
+        .map_err(to_py)
+}
+
+/// A mesh prepared for geodesic distance queries (heat method, factorised once).
+#[pyclass(frozen, module = "sparsedeform._core")]
+struct Geodesic {
+    inner: HeatGeodesic,
+}
+
+#[pymethods]
+impl Geodesic {
+    #[new]
+    #[pyo3(signature = (vertices, faces, time_factor=1.0))]
+    fn new(py: Python<'_>, vertices: PyReadonlyArray2<f64>, faces: PyReadonlyArray2<i64>, time_factor: f64) -> PyResult<Self> {
+        let m = mesh(&vertices, &faces)?;
+        let inner = py.allow_threads(|| HeatGeodesic::new(&m, HeatOptions { time_factor })).map_err(to_py)?;
+        Ok(Self { inner })
+    }
+
+    /// Distance from the nearest source vertex to every vertex, (V,).
+    fn distance<'py>(&self, py: Python<'py>, sources: Vec<usize>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let d = py.allow_threads(|| self.inner.distance(&sources)).map_err(to_py)?;
+        Ok(d.into_pyarray(py))
+    }
+
+    /// `n` farthest-point samples (vertex indices), first the one farthest from `start`.
+    #[pyo3(signature = (n, start=None))]
+    fn farthest_points<'py>(&self, py: Python<'py>, n: usize, start: Option<usize>) -> PyResult<Bound<'py, PyArray1<i64>>> {
+        let idx = py.allow_threads(|| farthest_points(&self.inner, n, start)).map_err(to_py)?;
+        Ok(idx.into_iter().map(|i| i as i64).collect::<Vec<_>>().into_pyarray(py))
+    }
+
+    #[getter]
+    fn n_vertices(&self) -> usize {
+        self.inner.mesh().n_vertices()
+    }
+}
+
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add_function(wrap_pyfunction!(validate_mesh, m)?)?;
+    m.add_function(wrap_pyfunction!(mesh_edges, m)?)?;
+    m.add_function(wrap_pyfunction!(vertex_normals, m)?)?;
+    m.add_function(wrap_pyfunction!(loop_subdivide, m)?)?;
+    m.add_function(wrap_pyfunction!(rigid_align, m)?)?;
+    m.add_function(wrap_pyfunction!(rms_error, m)?)?;
+    m.add_class::<Geodesic>()?;
+    Ok(())
+}

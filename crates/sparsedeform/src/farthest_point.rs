@@ -1,0 +1,103 @@
+//! Farthest-point sampling by geodesic distance: a suggestion of control points.
+
+use crate::geodesic::HeatGeodesic;
+use crate::{Error, Result};
+
+/// `n` vertex indices spread over the surface, each the vertex geodesically farthest from
+/// those before it (Eldar et al. 1997). Deterministic: the first sample is the vertex
+/// farthest from `start` (default: the vertex nearest the centroid), so extremities come
+/// first; ties go to the lowest index.
+pub fn farthest_points(geodesic: &HeatGeodesic, n: usize, start: Option<usize>) -> Result<Vec<usize>> {
+    let mesh = geodesic.mesh();
+    let nv = mesh.n_vertices();
+    if n == 0 || n > nv {
+        return Err(Error::InvalidInput(format!("cannot choose {n} control points on a mesh of {nv} vertices")));
+    }
+    let start = match start {
+        Some(s) if s >= nv => return Err(Error::IndexOutOfRange { what: "start vertex", index: s, len: nv }),
+        Some(s) => s,
+        None => nearest_to_centroid(mesh.vertices()),
+    };
+    let mut nearest = geodesic.distance(&[start])?;
+    let mut chosen: Vec<usize> = Vec::with_capacity(n);
+    while chosen.len() < n {
+        let next = argmax(&nearest, &chosen);
+        chosen.push(next);
+        let d = geodesic.distance(&[next])?;
+        if chosen.len() == 1 {
+            nearest = d; // the start vertex only seeded the search
+        } else {
+            for (a, b) in nearest.iter_mut().zip(d) {
+                *a = a.min(b);
+            }
+        }
+    }
+    Ok(chosen)
+}
+
+fn nearest_to_centroid(v: &[crate::Vec3]) -> usize {
+    let mut c = [0.0; 3];
+    for q in v {
+        for k in 0..3 {
+            c[k] += q[k] / v.len() as f64;
+        }
+    }
+    let d2 = |q: &crate::Vec3| (0..3).map(|k| (q[k] - c[k]).powi(2)).sum::<f64>();
+    (0..v.len()).min_by(|&a, &b| d2(&v[a]).total_cmp(&d2(&v[b]))).unwrap_or(0)
+}
+
+/// The index of the largest value not yet chosen (lowest index on ties).
+fn argmax(values: &[f64], exclude: &[usize]) -> usize {
+    let mut best = usize::MAX;
+    for (i, &x) in values.iter().enumerate() {
+        if exclude.contains(&i) {
+            continue;
+        }
+        if best == usize::MAX || x > values[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geodesic::tests::{grid, sphere};
+    use crate::geodesic::HeatOptions;
+
+    #[test]
+    fn plane_corners_come_first() {
+        let n = 21;
+        let g = HeatGeodesic::new(&grid(n), HeatOptions::default()).unwrap();
+        let pts = farthest_points(&g, 4, None).unwrap();
+        let mut got = pts.clone();
+        got.sort();
+        assert_eq!(got, vec![0, n - 1, n * (n - 1), n * n - 1]);
+        // The fifth is the centre region, not another corner-ish point.
+        let five = farthest_points(&g, 5, None).unwrap();
+        assert_eq!(&five[..4], &pts[..]);
+        let q = g.mesh().vertices()[five[4]];
+        assert!((q[0] - 0.5).abs() < 0.2 && (q[1] - 0.5).abs() < 0.2, "{q:?}");
+    }
+
+    #[test]
+    fn samples_are_distinct_and_spread() {
+        let m = sphere(3);
+        let g = HeatGeodesic::new(&m, HeatOptions::default()).unwrap();
+        let pts = farthest_points(&g, 6, None).unwrap();
+        let mut s = pts.clone();
+        s.sort();
+        s.dedup();
+        assert_eq!(s.len(), 6);
+        // On a sphere, 6 farthest points are roughly an octahedron: pairwise ≥ ~π/2 − slack.
+        for (i, &a) in pts.iter().enumerate() {
+            let d = g.distance(&[a]).unwrap();
+            for &b in &pts[i + 1..] {
+                assert!(d[b] > 1.3, "{a}-{b}: {}", d[b]);
+            }
+        }
+        assert!(farthest_points(&g, 0, None).is_err());
+        assert!(farthest_points(&g, 5, Some(1 << 20)).is_err());
+    }
+}

@@ -1,0 +1,23 @@
+//! sparsedeform: detail-preserving controllable deformation from sparse examples.
+//!
+//! The core library of Huang et al., "Detail-Preserving Controllable Deformation from
+//! Sparse Examples" (IEEE TVCG): geometry, registration, and (in later modules) the rig,
+//! regression, Poisson solve and synthesis. Pure Rust: no UI, no Python, no file I/O
+//! beyond the model format. Index letters used throughout: `V` vertices, `T` triangles,
+//! `E` edges, `K` control points, `F` frames.
+
+pub mod error;
+pub mod farthest_point;
+pub mod geodesic;
+pub mod laplacian;
+pub mod loop_subdivision;
+pub mod mesh;
+pub mod normals;
+pub mod rigid_alignment;
+pub mod rms_error;
+
+pub use error::{Error, Result};
+pub use mesh::TriMesh;
+
+/// A point or vector in 3D, in `f64`.
+pub type Vec3 = [f64; 3];

@@ -1,0 +1,241 @@
+//! Loop subdivision (Loop 1987) as a precomputed linear operator.
+//!
+//! The fine-scale layer (§6.2) puts its displacements on the subdivided base mesh, and the
+//! subdivision must be identical at extraction and at synthesis. It depends only on the
+//! topology, so it is built once as a sparse matrix `fine_from_coarse` (#V_fine × #V) and a
+//! frame costs one sparse product.
+
+use crate::mesh::{sorted_edge, validate_faces};
+use crate::{Result, Vec3};
+use rayon::prelude::*;
+
+/// `levels` rounds of Loop subdivision of a fixed topology.
+///
+/// Fine vertex numbering, per level: the coarse vertices keep their indices, then one new
+/// vertex per edge in the order of [`crate::mesh::edges`] (sorted `(a, b)`, `a < b`).
+/// Boundary edges (and non-manifold edges, which have more than two faces) are creases:
+/// their new vertices are midpoints, and a vertex on exactly two crease edges follows the
+/// boundary rule `3/4 v + 1/8 (a + b)`; a vertex on any other number of them stays put.
+#[derive(Debug, Clone)]
+pub struct LoopSubdivision {
+    n_coarse: usize,
+    levels: usize,
+    /// CSR rows of `fine_from_coarse`: row `i` is `weights[offsets[i]..offsets[i+1]]`.
+    offsets: Vec<usize>,
+    columns: Vec<usize>,
+    weights: Vec<f64>,
+    fine_faces: Vec<[usize; 3]>,
+}
+
+impl LoopSubdivision {
+    /// Builds the operator for `faces` (#T over `n_vertices` vertices); `levels` may be 0.
+    pub fn new(faces: &[[usize; 3]], n_vertices: usize, levels: usize) -> Result<Self> {
+        validate_faces(faces, n_vertices)?;
+        let mut rows: Vec<Vec<(usize, f64)>> = (0..n_vertices).map(|i| vec![(i, 1.0)]).collect();
+        let mut current_faces = faces.to_vec();
+        let mut n = n_vertices;
+        for _ in 0..levels {
+            let (level_rows, next_faces) = one_level(&current_faces, n);
+            // Compose: row of the new level in terms of the original coarse vertices.
+            rows = level_rows
+                .par_iter()
+                .map(|stencil| {
+                    let mut acc: Vec<(usize, f64)> =
+                        stencil.iter().flat_map(|&(j, w)| rows[j].iter().map(move |&(c, v)| (c, w * v))).collect();
+                    acc.sort_unstable_by_key(|e| e.0);
+                    let mut merged: Vec<(usize, f64)> = Vec::with_capacity(acc.len());
+                    for (c, w) in acc {
+                        match merged.last_mut() {
+                            Some(last) if last.0 == c => last.1 += w,
+                            _ => merged.push((c, w)),
+                        }
+                    }
+                    merged
+                })
+                .collect();
+            n = rows.len();
+            current_faces = next_faces;
+        }
+        let mut offsets = Vec::with_capacity(rows.len() + 1);
+        offsets.push(0);
+        let (mut columns, mut weights) = (Vec::new(), Vec::new());
+        for row in rows {
+            for (c, w) in row {
+                columns.push(c);
+                weights.push(w);
+            }
+            offsets.push(columns.len());
+        }
+        Ok(Self { n_coarse: n_vertices, levels, offsets, columns, weights, fine_faces: current_faces })
+    }
+
+    pub fn levels(&self) -> usize {
+        self.levels
+    }
+
+    /// #V of the coarse mesh.
+    pub fn n_coarse(&self) -> usize {
+        self.n_coarse
+    }
+
+    /// #V of the fine mesh.
+    pub fn n_fine(&self) -> usize {
+        self.offsets.len() - 1
+    }
+
+    /// The fine triangles (4^levels × #T), orientation kept.
+    pub fn fine_faces(&self) -> &[[usize; 3]] {
+        &self.fine_faces
+    }
+
+    /// Row `i` of `fine_from_coarse`: `(coarse vertex, weight)` pairs summing to 1.
+    pub fn stencil(&self, i: usize) -> impl Iterator<Item = (usize, f64)> + '_ {
+        let r = self.offsets[i]..self.offsets[i + 1];
+        self.columns[r.clone()].iter().copied().zip(self.weights[r].iter().copied())
+    }
+
+    /// Subdivides one set of coarse positions (#V, unchecked beyond the count): #V_fine.
+    #[track_caller]
+    pub fn apply(&self, coarse: &[Vec3]) -> Vec<Vec3> {
+        assert_eq!(coarse.len(), self.n_coarse, "coarse vertex count");
+        (0..self.n_fine())
+            .into_par_iter()
+            .with_min_len(1024)
+            .map(|i| {
+                let mut q = [0.0; 3];
+                for (c, w) in self.stencil(i) {
+                    for k in 0..3 {
+                        q[k] += w * coarse[c][k];
+                    }
+                }
+                q
+            })
+            .collect()
+    }
+}
+
+/// One round: the stencil of each new vertex in terms of the current ones, and new faces.
+fn one_level(faces: &[[usize; 3]], n: usize) -> (Vec<Vec<(usize, f64)>>, Vec<[usize; 3]>) {
+    // (edge, opposite vertex) for every face corner, grouped by edge.
+    let mut corners: Vec<([usize; 2], usize)> = Vec::with_capacity(3 * faces.len());
+    for t in faces {
+        for k in 0..3 {
+            corners.push((sorted_edge(t[k], t[(k + 1) % 3]), t[(k + 2) % 3]));
+        }
+    }
+    corners.sort_unstable();
+    let mut edges: Vec<[usize; 2]> = Vec::new();
+    let mut opposite: Vec<Vec<usize>> = Vec::new();
+    for group in corners.chunk_by(|a, b| a.0 == b.0) {
+        edges.push(group[0].0);
+        opposite.push(group.iter().map(|g| g.1).collect());
+    }
+    let is_crease = |e: usize| opposite[e].len() != 2;
+
+    let mut neighbours = vec![Vec::new(); n];
+    let mut crease_neighbours = vec![Vec::new(); n];
+    for (e, &[a, b]) in edges.iter().enumerate() {
+        neighbours[a].push(b);
+        neighbours[b].push(a);
+        if is_crease(e) {
+            crease_neighbours[a].push(b);
+            crease_neighbours[b].push(a);
+        }
+    }
+
+    let mut rows: Vec<Vec<(usize, f64)>> = Vec::with_capacity(n + edges.len());
+    for v in 0..n {
+        let nb = &neighbours[v];
+        let cn = &crease_neighbours[v];
+        rows.push(if nb.is_empty() || (!cn.is_empty() && cn.len() != 2) {
+            vec![(v, 1.0)]
+        } else if cn.len() == 2 {
+            vec![(v, 0.75), (cn[0], 0.125), (cn[1], 0.125)]
+        } else {
+            let k = nb.len() as f64;
+            let c = 0.375 + 0.25 * (2.0 * std::f64::consts::PI / k).cos();
+            let beta = (0.625 - c * c) / k;
+            let mut row = vec![(v, 1.0 - k * beta)];
+            row.extend(nb.iter().map(|&u| (u, beta)));
+            row
+        });
+    }
+    for (e, &[a, b]) in edges.iter().enumerate() {
+        rows.push(if is_crease(e) {
+            vec![(a, 0.5), (b, 0.5)]
+        } else {
+            let o = &opposite[e];
+            vec![(a, 0.375), (b, 0.375), (o[0], 0.125), (o[1], 0.125)]
+        });
+    }
+
+    let edge_vertex = |a: usize, b: usize| {
+        n + edges.binary_search(&sorted_edge(a, b)).expect("every face edge is in the edge list")
+    };
+    let mut fine = Vec::with_capacity(4 * faces.len());
+    for &[a, b, c] in faces {
+        let (ab, bc, ca) = (edge_vertex(a, b), edge_vertex(b, c), edge_vertex(c, a));
+        fine.extend_from_slice(&[[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]);
+    }
+    (rows, fine)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::tests::octahedron;
+    use crate::mesh::edges;
+
+    #[test]
+    fn counts_follow_euler() {
+        let m = octahedron();
+        for levels in 0..3 {
+            let s = LoopSubdivision::new(m.faces(), m.n_vertices(), levels).unwrap();
+            // Closed genus-0 mesh: V' = V + E, T' = 4T, E' = 2E + 3T per level.
+            let (mut v, mut e, mut t) = (6usize, 12usize, 8usize);
+            for _ in 0..levels {
+                (v, e, t) = (v + e, 2 * e + 3 * t, 4 * t);
+            }
+            assert_eq!((s.n_fine(), s.fine_faces().len(), edges(s.fine_faces()).len()), (v, t, e));
+            for i in 0..s.n_fine() {
+                let sum: f64 = s.stencil(i).map(|(_, w)| w).sum();
+                assert!((sum - 1.0).abs() < 1e-12, "row {i} sums to {sum}");
+            }
+        }
+    }
+
+    #[test]
+    fn stencil_reference_values() {
+        // Octahedron, valence 4: β = (5/8 − (3/8 + 1/4·cos(π/2))²)/4 = (5/8 − 9/64)/4 = 31/256.
+        let m = octahedron();
+        let s = LoopSubdivision::new(m.faces(), m.n_vertices(), 1).unwrap();
+        let row0: Vec<(usize, f64)> = s.stencil(0).collect();
+        assert_eq!(row0.len(), 5);
+        let beta = 31.0 / 256.0;
+        for (c, w) in row0 {
+            let want = if c == 0 { 1.0 - 4.0 * beta } else { beta };
+            assert!((w - want).abs() < 1e-15, "vertex {c}: {w} vs {want}");
+        }
+        // Subdividing a sphere-like mesh shrinks it a little, never past the origin.
+        let fine = s.apply(m.vertices());
+        assert!((fine[0][0] - (1.0 - 4.0 * beta)).abs() < 1e-15);
+        assert!(fine.iter().all(|q| q.iter().map(|x| x * x).sum::<f64>() < 1.0 + 1e-12));
+    }
+
+    #[test]
+    fn affine_functions_are_reproduced_on_a_flat_grid() {
+        // A planar strip with a boundary: Loop subdivision reproduces planes, and boundary
+        // vertices follow the boundary curve rule.
+        let v: Vec<Vec3> = (0..8).map(|i| [(i / 2) as f64, (i % 2) as f64, 0.0]).collect();
+        let f: Vec<[usize; 3]> = (0..3).flat_map(|c| {
+            let (a, b, cc, d) = (2 * c, 2 * c + 1, 2 * c + 2, 2 * c + 3);
+            [[a, cc, b], [b, cc, d]]
+        }).collect();
+        let s = LoopSubdivision::new(&f, 8, 2).unwrap();
+        let lift = |q: &Vec3| 2.0 * q[0] - 3.0 * q[1] + 0.5;
+        let coarse: Vec<Vec3> = v.iter().map(|q| [q[0], q[1], lift(q)]).collect();
+        for q in s.apply(&coarse) {
+            assert!((q[2] - lift(&q)).abs() < 1e-12);
+        }
+    }
+}

@@ -1,0 +1,53 @@
+"""sparsedeform: detail-preserving controllable deformation from sparse examples.
+
+Learn a controllable deformation model of a mesh from a handful of example poses and
+synthesise new poses from a few control points (Huang et al., IEEE TVCG, after Feng, Kim &
+Yu 2008 and James & Twigg 2005). The numerics live in a Rust core (``sparsedeform._core``);
+this package holds the public API, the file formats, the CLI and the built-in demo data.
+"""
+
+from __future__ import annotations
+
+from ._core import __version__
+from .errors import FormatError, InputError, NumericalError, SparseDeformError
+from .formats import (
+    ExampleSet,
+    Track,
+    load_controls,
+    load_examples,
+    load_mesh,
+    load_track,
+    save_controls,
+    save_examples,
+    save_mesh,
+    save_mesh_sequence,
+    save_track,
+)
+from .geometry import (
+    Geodesic,
+    Mesh,
+    RigidTransform,
+    align_frames,
+    loop_subdivide,
+    rigid_align,
+    rms_error,
+    suggest_controls,
+    vertex_normals,
+)
+
+__all__ = [
+    "__version__",
+    "SparseDeformError", "InputError", "FormatError", "NumericalError",
+    "ExampleSet", "Track", "load_examples", "save_examples", "load_controls", "save_controls",
+    "load_track", "save_track", "load_mesh", "save_mesh", "save_mesh_sequence",
+    "Mesh", "RigidTransform", "Geodesic", "align_frames", "loop_subdivide", "rigid_align",
+    "rms_error", "suggest_controls", "vertex_normals",
+    "generate_hand",
+]
+
+
+def generate_hand(*args, **kwargs):
+    """Generate the built-in demo hand; see :func:`sparsedeform.hand.generate_hand`."""
+    from .hand import generate_hand as _generate
+
+    return _generate(*args, **kwargs)

@@ -1,0 +1,95 @@
+"""``sparsedeform info``: a readable description of any file or folder the package knows."""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from .errors import FormatError
+
+# Files of a generated demo folder, described in this order.
+_KNOWN = ("examples.npz", "details.npz", "skeleton.json", "track.npz", "truth.npz")
+
+
+def describe(path) -> str:
+    """A multi-line description of ``path``; raises FormatError for what it cannot read."""
+    p = Path(path)
+    if not p.exists():
+        raise FormatError(f"{p}: no such file or folder")
+    if p.is_dir():
+        known = [p / k for k in _KNOWN if (p / k).exists()]
+        if known:
+            return "\n".join(f"{k.name}: {_describe_file(k)}" for k in known)
+        return f"{p}: {_describe_examples(p)}"
+    return f"{p.name}: {_describe_file(p)}"
+
+
+def _describe_file(p: Path) -> str:
+    suffix = p.suffix.lower()
+    if suffix == ".npz":
+        return _describe_npz(p)
+    if suffix == ".json":
+        return _describe_skeleton(p)
+    if suffix in (".obj", ".ply"):
+        return _describe_examples(p)
+    if suffix == ".csv":
+        from .formats import load_track
+
+        return _track_line(load_track(p))
+    if suffix == ".txt":
+        lines = [ln.split("#", 1)[0].split() for ln in p.read_text().splitlines()]
+        entries = [ln for ln in lines if ln]
+        labelled = sum(len(ln) > 1 for ln in entries)
+        return f"control points: {len(entries)} indices ({labelled} labelled)"
+    raise FormatError(f"{p}: unknown file type {suffix!r} (expected .npz, .obj, .ply, .csv, .json or .txt)")
+
+
+def _describe_npz(p: Path) -> str:
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            keys = set(z.files)
+            if "tracks" in keys:
+                from .formats import load_track
+
+                return _track_line(load_track(p))
+            if "vertices_high" in keys:
+                v, vh = z["vertices"], z["vertices_high"]
+                return (f"ground truth: {v.shape[0]} frames, {v.shape[1]} vertices "
+                        f"(high-res {vh.shape[1]}), {len(z['faces'])} / {len(z['faces_high'])} triangles")
+    except (OSError, ValueError, zipfile.BadZipFile, KeyError) as e:
+        raise FormatError(f"{p}: not a readable .npz file ({e})") from None
+    return _describe_examples(p)
+
+
+def _describe_examples(p: Path) -> str:
+    from .formats import load_examples
+
+    ex = load_examples(p)
+    lo = ex.vertices[0].min(axis=0)
+    hi = ex.vertices[0].max(axis=0)
+    ctl = "no controls" if ex.controls is None else f"{len(ex.controls)} controls"
+    if ex.labels:
+        ctl += f" ({', '.join(ex.labels[:4])}{', ...' if len(ex.labels) > 4 else ''})"
+    return (f"example set: {ex.n_frames} frames, {ex.n_vertices} vertices, {ex.n_faces} triangles, {ctl}; "
+            f"frame 0 bounding box {np.round(hi - lo, 4).tolist()}")
+
+
+def _track_line(t) -> str:
+    hidden = int((~t.visible).sum())
+    labels = "" if not t.labels else f", labels {', '.join(t.labels[:3])}{', ...' if len(t.labels) > 3 else ''}"
+    return (f"track: {t.n_frames} frames of {t.n_points} points at {t.fps:g} fps, "
+            f"{hidden} missing samples{labels}")
+
+
+def _describe_skeleton(p: Path) -> str:
+    try:
+        s = json.loads(p.read_text())
+        joints = s["joints"]
+        roots = [j["name"] for j in joints if j.get("parent") is None]
+        eff = s["end_effectors"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise FormatError(f"{p}: not a sparsedeform skeleton file ({e})") from None
+    return f"skeleton: {len(joints)} joints, roots {roots}, {len(eff)} end effectors {eff}"
