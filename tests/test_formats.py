@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import re
 import zipfile
 from pathlib import Path
 
@@ -157,9 +156,10 @@ def test_polygons_are_triangulated_consistently(tmp_path, ext):
     for i in range(2):
         write_polygon_mesh(tmp_path / f"f{i}{ext}", vertices + i, polygons)
     loaded = formats.load_examples(tmp_path)
-    assert loaded.n_frames == 2 and loaded.n_faces == 2 + 1 + 3
-    # Every triangle is made of corners of one polygon, and each polygon's area is covered.
-    assert {tuple(sorted(f)) for f in loaded.faces.tolist()} >= {(0, 1, 4)}
+    assert loaded.n_frames == 2
+    # Fans around each polygon's first corner (trimesh orders triangles, quads, larger).
+    fans = [(0, 1, 4), (0, 1, 2), (0, 2, 3), (2, 3, 5), (3, 4, 5), (0, 3, 4)]
+    assert sorted(tuple(sorted(f)) for f in loaded.faces.tolist()) == sorted(fans)
 
 
 def write_polygon_mesh(path: Path, vertices: np.ndarray, polygons: list[list[int]]) -> Path:
@@ -274,8 +274,8 @@ def _pickled_names(tmp_path: Path) -> Path:
         (_pickled_names, FormatError, r"cannot read array 'names'.*allow_pickle"),
         (_npz(faces=None), FormatError, r"missing array\(s\) 'faces' \(found 'vertices'\)"),
         (_npz(vertices=None), FormatError, r"missing array\(s\) 'vertices'"),
-        (_npz(vertices=np.zeros((2, 4, 2))), InputError, r"vertices must have shape N × N × 3, got \(2, 4, 2\)"),
-        (_npz(vertices=np.zeros((1, 2, 4, 3))), InputError, r"vertices must have shape frames × V × 3 or V × 3"),
+        (_npz(vertices=np.zeros((2, 4, 2))), InputError, r"vertices must have shape F × V × 3, got \(2, 4, 2\)"),
+        (_npz(vertices=np.zeros((1, 2, 4, 3))), InputError, r"vertices must have shape F × V × 3 or V × 3, got \(1, 2, 4, 3\)"),
         (_npz(vertices=np.full((4, 3), "a")), InputError, r"vertices must be numeric, got dtype <U1"),
         (_npz(vertices=np.zeros((2, 0, 3))), InputError, r"the mesh has no vertices"),
         (_npz(vertices=np.zeros((0, 4, 3))), InputError, r"the example set has no frames"),
@@ -306,12 +306,12 @@ def _pickled_names(tmp_path: Path) -> Path:
         (_file("token.obj", TRIANGLE_OBJ + "f 1 2 x\n"), FormatError, r"token\.obj line 4: face vertex 'x' is not an integer index"),
         (_file("degenerate.obj", TRIANGLE_OBJ + "f 1 2 2\n"), InputError, r"face 0 \[0, 1, 1\] is degenerate"),
         (_file("segment.ply", _ply_ascii(3, 2, TRIANGLE_PLY_VERTICES + "3 0 1 2\n2 0 1\n")), InputError, r"segment\.ply: face 1 has 2 vertices and cannot be triangulated"),
-        (_file("short.ply", _ply_ascii(3, 1, "0 0 0\n1 0 0\n")), FormatError, r"short\.ply: the file has 3 vertices but 2 were read"),
+        (_file("short.ply", _ply_ascii(3, 1, "0 0 0\n1 0 0\n")), FormatError, r"short\.ply: the header declares 3 vertices but 2 were read \(truncated file\?\)"),
         # trimesh loses vertices here; the file must be refused rather than read wrongly.
         (_file("uvrel.obj", TRIANGLE_OBJ + "v 5 5 5\nvt 0 0\nvt 1 0\nvt 0 1\nf 1/1 2/2 3/3\nf 2/1 3/2 -1/3\n"),
-         FormatError, r"uvrel\.obj: the file has 4 vertices but 3 were read; it cannot be read without reordering"),
+         FormatError, r"uvrel\.obj: the file has 4 vertices but trimesh read 3; it cannot be read without renumbering"),
         (_file("relative_ok.obj", TRIANGLE_OBJ + "v 5 5 5\nf -4 -3 -2\nf 1 1 1\n"), InputError, r"face 1 \[0, 0, 0\] is degenerate"),
-        (_file("fewfaces.ply", _ply_ascii(3, 2, TRIANGLE_PLY_VERTICES + "3 0 1 2\n")), FormatError, r"declares 2 faces but 1 were read"),
+        (_file("fewfaces.ply", _ply_ascii(3, 2, TRIANGLE_PLY_VERTICES + "3 0 1 2\n")), FormatError, r"fewfaces\.ply: the header declares 2 faces but 1 were read"),
         (_file("range.ply", _ply_ascii(3, 1, TRIANGLE_PLY_VERTICES + "3 0 1 5\n")), InputError, r"face 0 \[0, 1, 5\] refers to vertex 5, but the mesh has 3 vertices"),
         (_file("noface.ply", _ply_ascii(3, 0, TRIANGLE_PLY_VERTICES)), InputError, r"noface\.ply: the mesh has no faces"),
         (_file("magic.ply", "not a ply\n"), FormatError, r"magic\.ply: not a PLY file"),
@@ -326,6 +326,38 @@ def test_load_examples_rejects(tmp_path, make, error, message):
     path = make(tmp_path)
     with pytest.raises(error, match=message):
         formats.load_examples(path)
+
+
+def _binary_ply(vertices: np.ndarray, polygons: list[list[int]]) -> bytes:
+    header = (
+        f"ply\nformat binary_little_endian 1.0\nelement vertex {len(vertices)}\nproperty float x\n"
+        f"property float y\nproperty float z\nelement face {len(polygons)}\n"
+        "property list uchar int vertex_indices\nend_header\n"
+    ).encode()
+    body = np.asarray(vertices, "<f4").tobytes()
+    for polygon in polygons:
+        body += bytes([len(polygon)]) + np.asarray(polygon, "<i4").tobytes()
+    return header + body
+
+
+@pytest.mark.parametrize(
+    ("polygons", "error", "message"),
+    [
+        ([[0, 1, 2, 3], [0, 1, 3]], FormatError, r"b\.ply: cannot parse \.ply mesh .*faces of mixed sizes"),
+        ([[0, 1], [1, 2]], InputError, r"b\.ply: face 0 has 2 vertices and cannot be triangulated \(3 or more needed\) \(2 in all\)"),
+    ],
+)
+def test_binary_ply_rejects(tmp_path, polygons, error, message):
+    (tmp_path / "b.ply").write_bytes(_binary_ply(TET_VERTICES, polygons))
+    with pytest.raises(error, match=message):
+        formats.load_examples(tmp_path / "b.ply")
+
+
+def test_binary_ply_quads_load(tmp_path):
+    (tmp_path / "q.ply").write_bytes(_binary_ply(TET_VERTICES, [[0, 1, 2, 3]]))
+    vertices, faces = formats.load_mesh(tmp_path / "q.ply")
+    np.testing.assert_array_equal(vertices, TET_VERTICES)
+    np.testing.assert_array_equal(faces, [[0, 1, 2], [2, 3, 0]])
 
 
 @pytest.mark.parametrize(
@@ -522,7 +554,7 @@ def test_track_accepts_integer_visibility():
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"positions": np.zeros((2, 3, 2))}, r"positions must have shape N × N × 3, got \(2, 3, 2\)"),
+        ({"positions": np.zeros((2, 3, 2))}, r"positions must have shape F × K × 3, got \(2, 3, 2\)"),
         ({"positions": np.zeros((0, 3, 3)), "visible": np.zeros((0, 3), bool)}, r"hold no frames or no points"),
         ({"visible": np.ones((2, 4), bool)}, r"visible has shape \(2, 4\), but positions have 2 frames × 3 points"),
         ({"visible": np.full((2, 3), 2)}, r"visible must be boolean, got dtype int64"),
@@ -585,7 +617,7 @@ def test_load_track_npz_rejects(tmp_path):
     with pytest.raises(InputError, match=r"b\.npz: fps must be a single number, got shape \(2,\)"):
         formats.load_track(tmp_path / "b.npz")
     write_npz(tmp_path / "c.npz", **{**good, "visible": np.ones((3, 3), bool)})
-    with pytest.raises(InputError, match=r"c\.npz: track: visible has shape \(3, 3\)"):
+    with pytest.raises(InputError, match=r"c\.npz: visible has shape \(3, 3\)"):
         formats.load_track(tmp_path / "c.npz")
     with pytest.raises(FormatError, match=r"unknown track extension '\.json'"):
         formats.load_track(tmp_path / "t.json")
@@ -642,16 +674,16 @@ def test_mesh_sequence_round_trip(tmp_path, poses):
     [
         (lambda d: formats.save_mesh(d / "m.stl", TET_VERTICES, TET_FACES), FormatError, r"unknown mesh extension '\.stl'"),
         (lambda d: formats.save_mesh(d / "m.obj", TET_VERTICES, [[0, 1, 4]]), InputError, r"face 0 \[0, 1, 4\] refers to vertex 4"),
-        (lambda d: formats.save_mesh(d / "m.ply", TET_VERTICES[:, :2], TET_FACES), InputError, r"vertices must have shape N × 3"),
+        (lambda d: formats.save_mesh(d / "m.ply", TET_VERTICES[:, :2], TET_FACES), InputError, r"m\.ply: vertices must have shape V × 3, got \(4, 2\)"),
         (lambda d: formats.save_mesh(d / "m.obj", np.where(TET_VERTICES == 1, np.nan, TET_VERTICES), TET_FACES),
-         InputError, r"frame 0 \(mesh\) vertex 1 has a non-finite coordinate"),
+         InputError, r"m\.obj: vertex 1 has a non-finite coordinate \(nan, 0\.0, 0\.0\) \(3 in all\)"),
         (lambda d: formats.save_mesh(d / "m.obj", np.zeros((0, 3)), TET_FACES), InputError, r"the mesh has no vertices"),
         (lambda d: formats.save_mesh(d / "no" / "m.obj", TET_VERTICES, TET_FACES), FormatError, r"folder .*no does not exist"),
         (lambda d: formats.save_mesh_sequence(d / "s.obj", TET_VERTICES, TET_FACES), FormatError, r"mesh sequences are saved as \.npz"),
         (lambda d: formats.save_mesh_sequence(d / "s.npz", TET_VERTICES, TET_FACES, extra=np.array([{}], dtype=object)),
          InputError, r"array 'extra' holds Python objects"),
         (lambda d: formats.save_mesh_sequence(d / "s.npz", np.zeros((2, 4, 3)) + [[[0], [0], [0], [np.inf]]], TET_FACES),
-         InputError, r"frame 0 \(frame0\) vertex 3 has a non-finite coordinate"),
+         InputError, r"s\.npz: frame 0 vertex 3 has a non-finite coordinate \(inf, inf, inf\) \(2 in all\)"),
         (lambda d: formats.load_mesh(d / "m.npz"), FormatError, r"use load_examples for \.npz"),
         (lambda d: formats.load_mesh(d / "m.obj"), FormatError, r"m\.obj: no such file"),
     ],
@@ -755,4 +787,3 @@ def test_written_npz_never_holds_pickles(tmp_path, poses, track):
 def test_public_api_is_documented():
     for name in formats.__all__:
         assert getattr(formats, name).__doc__, name
-    assert re.search(r"%\.17g", formats.save_mesh.__doc__)

@@ -22,10 +22,12 @@ Tracks (:func:`load_track`, :func:`save_track`)
     CSV round trip is bit-exact for visible points; invisible points have no row and load as
     NaN.
 Meshes (:func:`load_mesh`, :func:`save_mesh`, :func:`save_mesh_sequence`)
-    ``.obj`` (text) and ``.ply`` (binary little-endian). float64 (and integer) vertices are
-    written as float64 (OBJ ``%.17g``, PLY ``double``) and read back exactly. float32
-    vertices are written as float32 (OBJ ``%.9g``, PLY ``float``): read back (always as
-    float64) and cast to float32 they are exact; the PLY ones are exact even as float64.
+    ``.obj`` (text) and ``.ply`` (written binary little-endian; read ASCII or binary, but a
+    binary PLY must have the same number of corners in every face, a limit of trimesh).
+    float64 (and integer) vertices are written as float64 (OBJ ``%.17g``, PLY ``double``)
+    and read back exactly. float32 vertices are written as float32 (OBJ ``%.9g``, PLY
+    ``float``): read back (always as float64) and cast to float32 they are exact; the PLY
+    ones are exact even as float64.
 
 Every writer goes through :func:`atomic_write`, so a failed write never leaves a partial
 file and never replaces an existing one. No reader or writer ever unpickles or pickles.
@@ -137,9 +139,14 @@ def _write_npz(path: PathLike, arrays: Mapping[str, np.ndarray]) -> None:
     """Write arrays to a compressed ``.npz``, atomically and without pickles.
 
     The archive is built with :mod:`zipfile` instead of :func:`numpy.savez` so that no array
-    name can clash with ``savez``'s own arguments and no ``.npz`` suffix is appended.
+    name can clash with ``savez``'s own arguments and no ``.npz`` suffix is appended. Level 1
+    deflate is several times faster than the default level and nearly as small on float data
+    (float64 holding float32 values shrinks to about 55 %).
     """
-    with atomic_write(path) as temp, zipfile.ZipFile(temp, "w", zipfile.ZIP_DEFLATED) as archive:
+    with (
+        atomic_write(path) as temp,
+        zipfile.ZipFile(temp, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as archive,
+    ):
         for name, array in arrays.items():
             with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
                 np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
@@ -163,32 +170,41 @@ def _as_array(values: Any, where: str, what: str) -> np.ndarray:
         raise InputError(f"{where}: {what} is not a rectangular array ({exc})") from exc
 
 
-def _as_coordinates(values: Any, where: str, what: str, ndim: int) -> np.ndarray:
-    """``values`` as a float64 array of ``ndim`` dimensions whose last one has length 3."""
+def _as_coordinates(values: Any, where: str, what: str, shape: str) -> np.ndarray:
+    """``values`` as a float64 array of the described ``shape``, e.g. ``"F × V × 3"``.
+
+    Only the number of dimensions and the last length (3) are checked here.
+    """
     array = _as_array(values, where, what)
     if array.dtype.kind not in "fiu":
         raise InputError(f"{where}: {what} must be numeric, got dtype {array.dtype}")
-    if array.ndim != ndim or array.shape[-1] != 3:
-        expected = " × ".join(["N"] * (ndim - 1) + ["3"])
-        raise InputError(f"{where}: {what} must have shape {expected}, got {array.shape}")
+    if array.ndim != shape.count("×") + 1 or array.shape[-1] != 3:
+        raise InputError(f"{where}: {what} must have shape {shape}, got {array.shape}")
     return np.ascontiguousarray(array, dtype=np.float64)
 
 
-def _check_finite_frames(vertices: np.ndarray, where: str, names: Sequence[str]) -> None:
+def _check_finite(vertices: np.ndarray, where: str, names: Sequence[str] | None = None) -> None:
     """Raise on the first vertex with a NaN or infinite coordinate.
 
     Parameters
     ----------
-    vertices : (F, V, 3) float64
+    vertices : (F, V, 3) or (V, 3) float64
+    names : list of F str, optional
+        Frame names to quote in the message.
     """
-    bad = ~np.isfinite(vertices).all(axis=2)
-    if bad.any():
-        index, more = _first(bad.ravel())
+    bad = ~np.isfinite(vertices).all(axis=-1)
+    if not bad.any():
+        return
+    index, more = _first(bad.ravel())
+    if vertices.ndim == 2:
+        place, coordinates = f"vertex {index}", vertices[index]
+    else:
         frame, vertex = divmod(index, vertices.shape[1])
-        raise InputError(
-            f"{where}: frame {frame} ({names[frame]}) vertex {vertex} has a non-finite "
-            f"coordinate {tuple(vertices[frame, vertex].tolist())}{more}"
-        )
+        name = f" ({names[frame]})" if names else ""
+        place, coordinates = f"frame {frame}{name} vertex {vertex}", vertices[frame, vertex]
+    raise InputError(
+        f"{where}: {place} has a non-finite coordinate {tuple(coordinates.tolist())}{more}"
+    )
 
 
 def _as_faces(values: Any, n_vertices: int, where: str) -> np.ndarray:
@@ -326,7 +342,7 @@ class ExampleSet:
 
     def __post_init__(self) -> None:
         where = str(self.source)
-        vertices = _as_coordinates(self.vertices, where, "vertices", ndim=3)
+        vertices = _as_coordinates(self.vertices, where, "vertices", "F × V × 3")
         n_frames, n_vertices = vertices.shape[:2]
         if n_frames == 0:
             raise InputError(f"{where}: the example set has no frames")
@@ -336,7 +352,7 @@ class ExampleSet:
             names = _as_labels(self.names, n_frames, where, "names", "frames")
         else:
             names = [f"frame{i}" for i in range(n_frames)]
-        _check_finite_frames(vertices, where, names)
+        _check_finite(vertices, where, names)
         faces = _as_faces(self.faces, n_vertices, where)
         controls = None if self.controls is None else _as_indices(self.controls, n_vertices, where)
         labels = None
@@ -469,7 +485,7 @@ def _load_npz_examples(path: Path) -> ExampleSet:
         vertices = vertices[None]
     elif vertices.ndim != 3:
         raise InputError(
-            f"{path}: vertices must have shape frames × V × 3 or V × 3, got {vertices.shape}"
+            f"{path}: vertices must have shape F × V × 3 or V × 3, got {vertices.shape}"
         )
     return ExampleSet(
         vertices,
@@ -581,13 +597,20 @@ def _read_mesh_file(path: Path) -> tuple[np.ndarray, np.ndarray]:
         vertices = np.asarray(mesh.vertices, dtype=np.float64)
         faces = np.asarray(mesh.faces, dtype=np.int64).reshape(-1, 3)
     except Exception as exc:  # trimesh's parsers raise all kinds of errors on malformed input
-        raise FormatError(f"{path}: cannot parse {ext} mesh ({type(exc).__name__}: {exc})") from exc
-    if len(vertices) != n_vertices:
-        # Also catches trimesh dropping or duplicating OBJ vertices, which it does for
-        # negative (relative) indices combined with texture coordinates.
+        hint = "; corrupt, truncated, or a binary PLY with faces of mixed sizes" if ext == ".ply" else ""
+        raise FormatError(f"{path}: cannot parse {ext} mesh ({type(exc).__name__}: {exc}{hint})") from exc
+    if len(vertices) != n_vertices and ext == ".obj":
+        # trimesh drops or duplicates OBJ vertices when negative (relative) face indices come
+        # with texture coordinates; refuse rather than return a renumbered mesh.
         raise FormatError(
-            f"{path}: the file has {n_vertices} vertices but {len(vertices)} were read; it "
-            "cannot be read without reordering or losing vertices"
+            f"{path}: the file has {n_vertices} vertices but trimesh read {len(vertices)}; it "
+            "cannot be read without renumbering vertices (negative indices with texture "
+            "coordinates?)"
+        )
+    if len(vertices) != n_vertices:
+        raise FormatError(
+            f"{path}: the header declares {n_vertices} vertices but {len(vertices)} were read "
+            "(truncated file?)"
         )
     if ext == ".ply":
         sizes = _ply_polygon_sizes(mesh, path, n_polygons)
@@ -694,7 +717,9 @@ def _ply_polygon_sizes(mesh: trimesh.Trimesh, path: Path, n_faces: int) -> np.nd
     else:
         sizes = np.full(len(lists), 1 if lists.ndim == 1 else lists.shape[1], dtype=np.int64)
     if len(sizes) != n_faces:
-        raise FormatError(f"{path}: the file declares {n_faces} faces but {len(sizes)} were read")
+        raise FormatError(
+            f"{path}: the header declares {n_faces} faces but {len(sizes)} were read (truncated file?)"
+        )
     if (sizes < 3).any():
         index, more = _first(sizes < 3)
         raise InputError(
@@ -720,17 +745,17 @@ def load_mesh(path: PathLike) -> tuple[np.ndarray, np.ndarray]:
             "use load_examples for .npz)"
         )
     vertices, faces = _read_mesh_file(source)
-    _check_finite_frames(vertices[None], str(source), [source.name])
+    _check_finite(vertices, str(source))
     return vertices, _as_faces(faces, len(vertices), str(source))
 
 
 def _checked_mesh(vertices: Any, faces: Any, where: str) -> tuple[np.ndarray, np.ndarray]:
     """Validated (V, 3) vertices in their storage dtype and (T, 3) int64 faces."""
     array = _as_array(vertices, where, "vertices")
-    coordinates = _as_coordinates(array, where, "vertices", ndim=2)
+    coordinates = _as_coordinates(array, where, "vertices", "V × 3")
     if coordinates.shape[0] == 0:
         raise InputError(f"{where}: the mesh has no vertices")
-    _check_finite_frames(coordinates[None], where, ["mesh"])
+    _check_finite(coordinates, where)
     return array.astype(_vertex_dtype(array)), _as_faces(faces, len(coordinates), where)
 
 
@@ -813,10 +838,10 @@ def save_mesh_sequence(path: PathLike, vertices_frames: Any, faces: Any, **extra
     array = _as_array(vertices_frames, where, "vertices")
     if array.ndim == 2:
         array = array[None]
-    coordinates = _as_coordinates(array, where, "vertices", ndim=3)
+    coordinates = _as_coordinates(array, where, "vertices", "F × V × 3")
     if coordinates.shape[0] == 0 or coordinates.shape[1] == 0:
         raise InputError(f"{where}: vertices of shape {coordinates.shape} hold no frames or no vertices")
-    _check_finite_frames(coordinates, where, [f"frame{i}" for i in range(len(coordinates))])
+    _check_finite(coordinates, where)
     faces = _as_faces(faces, coordinates.shape[1], where)
     arrays = {"vertices": array.astype(_vertex_dtype(array)), "faces": faces.astype(_index_dtype(faces))}
     for name, value in extra_arrays.items():
@@ -980,7 +1005,7 @@ class Track:
 
     def __post_init__(self) -> None:
         where = "track"
-        positions = _as_coordinates(self.positions, where, "positions", ndim=3)
+        positions = _as_coordinates(self.positions, where, "positions", "F × K × 3")
         n_frames, n_points = positions.shape[:2]
         if n_frames == 0 or n_points == 0:
             raise InputError(f"{where}: positions of shape {positions.shape} hold no frames or no points")
@@ -1047,10 +1072,15 @@ def load_track(path: PathLike) -> Track:
     arrays = _read_npz(source, required=("tracks", "visible", "fps"), optional=("labels",))
     if arrays["fps"].size != 1:
         raise InputError(f"{source}: fps must be a single number, got shape {arrays['fps'].shape}")
+    return _track_from(source, arrays["tracks"], arrays["visible"], arrays["fps"], arrays.get("labels"))
+
+
+def _track_from(path: Path, *fields: Any) -> Track:
+    """A :class:`Track` of ``fields``, its validation errors naming ``path``."""
     try:
-        return Track(arrays["tracks"], arrays["visible"], arrays["fps"], arrays.get("labels"))
+        return Track(*fields)
     except InputError as exc:
-        raise InputError(f"{source}: {exc}") from exc
+        raise InputError(f"{path}: {str(exc).removeprefix('track: ')}") from exc
 
 
 def _read_track_csv(path: Path) -> Track:
@@ -1115,10 +1145,7 @@ def _read_track_csv(path: Path) -> Track:
             )
         row_line[frame, point] = line_no
         positions[frame, point] = xyz
-    try:
-        return Track(positions, row_line > 0, fps, labels)
-    except InputError as exc:
-        raise InputError(f"{path}: {exc}") from exc
+    return _track_from(path, positions, row_line > 0, fps, labels)
 
 
 def _parse_track_comment(path: Path, line_no: int, text: str, meta: dict[str, tuple[int, str]]) -> None:
