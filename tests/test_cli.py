@@ -97,3 +97,43 @@ def test_corrupt_file_is_reported(tmp_path):
 def test_info_on_shared_data():
     p = run("info", SHARED / "horse-poses.npz")
     assert p.returncode == 0 and "8431 vertices" in p.stdout
+
+
+def _write_obj(path, v, f):
+    with open(path, "w") as h:
+        h.writelines(f"v {x} {y} {z}\n" for x, y, z in v)
+        h.writelines(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in f)
+
+
+TET_V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
+TET_F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+
+
+@pytest.mark.parametrize(
+    "case,match",
+    [
+        ("topology", "pose10.obj"),
+        ("nan", "non-finite"),
+        ("range", "pose1.obj line 5: face refers to vertex 10"),
+    ],
+)
+def test_bad_example_sets_are_rejected_by_every_command(tmp_path, case, match):
+    folder = tmp_path / "poses"
+    folder.mkdir()
+    for i in (1, 2, 10):
+        v, f = TET_V.copy(), TET_F.copy()
+        if i == 10 and case == "topology":
+            f = f[[1, 0, 2, 3]]
+        if i == 2 and case == "nan":
+            v[1, 1] = np.nan
+        if i == 1 and case == "range":
+            f = f.copy()
+            f[0, 0] = 9
+        _write_obj(folder / f"pose{i}.obj", v, f)
+    out = tmp_path / "out.npz"
+    for args in (["info", folder], ["align", folder, "-o", out], ["controls", "suggest", folder, "-n", "2", "-o", out]):
+        p = run(*args)
+        assert p.returncode == 1, (args, p.stdout)
+        assert match in p.stderr, (args, p.stderr)
+    assert not out.exists()
+    assert not [x for x in tmp_path.iterdir() if x.name.startswith(".")]  # no temp files left
