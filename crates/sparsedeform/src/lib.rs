@@ -6,15 +6,26 @@
 //! beyond the model format. Index letters used throughout: `V` vertices, `T` triangles,
 //! `E` edges, `K` control points, `F` frames.
 
+pub mod abstract_bones;
+pub mod deformation_gradient;
 pub mod error;
 pub mod farthest_point;
 pub mod geodesic;
+pub mod kcca;
 pub mod laplacian;
+pub mod local_controls;
 pub mod loop_subdivision;
 pub mod mesh;
+pub mod model;
+pub mod model_format;
 pub mod normals;
+pub mod poisson_translation;
+pub mod quaternion;
+pub mod rbf;
+pub mod ridge;
 pub mod rigid_alignment;
 pub mod rms_error;
+pub mod skinning_weights;
 
 pub use error::{Error, Result};
 pub use mesh::TriMesh;

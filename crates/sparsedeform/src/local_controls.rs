@@ -1,0 +1,113 @@
+//! Geometry-local control sets (§6.1.1): each bone listens only to its `kc` geodesically
+//! nearest control points, so distant parts (thumb and pinky) are not falsely coupled.
+
+use crate::geodesic::HeatGeodesic;
+use crate::mesh::p;
+use crate::{Error, Result, TriMesh};
+use nalgebra::Vector3;
+
+/// For each bone, the mesh vertex nearest to the centre of the vertices it controls, #B.
+///
+/// `face_bone`: #T bone index per triangle; a bone's vertices are those of its triangles.
+/// A bone with no triangle is an error (bones are renumbered densely after clustering).
+pub fn bone_centre_vertices(mesh: &TriMesh, face_bone: &[usize], n_bones: usize) -> Result<Vec<usize>> {
+    if face_bone.len() != mesh.n_faces() {
+        return Err(Error::ShapeMismatch { what: "bone per triangle", expected: mesh.n_faces(), got: face_bone.len() });
+    }
+    let v = mesh.vertices();
+    // Each vertex counted once per bone: mark with the last bone that counted it.
+    let mut seen = vec![usize::MAX; v.len()];
+    let mut members: Vec<Vec<usize>> = vec![Vec::new(); n_bones];
+    let mut order: Vec<usize> = (0..face_bone.len()).collect();
+    order.sort_by_key(|&f| face_bone[f]);
+    for f in order {
+        let b = face_bone[f];
+        if b >= n_bones {
+            return Err(Error::IndexOutOfRange { what: "bone", index: b, len: n_bones });
+        }
+        for &i in &mesh.faces()[f] {
+            if seen[i] != b {
+                seen[i] = b;
+                members[b].push(i);
+            }
+        }
+    }
+    members
+        .iter()
+        .enumerate()
+        .map(|(b, m)| {
+            if m.is_empty() {
+                return Err(Error::InvalidInput(format!("bone {b} has no triangles")));
+            }
+            let c = m.iter().fold(Vector3::zeros(), |acc, &i| acc + p(v, i)) / m.len() as f64;
+            // The nearest of the bone's own vertices keeps the centre on the bone even when
+            // the mean falls off the surface (a curved bone); ties to the lowest index.
+            Ok(*m.iter().min_by(|&&a, &&b| (p(v, a) - c).norm_squared().total_cmp(&(p(v, b) - c).norm_squared()).then(a.cmp(&b))).expect("non-empty"))
+        })
+        .collect()
+}
+
+/// Per-control geodesic distance fields, `K × #V`: one heat-method solve per control.
+pub fn control_distances(geodesic: &HeatGeodesic, controls: &[usize]) -> Result<Vec<Vec<f64>>> {
+    controls.iter().map(|&c| geodesic.distance(&[c])).collect()
+}
+
+/// The `kc` control points nearest to each bone centre (indices into `controls`, nearest
+/// first, ties by index), #B × min(kc, K). `distances` is [`control_distances`]' output.
+pub fn geometry_local_controls(distances: &[Vec<f64>], centres: &[usize], kc: usize) -> Result<Vec<Vec<usize>>> {
+    if kc == 0 {
+        return Err(Error::InvalidInput("kc (local control points per bone) must be at least 1".into()));
+    }
+    if distances.is_empty() {
+        return Err(Error::InvalidInput("there are no control points".into()));
+    }
+    let nv = distances[0].len();
+    centres
+        .iter()
+        .map(|&v| {
+            if v >= nv {
+                return Err(Error::IndexOutOfRange { what: "bone centre vertex", index: v, len: nv });
+            }
+            let mut k: Vec<usize> = (0..distances.len()).collect();
+            k.sort_by(|&a, &b| distances[a][v].total_cmp(&distances[b][v]).then(a.cmp(&b)));
+            k.truncate(kc);
+            Ok(k)
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geodesic::tests::grid;
+    use crate::geodesic::HeatOptions;
+
+    #[test]
+    fn nearest_controls_on_a_plane() {
+        let n = 21;
+        let m = grid(n);
+        let g = HeatGeodesic::new(&m, HeatOptions::default()).unwrap();
+        // Bones: left and right halves of the grid (by triangle centroid).
+        let face_bone: Vec<usize> = m.faces().iter().map(|t| {
+            let x: f64 = t.iter().map(|&i| m.vertices()[i][0]).sum::<f64>() / 3.0;
+            usize::from(x > 0.5)
+        }).collect();
+        let centres = bone_centre_vertices(&m, &face_bone, 2).unwrap();
+        let cx: Vec<f64> = centres.iter().map(|&c| m.vertices()[c][0]).collect();
+        assert!((cx[0] - 0.25).abs() < 0.06 && (cx[1] - 0.75).abs() < 0.06, "{cx:?}");
+        // Controls: left corners first, then right corners, then the centre.
+        let controls = [0, n * (n - 1), n - 1, n * n - 1, (n / 2) * n + n / 2];
+        let d = control_distances(&g, &controls).unwrap();
+        let local = geometry_local_controls(&d, &centres, 3).unwrap();
+        let mut left = local[0].clone();
+        left.sort();
+        let mut right = local[1].clone();
+        right.sort();
+        assert_eq!(left, vec![0, 1, 4]);
+        assert_eq!(right, vec![2, 3, 4]);
+        // kc larger than K: every control, nearest first.
+        assert_eq!(geometry_local_controls(&d, &centres, 99).unwrap()[0].len(), 5);
+        assert!(geometry_local_controls(&d, &centres, 0).is_err());
+        assert!(bone_centre_vertices(&m, &face_bone, 3).unwrap_err().to_string().contains("bone 2"));
+    }
+}

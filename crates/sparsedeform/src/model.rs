@@ -1,0 +1,772 @@
+//! The trained deformation model: training (§6.1) and synthesis (§7, Eq. 1–3).
+//!
+//! Large scale: abstract bones and skinning weights fitted over all examples; each bone's
+//! rotation predicted from control points by kernel CCA, local in geometry space (§6.1.1:
+//! its `kc` geodesically nearest control points) and in pose space (§6.1.2: one model per
+//! example pose over its `kp` nearest poses, blended by the heat kernel of Eq. 2–3); bone
+//! translations from the precomputed Poisson solve (§6.1.3); linear blend skinning (Eq. 1).
+//! The ablations of Fig. 6 and two plain baselines share the same interface.
+
+use crate::abstract_bones::{abstract_bones, AbstractBones, BoneOptions};
+use crate::geodesic::{HeatGeodesic, HeatOptions};
+use crate::kcca::{KccaOptions, KccaRegressor};
+use crate::local_controls::{bone_centre_vertices, control_distances, geometry_local_controls};
+use crate::model_format::{Reader, Writer};
+use crate::poisson_translation::PoissonTranslation;
+use crate::quaternion::{blend, from_vec4, hemisphere_aligned, relative_rotation, to_vec4};
+use crate::rbf::{RbfOptions, RbfRegressor};
+use crate::ridge::{RidgeOptions, RidgeRegressor};
+use crate::rigid_alignment::RigidTransform;
+use crate::skinning_weights::{lbs, lbs_errors, refit_bone_transforms, skinning_weights, SkinningOptions, SkinningWeights};
+use crate::{Error, Result, TriMesh, Vec3};
+use nalgebra::{Matrix3, Quaternion, Rotation3, UnitQuaternion};
+use rayon::prelude::*;
+use std::time::Instant;
+
+/// How bone rotations (or, for the baselines, vertex positions) are predicted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Method {
+    /// The paper: local in geometry space and in pose space (Fig. 6d).
+    Local,
+    /// Feng et al. 2008: one model per bone from all control points and all examples (Fig. 6a).
+    Global,
+    /// Local in geometry space only (Fig. 6b).
+    GeometryLocal,
+    /// Local in pose space only (Fig. 6c).
+    PoseLocal,
+    /// Baseline: linear ridge regression from the control vector to vertex positions.
+    Ridge,
+    /// Baseline: Gaussian RBF pose-space interpolation of vertex positions.
+    Rbf,
+}
+
+impl Method {
+    pub const ALL: [Method; 6] = [Method::Local, Method::Global, Method::GeometryLocal, Method::PoseLocal, Method::Ridge, Method::Rbf];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Local => "local",
+            Method::Global => "global",
+            Method::GeometryLocal => "geometry-local",
+            Method::PoseLocal => "pose-local",
+            Method::Ridge => "ridge",
+            Method::Rbf => "rbf",
+        }
+    }
+
+    pub fn parse(s: &str) -> Result<Self> {
+        Method::ALL.into_iter().find(|m| m.name() == s).ok_or_else(|| {
+            let names: Vec<&str> = Method::ALL.iter().map(|m| m.name()).collect();
+            Error::InvalidInput(format!("unknown method {s:?}; choose one of {}", names.join(", ")))
+        })
+    }
+
+    fn uses_bones(self) -> bool {
+        !matches!(self, Method::Ridge | Method::Rbf)
+    }
+
+    fn geometry_local(self) -> bool {
+        matches!(self, Method::Local | Method::GeometryLocal)
+    }
+
+    fn pose_local(self) -> bool {
+        matches!(self, Method::Local | Method::PoseLocal)
+    }
+}
+
+/// Training options; the defaults are the paper's.
+#[derive(Debug, Clone)]
+pub struct ModelOptions {
+    pub method: Method,
+    /// Abstract bone count; `None`: [`crate::abstract_bones::default_bone_count`].
+    pub n_bones: Option<usize>,
+    /// Control points per bone in geometry space (§6.1.1), default 7.
+    pub kc: usize,
+    /// Neighbouring poses per local model (§6.1.2), default 7.
+    pub kp: usize,
+    /// Weight of the control-point term of the Poisson solve (§6.1.3), default 3.
+    pub beta: f64,
+    /// Skinning influences per vertex, 1..=8, default 4.
+    pub max_influences: usize,
+    /// Alternations of bone-transform refits and weight refits after the first fit, default 1.
+    pub refits: usize,
+    /// Heat-kernel width of Eq. (2) as a multiple of the mean nearest-example distance, default 1.
+    pub sigma_scale: f64,
+    /// Kernel CCA options of every bone model.
+    pub kcca: KccaOptions,
+}
+
+impl Default for ModelOptions {
+    fn default() -> Self {
+        Self {
+            method: Method::Local,
+            n_bones: None,
+            kc: 7,
+            kp: 7,
+            beta: 3.0,
+            max_influences: 4,
+            refits: 1,
+            sigma_scale: 1.0,
+            kcca: KccaOptions::default(),
+        }
+    }
+}
+
+/// Per-frame synthesis time of each stage, in seconds.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct StageTimes {
+    pub rotations: f64,
+    pub translations: f64,
+    pub skinning: f64,
+}
+
+/// A trained model: the rest mesh, the control layout and the predictor.
+pub struct Model {
+    method: Method,
+    /// The rest (reference) pose, #V, and its triangles, #T.
+    rest: Vec<Vec3>,
+    faces: Vec<[usize; 3]>,
+    /// Control vertices, #K distinct indices into `rest`.
+    controls: Vec<usize>,
+    kc: usize,
+    kp: usize,
+    beta: f64,
+    max_influences: usize,
+    sigma_scale: f64,
+    n_examples: usize,
+    predictor: Predictor,
+}
+
+enum Predictor {
+    Bones(BoneRig),
+    /// Baselines: a regressor from the control vector (3K) to blend coefficients of the
+    /// training poses (F); vertex positions are those coefficients times the examples.
+    /// Both regressors are linear in their training outputs, so regressing the identity
+    /// matrix and blending the examples equals regressing the vertices, at F×3V storage
+    /// instead of 3K×3V.
+    Vertex { regressor: VertexRegressor, examples: Vec<Vec3> },
+}
+
+enum VertexRegressor {
+    Ridge(RidgeRegressor),
+    Rbf(RbfRegressor),
+}
+
+struct BoneRig {
+    /// Bone of each triangle, #T (for display: the paper's Fig. 4a).
+    face_bone: Vec<usize>,
+    weights: SkinningWeights,
+    bones: Vec<BoneModel>,
+    /// LBS fitting error of each training example (Table 2 measure), #F.
+    lbs_errors: Vec<f64>,
+    /// Rebuilt from `rest`, the edges, `weights`, `controls` and `beta` when loaded.
+    poisson: PoissonTranslation,
+}
+
+/// Everything one bone needs at synthesis time.
+struct BoneModel {
+    /// Control slots (indices into `Model::controls`) of this bone's input vector.
+    inputs: Vec<usize>,
+    /// Each example's input vector, #F × 3|inputs| row-major.
+    example_x: Vec<f64>,
+    /// The bone's `example_from_rest` rotation in each example, #F, `w ≥ 0`.
+    example_q: Vec<UnitQuaternion<f64>>,
+    /// `σ` of Eq. (2).
+    sigma: f64,
+    /// Pose-local: one model per example `i`, predicting `q_i⁻¹·q` (#F models).
+    /// Otherwise one model over all examples predicting `q` itself.
+    models: Vec<KccaRegressor>,
+}
+
+impl Model {
+    /// Trains a model on `examples` (#F lists of #V positions, rigidly aligned to the
+    /// rest pose `examples[reference]`), triangles `faces` and `controls` (#K vertex indices).
+    pub fn fit(examples: &[Vec<Vec3>], faces: &[[usize; 3]], controls: &[usize], reference: usize, options: &ModelOptions) -> Result<Model> {
+        if examples.is_empty() {
+            return Err(Error::InvalidInput("training needs at least one example".into()));
+        }
+        if reference >= examples.len() {
+            return Err(Error::IndexOutOfRange { what: "reference example", index: reference, len: examples.len() });
+        }
+        let mesh = TriMesh::new(examples[reference].clone(), faces.to_vec())?;
+        let nv = mesh.n_vertices();
+        for (f, ex) in examples.iter().enumerate() {
+            if ex.len() != nv {
+                return Err(Error::InvalidInput(format!("example {f} has {} vertices, the reference has {nv}", ex.len())));
+            }
+            if let Some(v) = ex.iter().position(|q| q.iter().any(|x| !x.is_finite())) {
+                return Err(Error::InvalidInput(format!("example {f} has a non-finite coordinate at vertex {v}")));
+            }
+        }
+        validate_controls(controls, nv)?;
+        if options.kc == 0 || options.kp == 0 {
+            return Err(Error::InvalidInput(format!("kc and kp must be at least 1, got kc={} kp={}", options.kc, options.kp)));
+        }
+        if !(options.sigma_scale > 0.0 && options.sigma_scale.is_finite()) {
+            return Err(Error::InvalidInput(format!("sigma_scale must be positive, got {}", options.sigma_scale)));
+        }
+        // Put the reference first: it is the rest pose of every bone.
+        let mut ordered: Vec<Vec<Vec3>> = Vec::with_capacity(examples.len());
+        ordered.push(examples[reference].clone());
+        ordered.extend(examples.iter().enumerate().filter(|(i, _)| *i != reference).map(|(_, e)| e.clone()));
+        let inputs_all: Vec<f64> = ordered.iter().flat_map(|ex| controls.iter().flat_map(move |&c| ex[c])).collect();
+        let n = ordered.len();
+
+        let predictor = if options.method.uses_bones() {
+            Predictor::Bones(BoneRig::fit(&mesh, &ordered, controls, options)?)
+        } else {
+            let identity: Vec<f64> = (0..n * n).map(|k| if k / n == k % n { 1.0 } else { 0.0 }).collect();
+            let regressor = match options.method {
+                Method::Ridge => VertexRegressor::Ridge(RidgeRegressor::fit(&inputs_all, &identity, n, RidgeOptions::default())?),
+                _ => VertexRegressor::Rbf(RbfRegressor::fit(&inputs_all, &identity, n, RbfOptions::default())?),
+            };
+            Predictor::Vertex { regressor, examples: ordered.concat() }
+        };
+        Ok(Model {
+            method: options.method,
+            rest: mesh.vertices().to_vec(),
+            faces: faces.to_vec(),
+            controls: controls.to_vec(),
+            kc: options.kc,
+            kp: options.kp,
+            beta: options.beta,
+            max_influences: options.max_influences,
+            sigma_scale: options.sigma_scale,
+            n_examples: n,
+            predictor,
+        })
+    }
+
+    pub fn method(&self) -> Method {
+        self.method
+    }
+
+    /// The rest pose, #V.
+    pub fn rest(&self) -> &[Vec3] {
+        &self.rest
+    }
+
+    pub fn faces(&self) -> &[[usize; 3]] {
+        &self.faces
+    }
+
+    /// Control vertex indices, #K.
+    pub fn controls(&self) -> &[usize] {
+        &self.controls
+    }
+
+    pub fn n_examples(&self) -> usize {
+        self.n_examples
+    }
+
+    pub fn beta(&self) -> f64 {
+        self.beta
+    }
+
+    /// (kc, kp, max_influences, sigma_scale) as trained.
+    pub fn local_options(&self) -> (usize, usize, usize, f64) {
+        (self.kc, self.kp, self.max_influences, self.sigma_scale)
+    }
+
+    /// #B, or 0 for the vertex baselines.
+    pub fn n_bones(&self) -> usize {
+        match &self.predictor {
+            Predictor::Bones(r) => r.bones.len(),
+            Predictor::Vertex { .. } => 0,
+        }
+    }
+
+    /// Bone of each triangle (#T), for the bone methods.
+    pub fn face_bone(&self) -> Option<&[usize]> {
+        match &self.predictor {
+            Predictor::Bones(r) => Some(&r.face_bone),
+            Predictor::Vertex { .. } => None,
+        }
+    }
+
+    /// Skinning weights, for the bone methods.
+    pub fn weights(&self) -> Option<&SkinningWeights> {
+        match &self.predictor {
+            Predictor::Bones(r) => Some(&r.weights),
+            Predictor::Vertex { .. } => None,
+        }
+    }
+
+    /// LBS fitting error of each training example (reference first), for the bone methods.
+    pub fn lbs_errors(&self) -> Option<&[f64]> {
+        match &self.predictor {
+            Predictor::Bones(r) => Some(&r.lbs_errors),
+            Predictor::Vertex { .. } => None,
+        }
+    }
+
+    /// Each bone's input control slots (geometry-local sets), for the bone methods.
+    pub fn bone_inputs(&self) -> Option<Vec<&[usize]>> {
+        match &self.predictor {
+            Predictor::Bones(r) => Some(r.bones.iter().map(|b| b.inputs.as_slice()).collect()),
+            Predictor::Vertex { .. } => None,
+        }
+    }
+
+    /// Synthesises the mesh (#V) for control positions `c` (#K).
+    pub fn synthesize(&self, c: &[Vec3]) -> Result<Vec<Vec3>> {
+        self.synthesize_timed(c).map(|(v, _)| v)
+    }
+
+    /// [`Self::synthesize`] with the time of each stage.
+    pub fn synthesize_timed(&self, c: &[Vec3]) -> Result<(Vec<Vec3>, StageTimes)> {
+        if c.len() != self.controls.len() {
+            return Err(Error::ShapeMismatch { what: "control point count", expected: self.controls.len(), got: c.len() });
+        }
+        if let Some(index) = c.iter().position(|q| q.iter().any(|x| !x.is_finite())) {
+            return Err(Error::NonFinite { what: "control point", index });
+        }
+        let mut times = StageTimes::default();
+        match &self.predictor {
+            Predictor::Bones(rig) => {
+                let t0 = Instant::now();
+                let rotations = rig.rotations(c, self.kp, self.method.pose_local());
+                let t1 = Instant::now();
+                let translations = rig.poisson.solve(&rotations, c)?;
+                let t2 = Instant::now();
+                let transforms: Vec<RigidTransform> = rotations
+                    .iter()
+                    .zip(&translations)
+                    .map(|(r, t)| RigidTransform { rotation: *r, translation: *t, scale: 1.0 })
+                    .collect();
+                let v = lbs(&self.rest, &rig.weights, &transforms);
+                times.rotations = (t1 - t0).as_secs_f64();
+                times.translations = (t2 - t1).as_secs_f64();
+                times.skinning = t2.elapsed().as_secs_f64();
+                Ok((v, times))
+            }
+            Predictor::Vertex { regressor, examples } => {
+                let t0 = Instant::now();
+                let x: Vec<f64> = c.iter().flatten().copied().collect();
+                let coef = match regressor {
+                    VertexRegressor::Ridge(r) => r.predict(&x),
+                    VertexRegressor::Rbf(r) => r.predict(&x),
+                };
+                times.rotations = t0.elapsed().as_secs_f64();
+                let t1 = Instant::now();
+                let nv = self.rest.len();
+                let v = (0..nv)
+                    .into_par_iter()
+                    .with_min_len(2048)
+                    .map(|i| {
+                        let mut q = [0.0; 3];
+                        for (f, &a) in coef.iter().enumerate() {
+                            let e = examples[f * nv + i];
+                            for k in 0..3 {
+                                q[k] += a * e[k];
+                            }
+                        }
+                        q
+                    })
+                    .collect();
+                times.skinning = t1.elapsed().as_secs_f64();
+                Ok((v, times))
+            }
+        }
+    }
+
+    /// The model as bytes of the versioned model format ([`crate::model_format`]).
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut w = Writer::new();
+        w.str(b"METH", self.method.name());
+        w.f64s(b"REST", &self.rest.concat());
+        w.usizes(b"FACE", &self.faces.concat());
+        w.usizes(b"CTRL", &self.controls);
+        w.u64(b"KC  ", self.kc as u64);
+        w.u64(b"KP  ", self.kp as u64);
+        w.f64(b"BETA", self.beta);
+        w.u64(b"MAXI", self.max_influences as u64);
+        w.f64(b"SIGS", self.sigma_scale);
+        w.u64(b"NEXM", self.n_examples as u64);
+        match &self.predictor {
+            Predictor::Bones(rig) => {
+                w.usizes(b"FBON", &rig.face_bone);
+                w.u64(b"NBON", rig.bones.len() as u64);
+                let counts: Vec<usize> = rig.weights.influences.iter().map(|i| i.len()).collect();
+                w.usizes(b"WCNT", &counts);
+                w.usizes(b"WBON", &rig.weights.influences.iter().flatten().map(|e| e.0).collect::<Vec<_>>());
+                w.f64s(b"WVAL", &rig.weights.influences.iter().flatten().map(|e| e.1).collect::<Vec<_>>());
+                w.f64s(b"LBSE", &rig.lbs_errors);
+                for b in &rig.bones {
+                    w.usizes(b"BINP", &b.inputs);
+                    w.f64s(b"BEXX", &b.example_x);
+                    w.f64s(b"BEXQ", &b.example_q.iter().flat_map(to_vec4).collect::<Vec<_>>());
+                    w.f64(b"BSIG", b.sigma);
+                    w.u64(b"BNMO", b.models.len() as u64);
+                    for m in &b.models {
+                        m.write(&mut w);
+                    }
+                }
+            }
+            Predictor::Vertex { regressor, examples } => {
+                match regressor {
+                    VertexRegressor::Ridge(r) => r.write(&mut w),
+                    VertexRegressor::Rbf(r) => r.write(&mut w),
+                }
+                w.f64s(b"VEXM", &examples.concat());
+            }
+        }
+        w.finish()
+    }
+
+    /// Reads a model written by [`Self::to_bytes`]; every shape and index is checked.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Model> {
+        let bad = |what: &str| Error::Format(format!("model file is inconsistent: {what}"));
+        let mut r = Reader::new(bytes)?;
+        let method = Method::parse(&r.str(b"METH")?).map_err(|e| Error::Format(format!("model file: {e}")))?;
+        let rest = triples(r.f64s(b"REST")?).ok_or_else(|| bad("rest vertices"))?;
+        let faces_flat = r.usizes(b"FACE")?;
+        if faces_flat.len() % 3 != 0 {
+            return Err(bad("faces"));
+        }
+        let faces: Vec<[usize; 3]> = faces_flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+        let mesh = TriMesh::new(rest.clone(), faces.clone()).map_err(|e| Error::Format(format!("model file: rest mesh: {e}")))?;
+        let controls = r.usizes(b"CTRL")?;
+        validate_controls(&controls, rest.len()).map_err(|e| Error::Format(format!("model file: {e}")))?;
+        let kc = r.usize(b"KC  ")?;
+        let kp = r.usize(b"KP  ")?;
+        let beta = r.f64(b"BETA")?;
+        let max_influences = r.usize(b"MAXI")?;
+        let sigma_scale = r.f64(b"SIGS")?;
+        let n_examples = r.usize(b"NEXM")?;
+        let nv = rest.len();
+        let predictor = if method.uses_bones() {
+            let face_bone = r.usizes(b"FBON")?;
+            let nb = r.usize(b"NBON")?;
+            if face_bone.len() != faces.len() || face_bone.iter().any(|&b| b >= nb) {
+                return Err(bad("bone of each triangle"));
+            }
+            let counts = r.usizes(b"WCNT")?;
+            let wb = r.usizes(b"WBON")?;
+            let wv = r.f64s(b"WVAL")?;
+            if counts.len() != nv || counts.iter().sum::<usize>() != wb.len() || wb.len() != wv.len() || wb.iter().any(|&b| b >= nb) {
+                return Err(bad("skinning weights"));
+            }
+            let mut influences = Vec::with_capacity(nv);
+            let mut k = 0;
+            for &cnt in &counts {
+                influences.push((k..k + cnt).map(|i| (wb[i], wv[i])).collect());
+                k += cnt;
+            }
+            let weights = SkinningWeights { influences, n_bones: nb };
+            let lbs_errors = r.f64s(b"LBSE")?;
+            let mut bones = Vec::with_capacity(nb.min(bytes.len()));
+            for _ in 0..nb {
+                let inputs = r.usizes(b"BINP")?;
+                let example_x = r.f64s(b"BEXX")?;
+                let q = r.f64s(b"BEXQ")?;
+                let sigma = r.f64(b"BSIG")?;
+                let n_models = r.usize(b"BNMO")?;
+                if inputs.iter().any(|&s| s >= controls.len()) || example_x.len() != n_examples * 3 * inputs.len() || q.len() != 4 * n_examples {
+                    return Err(bad("a bone's inputs"));
+                }
+                // Stored unit quaternions are taken as they are (no renormalisation), so a
+                // reloaded model predicts bit for bit what the saved one did.
+                let example_q = q
+                    .chunks_exact(4)
+                    .map(|c| {
+                        let q = Quaternion::new(c[0], c[1], c[2], c[3]);
+                        ((q.norm() - 1.0).abs() < 1e-9).then(|| UnitQuaternion::new_unchecked(q)).ok_or_else(|| bad("a bone rotation"))
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                let mut models = Vec::with_capacity(n_models.min(n_examples));
+                for _ in 0..n_models {
+                    let m = KccaRegressor::read(&mut r)?;
+                    if m.input_dim() != 3 * inputs.len() || m.output_dim() != 4 {
+                        return Err(bad("a bone regressor's dimensions"));
+                    }
+                    models.push(m);
+                }
+                if models.len() != if method.pose_local() { n_examples } else { 1 } {
+                    return Err(bad("the number of bone regressors"));
+                }
+                bones.push(BoneModel { inputs, example_x, example_q, sigma, models });
+            }
+            let poisson = PoissonTranslation::new(&rest, &mesh.edges(), &weights.influences, nb, &controls, beta)?;
+            Predictor::Bones(BoneRig { face_bone, weights, bones, lbs_errors, poisson })
+        } else {
+            let regressor = match method {
+                Method::Ridge => VertexRegressor::Ridge(RidgeRegressor::read(&mut r)?),
+                _ => VertexRegressor::Rbf(RbfRegressor::read(&mut r)?),
+            };
+            let (dx, dy) = match &regressor {
+                VertexRegressor::Ridge(m) => (m.input_dim(), m.output_dim()),
+                VertexRegressor::Rbf(m) => (m.input_dim(), m.output_dim()),
+            };
+            let examples = triples(r.f64s(b"VEXM")?).ok_or_else(|| bad("example vertices"))?;
+            if dx != 3 * controls.len() || dy != n_examples || examples.len() != n_examples * nv {
+                return Err(bad("baseline regressor dimensions"));
+            }
+            Predictor::Vertex { regressor, examples }
+        };
+        r.finish()?;
+        Ok(Model { method, rest, faces, controls, kc, kp, beta, max_influences, sigma_scale, n_examples, predictor })
+    }
+}
+
+impl BoneRig {
+    fn fit(mesh: &TriMesh, examples: &[Vec<Vec3>], controls: &[usize], options: &ModelOptions) -> Result<BoneRig> {
+        let mut bones = abstract_bones(mesh, examples, &BoneOptions { n_bones: options.n_bones, ..Default::default() })?;
+        let skin = SkinningOptions { max_influences: options.max_influences, ..Default::default() };
+        let mut weights = skinning_weights(mesh, examples, &bones, &skin)?;
+        for _ in 0..options.refits {
+            refit_bone_transforms(mesh, examples, &weights, &mut bones.transforms, 2)?;
+            weights = skinning_weights(mesh, examples, &bones, &skin)?;
+        }
+        let errors = lbs_errors(mesh, &weights, &bones.transforms, examples)?;
+        let nb = bones.n_bones;
+
+        let inputs: Vec<Vec<usize>> = if options.method.geometry_local() {
+            let geodesic = HeatGeodesic::new(mesh, HeatOptions::default())?;
+            let centres = bone_centre_vertices(mesh, &bones.face_bone, nb)?;
+            let distances = control_distances(&geodesic, controls)?;
+            geometry_local_controls(&distances, &centres, options.kc)?
+        } else {
+            vec![(0..controls.len()).collect(); nb]
+        };
+        let models = (0..nb)
+            .into_par_iter()
+            .map(|j| BoneModel::fit(&bones, j, inputs[j].clone(), examples, controls, options))
+            .collect::<Result<Vec<_>>>()?;
+        let poisson = PoissonTranslation::new(mesh.vertices(), &mesh.edges(), &weights.influences, nb, controls, options.beta)?;
+        Ok(BoneRig { face_bone: bones.face_bone, weights, bones: models, lbs_errors: errors, poisson })
+    }
+
+    /// Every bone's predicted rotation for control positions `c` (#K), #B.
+    fn rotations(&self, c: &[Vec3], kp: usize, pose_local: bool) -> Vec<Matrix3<f64>> {
+        self.bones
+            .par_iter()
+            .with_min_len(16)
+            .map(|b| b.predict(c, kp, pose_local).to_rotation_matrix().into_inner())
+            .collect()
+    }
+}
+
+impl BoneModel {
+    fn fit(bones: &AbstractBones, j: usize, inputs: Vec<usize>, examples: &[Vec<Vec3>], controls: &[usize], options: &ModelOptions) -> Result<BoneModel> {
+        let n = examples.len();
+        let dx = 3 * inputs.len();
+        let example_x: Vec<f64> = examples.iter().flat_map(|ex| inputs.iter().flat_map(move |&s| ex[controls[s]])).collect();
+        let identity = UnitQuaternion::identity();
+        let example_q: Vec<UnitQuaternion<f64>> = bones
+            .transforms
+            .iter()
+            .map(|t| hemisphere_aligned(&UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(t[j].rotation)), &identity))
+            .collect();
+        let x_of = |i: usize| &example_x[i * dx..(i + 1) * dx];
+        let dist = |a: usize, b: usize| squared_distance(x_of(a), x_of(b)).sqrt();
+        // σ of Eq. (2): the mean distance from each example to its nearest other example.
+        let sigma = if n > 1 {
+            let nearest: f64 = (0..n).map(|i| (0..n).filter(|&l| l != i).map(|l| dist(i, l)).fold(f64::INFINITY, f64::min)).sum();
+            let s = options.sigma_scale * nearest / n as f64;
+            if s > 0.0 { s } else { 1.0 }
+        } else {
+            1.0
+        };
+        let models = if options.method.pose_local() {
+            (0..n)
+                .map(|i| {
+                    let neighbours = nearest(&example_x, dx, x_of(i), options.kp.min(n));
+                    let x: Vec<f64> = neighbours.iter().flat_map(|&l| x_of(l).iter().copied()).collect();
+                    let y: Vec<f64> = neighbours
+                        .iter()
+                        .flat_map(|&l| to_vec4(&hemisphere_aligned(&relative_rotation(&example_q[i], &example_q[l]), &identity)))
+                        .collect();
+                    KccaRegressor::fit(&x, &y, neighbours.len(), options.kcca)
+                })
+                .collect::<Result<Vec<_>>>()?
+        } else {
+            let y: Vec<f64> = example_q.iter().flat_map(to_vec4).collect();
+            vec![KccaRegressor::fit(&example_x, &y, n, options.kcca)?]
+        };
+        Ok(BoneModel { inputs, example_x, example_q, sigma, models })
+    }
+
+    /// Eq. (3): the heat-kernel blend of the `kp` nearest poses' local predictions, each
+    /// brought from its pose's frame to the rest frame (`q_l · d_l(c)`).
+    fn predict(&self, c: &[Vec3], kp: usize, pose_local: bool) -> UnitQuaternion<f64> {
+        let x: Vec<f64> = self.inputs.iter().flat_map(|&s| c[s]).collect();
+        let mut out = [0.0; 4];
+        if !pose_local {
+            self.models[0].predict_into(&x, &mut out);
+            return from_vec4(out).unwrap_or_else(|_| UnitQuaternion::identity());
+        }
+        let dx = x.len();
+        let n = self.example_q.len();
+        let near = nearest(&self.example_x, dx, &x, kp.min(n));
+        let d2: Vec<f64> = near.iter().map(|&l| squared_distance(&x, &self.example_x[l * dx..(l + 1) * dx])).collect();
+        // Shift by the nearest distance: the normalised weights are the same, but a query
+        // far from every example no longer underflows to all-zero weights.
+        let d0 = d2[0];
+        let two_s2 = 2.0 * self.sigma * self.sigma;
+        let mut qs = Vec::with_capacity(near.len());
+        let mut ws = Vec::with_capacity(near.len());
+        for (&l, &d) in near.iter().zip(&d2) {
+            self.models[l].predict_into(&x, &mut out);
+            let local = from_vec4(out).unwrap_or_else(|_| UnitQuaternion::identity());
+            qs.push(self.example_q[l] * local);
+            ws.push((-(d - d0) / two_s2).exp());
+        }
+        blend(&qs, &ws).unwrap_or(qs[0])
+    }
+}
+
+/// Indices of the `k` rows of `rows` (#F × `dim`) nearest to `x`, nearest first, ties by index.
+fn nearest(rows: &[f64], dim: usize, x: &[f64], k: usize) -> Vec<usize> {
+    let n = rows.len() / dim;
+    let mut idx: Vec<(f64, usize)> = (0..n).map(|l| (squared_distance(x, &rows[l * dim..(l + 1) * dim]), l)).collect();
+    idx.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    idx.into_iter().take(k).map(|e| e.1).collect()
+}
+
+fn squared_distance(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(p, q)| (p - q) * (p - q)).sum()
+}
+
+fn triples(flat: Vec<f64>) -> Option<Vec<Vec3>> {
+    (flat.len() % 3 == 0).then(|| flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
+}
+
+fn validate_controls(controls: &[usize], nv: usize) -> Result<()> {
+    if controls.is_empty() {
+        return Err(Error::InvalidInput("the model needs at least one control point".into()));
+    }
+    let mut seen = std::collections::HashMap::new();
+    for (k, &c) in controls.iter().enumerate() {
+        if c >= nv {
+            return Err(Error::IndexOutOfRange { what: "control vertex", index: c, len: nv });
+        }
+        if let Some(first) = seen.insert(c, k) {
+            return Err(Error::InvalidInput(format!("control vertex {c} is listed twice (control points {first} and {k})")));
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A bar along x (a 2 × 2 cross-section tube of `n` rings), bent at its middle by
+    /// `angle` about z with a smooth blend over the joint: two rigid halves.
+    fn bar(n: usize, angle: f64) -> (Vec<Vec3>, Vec<[usize; 3]>) {
+        let ring = [[0.0, -0.1, -0.1], [0.0, 0.1, -0.1], [0.0, 0.1, 0.1], [0.0, -0.1, 0.1]];
+        let mut v = Vec::new();
+        for i in 0..n {
+            let x = i as f64 / (n - 1) as f64 * 2.0;
+            // blend factor: 0 on the left half, 1 on the right, smooth in between
+            let s = ((x - 0.9) / 0.2).clamp(0.0, 1.0);
+            let a = angle * (s * s * (3.0 - 2.0 * s));
+            for r in ring {
+                let (px, py) = (x - 1.0, r[1]);
+                let (c, sn) = (a.cos(), a.sin());
+                v.push([1.0 + c * px - sn * py, sn * px + c * py, r[2]]);
+            }
+        }
+        let mut f = Vec::new();
+        for i in 0..n - 1 {
+            for k in 0..4 {
+                let (a, b) = (4 * i + k, 4 * i + (k + 1) % 4);
+                let (c, d) = (a + 4, b + 4);
+                f.push([a, b, d]);
+                f.push([a, d, c]);
+            }
+        }
+        // caps
+        f.push([0, 2, 1]);
+        f.push([0, 3, 2]);
+        let l = 4 * (n - 1);
+        f.push([l, l + 1, l + 2]);
+        f.push([l, l + 2, l + 3]);
+        (v, f)
+    }
+
+    fn training_set() -> (Vec<Vec<Vec3>>, Vec<[usize; 3]>, Vec<usize>) {
+        let n = 21;
+        let angles = [0.0, 0.3, 0.6, 0.9, -0.4, 1.2, -0.8];
+        let faces = bar(n, 0.0).1;
+        let examples: Vec<Vec<Vec3>> = angles.iter().map(|&a| bar(n, a).0).collect();
+        // controls: both ends and near the joint
+        let controls = vec![0, 2, 4 * 5, 4 * 15 + 1, 4 * (n - 1), 4 * (n - 1) + 2];
+        (examples, faces, controls)
+    }
+
+    fn options(method: Method) -> ModelOptions {
+        ModelOptions { method, n_bones: Some(6), kc: 4, kp: 4, ..Default::default() }
+    }
+
+    fn gather(v: &[Vec3], controls: &[usize]) -> Vec<Vec3> {
+        controls.iter().map(|&c| v[c]).collect()
+    }
+
+    #[test]
+    fn reproduces_training_poses_and_rest() {
+        let (ex, f, c) = training_set();
+        for method in Method::ALL {
+            let m = Model::fit(&ex, &f, &c, 0, &options(method)).unwrap();
+            for (i, e) in ex.iter().enumerate() {
+                let got = m.synthesize(&gather(e, &c)).unwrap();
+                let err = crate::rms_error::rms_error(&got, e, &ex[0]).unwrap();
+                assert!(err < 0.01, "{}: example {i} error {err}", method.name());
+            }
+            let rest = m.synthesize(&gather(&ex[0], &c)).unwrap();
+            let err = crate::rms_error::rms_error(&rest, &ex[0], &ex[0]).unwrap();
+            eprintln!("{}: rest error {err}", method.name());
+            assert!(err < 1e-2, "{}: rest error {err}", method.name());
+        }
+    }
+
+    #[test]
+    fn save_load_round_trip_is_bit_exact() {
+        let (ex, f, c) = training_set();
+        let query = gather(&bar(21, 0.45).0, &c);
+        for method in Method::ALL {
+            let m = Model::fit(&ex, &f, &c, 0, &options(method)).unwrap();
+            let bytes = m.to_bytes();
+            let back = Model::from_bytes(&bytes).unwrap();
+            let again = back.to_bytes();
+            let first = again.iter().zip(&bytes).position(|(a, b)| a != b);
+            assert!(again.len() == bytes.len() && first.is_none(), "{}: re-saved model differs at byte {first:?}", method.name());
+            let (a, b) = (m.synthesize(&query).unwrap(), back.synthesize(&query).unwrap());
+            for (p, q) in a.iter().zip(&b) {
+                for k in 0..3 {
+                    assert_eq!(p[k].to_bits(), q[k].to_bits());
+                }
+            }
+            let mut cut = bytes.clone();
+            cut.truncate(bytes.len() / 2);
+            assert!(Model::from_bytes(&cut).is_err());
+        }
+    }
+
+    #[test]
+    fn novel_pose_is_interpolated() {
+        let (ex, f, c) = training_set();
+        let truth = bar(21, 0.45).0;
+        let m = Model::fit(&ex, &f, &c, 0, &options(Method::Local)).unwrap();
+        let got = m.synthesize(&gather(&truth, &c)).unwrap();
+        let err = crate::rms_error::rms_error(&got, &truth, &ex[0]).unwrap();
+        assert!(err < 0.01, "novel pose error {err}");
+    }
+
+    #[test]
+    fn bad_input_is_an_error() {
+        let (ex, f, c) = training_set();
+        let m = Model::fit(&ex, &f, &c, 0, &options(Method::Local)).unwrap();
+        assert!(matches!(m.synthesize(&gather(&ex[0], &c[..3])), Err(Error::ShapeMismatch { .. })));
+        let mut nan = gather(&ex[0], &c);
+        nan[2][1] = f64::NAN;
+        assert!(matches!(m.synthesize(&nan), Err(Error::NonFinite { index: 2, .. })));
+        assert!(Model::fit(&ex, &f, &[0, 0], 0, &options(Method::Local)).err().unwrap().to_string().contains("twice"));
+        assert!(Model::fit(&ex, &f, &[0, 100000], 0, &options(Method::Local)).is_err());
+        let mut short = ex.clone();
+        short[3].pop();
+        assert!(Model::fit(&short, &f, &c, 0, &options(Method::Local)).err().unwrap().to_string().contains("example 3"));
+        assert!(Method::parse("nope").unwrap_err().to_string().contains("local"));
+    }
+}
