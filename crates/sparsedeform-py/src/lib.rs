@@ -4,13 +4,16 @@
 //! takes time, and the core's `Error` mapped one-to-one onto `sparsedeform.errors`. The
 //! Python package coerces dtypes and layouts before calling in.
 
-use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2};
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3};
+use pyo3::types::{PyBytes, PyDict};
 use pyo3::prelude::*;
 use sparsedeform::farthest_point::farthest_points;
 use sparsedeform::geodesic::{HeatGeodesic, HeatOptions};
 use sparsedeform::loop_subdivision::LoopSubdivision;
 use sparsedeform::normals::{vertex_normals as core_vertex_normals, NormalWeighting};
 use sparsedeform::rigid_alignment::{rigid_alignment, AlignOptions};
+use sparsedeform::kcca::KccaOptions;
+use sparsedeform::model::{Method, Model as CoreModel, ModelOptions};
 use sparsedeform::{Error, TriMesh, Vec3};
 
 pyo3::import_exception!(sparsedeform.errors, InputError);
@@ -179,6 +182,183 @@ impl Geodesic {
     }
 }
 
+fn frames(a: &PyReadonlyArray3<f64>, what: &str) -> PyResult<Vec<Vec<Vec3>>> {
+    let v = a.as_array();
+    if v.shape()[2] != 3 {
+        return Err(InputError::new_err(format!("{what} must have shape (F, N, 3), got {:?}", v.shape())));
+    }
+    Ok(v.outer_iter().map(|f| f.rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect()).collect())
+}
+
+/// A trained deformation model (the core's `Model`): fit, synthesise, save and load.
+#[pyclass(frozen, module = "sparsedeform._core")]
+struct Model {
+    inner: CoreModel,
+}
+
+#[pymethods]
+impl Model {
+    /// Trains on examples (F, V, 3) aligned to `examples[reference]`; see `sparsedeform.Model.fit`.
+    #[staticmethod]
+    #[pyo3(signature = (examples, faces, controls, reference, method, n_bones, kc, kp, beta, max_influences, refits, sigma_scale, kcca_regularization, kcca_width))]
+    #[allow(clippy::too_many_arguments)]
+    fn fit(
+        py: Python<'_>,
+        examples: PyReadonlyArray3<f64>,
+        faces: PyReadonlyArray2<i64>,
+        controls: Vec<usize>,
+        reference: usize,
+        method: &str,
+        n_bones: Option<usize>,
+        kc: usize,
+        kp: usize,
+        beta: f64,
+        max_influences: usize,
+        refits: usize,
+        sigma_scale: f64,
+        kcca_regularization: f64,
+        kcca_width: f64,
+    ) -> PyResult<Self> {
+        let ex = frames(&examples, "examples")?;
+        let f = triangles(&faces)?;
+        let options = ModelOptions {
+            method: Method::parse(method).map_err(to_py)?,
+            n_bones,
+            kc,
+            kp,
+            beta,
+            max_influences,
+            refits,
+            sigma_scale,
+            kcca: KccaOptions { width_scale: kcca_width, regularization: kcca_regularization, components: None },
+        };
+        let inner = py.allow_threads(|| CoreModel::fit(&ex, &f, &controls, reference, &options)).map_err(to_py)?;
+        Ok(Self { inner })
+    }
+
+    /// One frame: controls (K, 3) -> vertices (V, 3).
+    fn synthesize<'py>(&self, py: Python<'py>, controls: PyReadonlyArray2<f64>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let c = points(&controls, "controls")?;
+        let v = py.allow_threads(|| self.inner.synthesize(&c)).map_err(to_py)?;
+        Ok(points_out(py, &v))
+    }
+
+    /// A batch: controls (F, K, 3) -> vertices (F, V, 3), the GIL released throughout.
+    fn synthesize_batch<'py>(&self, py: Python<'py>, controls: PyReadonlyArray3<f64>) -> PyResult<Bound<'py, PyArray3<f64>>> {
+        let c = frames(&controls, "controls")?;
+        let nv = self.inner.rest().len();
+        let out = py.allow_threads(|| c.iter().map(|f| self.inner.synthesize(f)).collect::<Result<Vec<_>, Error>>()).map_err(to_py)?;
+        let flat: Vec<f64> = out.iter().flatten().flatten().copied().collect();
+        Ok(numpy::ndarray::Array3::from_shape_vec((out.len(), nv, 3), flat).expect("F×V×3").into_pyarray(py))
+    }
+
+    /// One frame with per-stage times in seconds: (vertices, {"rotations", "translations", "skinning"}).
+    fn synthesize_timed<'py>(&self, py: Python<'py>, controls: PyReadonlyArray2<f64>) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyDict>)> {
+        let c = points(&controls, "controls")?;
+        let (v, t) = py.allow_threads(|| self.inner.synthesize_timed(&c)).map_err(to_py)?;
+        let d = PyDict::new(py);
+        d.set_item("rotations", t.rotations)?;
+        d.set_item("translations", t.translations)?;
+        d.set_item("skinning", t.skinning)?;
+        Ok((points_out(py, &v), d))
+    }
+
+    /// The model in the versioned binary model format.
+    fn to_bytes<'py>(&self, py: Python<'py>) -> Bound<'py, PyBytes> {
+        let b = py.allow_threads(|| self.inner.to_bytes());
+        PyBytes::new(py, &b)
+    }
+
+    /// Reads the model format; raises FormatError on corrupt or unknown data.
+    #[staticmethod]
+    fn from_bytes(py: Python<'_>, data: &[u8]) -> PyResult<Self> {
+        let inner = py.allow_threads(|| CoreModel::from_bytes(data)).map_err(to_py)?;
+        Ok(Self { inner })
+    }
+
+    #[getter]
+    fn method(&self) -> &'static str {
+        self.inner.method().name()
+    }
+
+    #[getter]
+    fn n_bones(&self) -> usize {
+        self.inner.n_bones()
+    }
+
+    #[getter]
+    fn n_examples(&self) -> usize {
+        self.inner.n_examples()
+    }
+
+    #[getter]
+    fn beta(&self) -> f64 {
+        self.inner.beta()
+    }
+
+    /// {"kc", "kp", "max_influences", "sigma_scale"} as trained.
+    #[getter]
+    fn options<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let (kc, kp, mi, ss) = self.inner.local_options();
+        let d = PyDict::new(py);
+        d.set_item("kc", kc)?;
+        d.set_item("kp", kp)?;
+        d.set_item("max_influences", mi)?;
+        d.set_item("sigma_scale", ss)?;
+        Ok(d)
+    }
+
+    #[getter]
+    fn rest<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        points_out(py, self.inner.rest())
+    }
+
+    #[getter]
+    fn faces<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<i64>> {
+        triangles_out(py, self.inner.faces())
+    }
+
+    #[getter]
+    fn controls<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
+        self.inner.controls().iter().map(|&i| i as i64).collect::<Vec<_>>().into_pyarray(py)
+    }
+
+    /// Bone of each triangle (T,), or None for the vertex baselines.
+    #[getter]
+    fn face_bone<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyArray1<i64>>> {
+        self.inner.face_bone().map(|f| f.iter().map(|&b| b as i64).collect::<Vec<_>>().into_pyarray(py))
+    }
+
+    /// LBS fitting error of each training example (reference first), or None.
+    #[getter]
+    fn lbs_errors<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyArray1<f64>>> {
+        self.inner.lbs_errors().map(|e| e.to_vec().into_pyarray(py))
+    }
+
+    /// Skinning weights as padded (bones (V, M) int64 with -1 padding, weights (V, M)), or None.
+    #[getter]
+    fn weights<'py>(&self, py: Python<'py>) -> Option<(Bound<'py, PyArray2<i64>>, Bound<'py, PyArray2<f64>>)> {
+        let w = self.inner.weights()?;
+        let m = w.influences.iter().map(|i| i.len()).max().unwrap_or(0).max(1);
+        let nv = w.influences.len();
+        let mut b = numpy::ndarray::Array2::<i64>::from_elem((nv, m), -1);
+        let mut v = numpy::ndarray::Array2::<f64>::zeros((nv, m));
+        for (i, inf) in w.influences.iter().enumerate() {
+            for (k, &(bone, wt)) in inf.iter().enumerate() {
+                b[(i, k)] = bone as i64;
+                v[(i, k)] = wt;
+            }
+        }
+        Some((b.into_pyarray(py), v.into_pyarray(py)))
+    }
+
+    /// Each bone's input control slots (its geometry-local set), or None.
+    #[getter]
+    fn bone_inputs(&self) -> Option<Vec<Vec<usize>>> {
+        self.inner.bone_inputs().map(|b| b.into_iter().map(|s| s.to_vec()).collect())
+    }
+}
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
@@ -189,5 +369,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(rigid_align, m)?)?;
     m.add_function(wrap_pyfunction!(rms_error, m)?)?;
     m.add_class::<Geodesic>()?;
+    m.add_class::<Model>()?;
+    m.add("METHODS", Method::ALL.iter().map(|m| m.name()).collect::<Vec<_>>())?;
     Ok(())
 }

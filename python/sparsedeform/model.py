@@ -1,0 +1,255 @@
+"""The deformation model: train from example poses, synthesise from control points.
+
+A thin Python face over the Rust core's ``Model`` (``sparsedeform._core.Model``): it accepts
+example sets, paths and arrays, aligns the examples rigidly to the reference pose, and saves
+models atomically in the versioned binary format that the viewer reads too.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Optional, Sequence, Union
+
+import numpy as np
+
+from . import _core
+from .errors import FormatError, InputError
+from .formats import ExampleSet, atomic_write, load_controls, load_examples
+from .geometry import align_frames
+
+__all__ = ["Model", "METHODS", "DEFAULT_METHOD"]
+
+#: Every method name `Model.fit` accepts: the paper's, its ablations and two baselines.
+METHODS: tuple[str, ...] = tuple(_core.METHODS)
+#: The best method on our data sets (see the README's table); the paper's until beaten.
+DEFAULT_METHOD = "local"
+
+
+class Model:
+    """A trained model. Create with :meth:`fit` or :meth:`load`.
+
+    The model lives in the frame of its reference example (the rest pose): control
+    positions given to :meth:`synthesize` are in that frame.
+    """
+
+    def __init__(self, core: "_core.Model") -> None:
+        self._m = core
+
+    # ------------------------------------------------------------------ training
+    @classmethod
+    def fit(
+        cls,
+        examples: Union[ExampleSet, str, os.PathLike, np.ndarray],
+        faces=None,
+        controls=None,
+        *,
+        method: Optional[str] = None,
+        bones: Optional[int] = None,
+        kc: int = 7,
+        kp: int = 7,
+        beta: float = 3.0,
+        max_influences: int = 4,
+        reference: int = 0,
+        align: bool = True,
+        refits: int = 1,
+        sigma_scale: float = 1.0,
+        kcca_regularization: float = 1e-3,
+        kcca_width: float = 1.0,
+    ) -> "Model":
+        """Train a model.
+
+        Parameters
+        ----------
+        examples : ExampleSet, path, or (F, V, 3) array
+            Registered example poses of one topology.
+        faces : (T, 3) int, optional
+            Needed when ``examples`` is an array.
+        controls : (K,) int, path, or None
+            Control vertex indices, or a control-point file; default: the example set's.
+        method : str, optional
+            One of :data:`METHODS`; default :data:`DEFAULT_METHOD`.
+        bones : int, optional
+            Abstract bone count; default ``clamp(T / 40, 50, 1500)``.
+        kc, kp : int
+            Control points per bone (§6.1.1) and neighbouring poses per local model (§6.1.2).
+        beta : float
+            Weight of the control term of the Poisson translation solve (3 for keyframes).
+        max_influences : int
+            Skinning influences per vertex, 1..8.
+        reference : int
+            The example that is the rest pose.
+        align : bool
+            Rigidly align every example to the reference first (Kabsch over all vertices).
+        """
+        ex = _as_example_set(examples, faces)
+        idx = _controls_for(ex, controls)
+        method = DEFAULT_METHOD if method is None else str(method)
+        if method not in METHODS:
+            raise InputError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+        if not 0 <= reference < ex.n_frames:
+            raise InputError(f"reference example {reference} is out of range (there are {ex.n_frames})")
+        vertices = align_frames(ex.vertices, reference)[0] if align else ex.vertices
+        for name, value, lo in (("kc", kc, 1), ("kp", kp, 1), ("max_influences", max_influences, 1), ("refits", refits, 0)):
+            if not isinstance(value, (int, np.integer)) or value < lo:
+                raise InputError(f"{name} must be an integer >= {lo}, got {value!r}")
+        if bones is not None and (not isinstance(bones, (int, np.integer)) or bones < 1):
+            raise InputError(f"bones must be a positive integer, got {bones!r}")
+        core = _core.Model.fit(
+            np.ascontiguousarray(vertices, dtype=np.float64),
+            np.ascontiguousarray(ex.faces, dtype=np.int64),
+            [int(i) for i in idx],
+            int(reference),
+            method,
+            None if bones is None else int(bones),
+            int(kc),
+            int(kp),
+            float(beta),
+            int(max_influences),
+            int(refits),
+            float(sigma_scale),
+            float(kcca_regularization),
+            float(kcca_width),
+        )
+        return cls(core)
+
+    # ------------------------------------------------------------------ synthesis
+    def synthesize(self, controls) -> np.ndarray:
+        """Vertices for control positions: (K, 3) -> (V, 3), or a batch (F, K, 3) -> (F, V, 3)."""
+        c = np.asarray(controls, dtype=np.float64)
+        if c.ndim == 2:
+            return self._m.synthesize(np.ascontiguousarray(c))
+        if c.ndim == 3:
+            return self._m.synthesize_batch(np.ascontiguousarray(c))
+        raise InputError(f"controls must have shape (K, 3) or (F, K, 3), got {c.shape}")
+
+    def synthesize_timed(self, controls) -> tuple[np.ndarray, dict]:
+        """One frame (K, 3) with the seconds spent in each stage."""
+        return self._m.synthesize_timed(np.ascontiguousarray(controls, dtype=np.float64))
+
+    # ------------------------------------------------------------------ files
+    def to_bytes(self) -> bytes:
+        return self._m.to_bytes()
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> "Model":
+        return cls(_core.Model.from_bytes(bytes(data)))
+
+    def save(self, path) -> None:
+        """Write the model (versioned binary format, no pickle) atomically."""
+        data = self.to_bytes()
+        with atomic_write(path) as tmp:
+            Path(tmp).write_bytes(data)
+
+    @classmethod
+    def load(cls, path) -> "Model":
+        """Read a model written by :meth:`save`; FormatError for anything else."""
+        p = Path(path)
+        try:
+            data = p.read_bytes()
+        except FileNotFoundError:
+            raise FormatError(f"{p}: no such model file") from None
+        except OSError as e:
+            raise FormatError(f"{p}: cannot read the model file ({e.strerror or e})") from None
+        try:
+            return cls.from_bytes(data)
+        except FormatError as e:
+            raise FormatError(f"{p}: {e}") from None
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def method(self) -> str:
+        return self._m.method
+
+    @property
+    def n_bones(self) -> int:
+        """Abstract bones (0 for the vertex baselines)."""
+        return self._m.n_bones
+
+    @property
+    def n_examples(self) -> int:
+        return self._m.n_examples
+
+    @property
+    def beta(self) -> float:
+        return self._m.beta
+
+    @property
+    def options(self) -> dict:
+        return dict(self._m.options)
+
+    @property
+    def rest(self) -> np.ndarray:
+        """(V, 3) the rest pose (reference example, in its own frame)."""
+        return self._m.rest
+
+    @property
+    def faces(self) -> np.ndarray:
+        return self._m.faces
+
+    @property
+    def controls(self) -> np.ndarray:
+        """(K,) control vertex indices."""
+        return self._m.controls
+
+    @property
+    def face_bone(self) -> Optional[np.ndarray]:
+        """(T,) bone of each triangle (None for the baselines)."""
+        return self._m.face_bone
+
+    @property
+    def lbs_errors(self) -> Optional[np.ndarray]:
+        """LBS fitting error of each training example, reference first (Table 2 units)."""
+        return self._m.lbs_errors
+
+    @property
+    def weights(self) -> Optional[tuple[np.ndarray, np.ndarray]]:
+        """Skinning weights as (bones (V, M) with -1 padding, weights (V, M))."""
+        return self._m.weights
+
+    @property
+    def bone_inputs(self) -> Optional[list[list[int]]]:
+        """Each bone's control-point slots (its geometry-local set)."""
+        return self._m.bone_inputs
+
+    def __repr__(self) -> str:
+        return (f"Model(method={self.method!r}, vertices={len(self.rest)}, bones={self.n_bones}, "
+                f"controls={len(self.controls)}, examples={self.n_examples})")
+
+
+def _as_example_set(examples, faces) -> ExampleSet:
+    if isinstance(examples, ExampleSet):
+        return examples
+    if isinstance(examples, (str, os.PathLike)):
+        return load_examples(examples)
+    if faces is None:
+        raise InputError("faces are required when examples are given as an array")
+    return ExampleSet(np.asarray(examples, dtype=np.float64), faces)
+
+
+def _controls_for(ex: ExampleSet, controls) -> np.ndarray:
+    if controls is None:
+        if ex.controls is None:
+            raise InputError(f"{ex.source}: no control points given and the example set has none")
+        return ex.controls
+    if isinstance(controls, (str, os.PathLike)):
+        return load_controls(controls, ex.n_vertices)[0]
+    if isinstance(controls, ExampleSet):
+        return _controls_for(controls, None)
+    idx, _ = load_controls_from_array(controls, ex.n_vertices)
+    return idx
+
+
+def load_controls_from_array(controls: Sequence[int], n_vertices: int) -> tuple[np.ndarray, None]:
+    """Validate an in-memory list of control indices the way control files are."""
+    a = np.asarray(controls)
+    if a.ndim != 1 or a.size == 0 or a.dtype.kind not in "iu":
+        raise InputError(f"controls must be a non-empty 1-D list of vertex indices, got {a.dtype} {a.shape}")
+    bad = np.flatnonzero((a < 0) | (a >= n_vertices))
+    if bad.size:
+        raise InputError(f"control point {bad[0]} is vertex {int(a[bad[0]])}, out of range (the mesh has {n_vertices} vertices)")
+    uniq, first = np.unique(a, return_index=True)
+    if uniq.size != a.size:
+        dup = [i for i in range(a.size) if i not in set(first.tolist())][0]
+        raise InputError(f"control vertex {int(a[dup])} is listed twice (control point {dup})")
+    return a.astype(np.int64), None
