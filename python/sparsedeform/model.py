@@ -54,6 +54,7 @@ class Model:
         align: bool = True,
         refits: int = 1,
         sigma_scale: float = 1.0,
+        translation_prior: float = 0.0,
         kcca_regularization: float = 1e-3,
         kcca_width: float = 1.0,
     ) -> "Model":
@@ -108,6 +109,7 @@ class Model:
             int(max_influences),
             int(refits),
             float(sigma_scale),
+            float(translation_prior),
             float(kcca_regularization),
             float(kcca_width),
         )

@@ -200,7 +200,7 @@ struct Model {
 impl Model {
     /// Trains on examples (F, V, 3) aligned to `examples[reference]`; see `sparsedeform.Model.fit`.
     #[staticmethod]
-    #[pyo3(signature = (examples, faces, controls, reference, method, n_bones, kc, kp, beta, max_influences, refits, sigma_scale, kcca_regularization, kcca_width))]
+    #[pyo3(signature = (examples, faces, controls, reference, method, n_bones, kc, kp, beta, max_influences, refits, sigma_scale, translation_prior, kcca_regularization, kcca_width))]
     #[allow(clippy::too_many_arguments)]
     fn fit(
         py: Python<'_>,
@@ -216,6 +216,7 @@ impl Model {
         max_influences: usize,
         refits: usize,
         sigma_scale: f64,
+        translation_prior: f64,
         kcca_regularization: f64,
         kcca_width: f64,
     ) -> PyResult<Self> {
@@ -230,6 +231,7 @@ impl Model {
             max_influences,
             refits,
             sigma_scale,
+            translation_prior,
             kcca: KccaOptions { width_scale: kcca_width, regularization: kcca_regularization, components: None },
         };
         let inner = py.allow_threads(|| CoreModel::fit(&ex, &f, &controls, reference, &options)).map_err(to_py)?;
@@ -305,6 +307,7 @@ impl Model {
         d.set_item("kp", kp)?;
         d.set_item("max_influences", mi)?;
         d.set_item("sigma_scale", ss)?;
+        d.set_item("translation_prior", self.inner.translation_prior())?;
         Ok(d)
     }
 

@@ -19,7 +19,7 @@ use crate::ridge::{RidgeOptions, RidgeRegressor};
 use crate::rigid_alignment::RigidTransform;
 use crate::skinning_weights::{lbs, lbs_errors, refit_bone_transforms, skinning_weights, SkinningOptions, SkinningWeights};
 use crate::{Error, Result, TriMesh, Vec3};
-use nalgebra::{Matrix3, Quaternion, Rotation3, UnitQuaternion};
+use nalgebra::{Matrix3, Quaternion, Rotation3, UnitQuaternion, Vector3};
 use rayon::prelude::*;
 use std::time::Instant;
 
@@ -92,6 +92,9 @@ pub struct ModelOptions {
     pub refits: usize,
     /// Heat-kernel width of Eq. (2) as a multiple of the mean nearest-example distance, default 1.
     pub sigma_scale: f64,
+    /// `γ`: weight of a prior towards regressed bone translations in the Poisson solve
+    /// (ours, not the paper's; 0 is the paper's solve). See [`PoissonTranslation::solve`].
+    pub translation_prior: f64,
     /// Kernel CCA options of every bone model.
     pub kcca: KccaOptions,
 }
@@ -107,6 +110,7 @@ impl Default for ModelOptions {
             max_influences: 4,
             refits: 1,
             sigma_scale: 1.0,
+            translation_prior: 0.0,
             kcca: KccaOptions::default(),
         }
     }
@@ -133,6 +137,7 @@ pub struct Model {
     beta: f64,
     max_influences: usize,
     sigma_scale: f64,
+    translation_prior: f64,
     n_examples: usize,
     predictor: Predictor,
 }
@@ -176,6 +181,10 @@ struct BoneModel {
     /// Pose-local: one model per example `i`, predicting `q_i⁻¹·q` (#F models).
     /// Otherwise one model over all examples predicting `q` itself.
     models: Vec<KccaRegressor>,
+    /// The bone's `example_from_rest` translation in each example, #F.
+    example_t: Vec<Vector3<f64>>,
+    /// With a translation prior: like `models`, predicting `R_iᵀ(t − t_i)` (or `t`); else empty.
+    t_models: Vec<KccaRegressor>,
 }
 
 impl Model {
@@ -232,6 +241,7 @@ impl Model {
             beta: options.beta,
             max_influences: options.max_influences,
             sigma_scale: options.sigma_scale,
+            translation_prior: options.translation_prior,
             n_examples: n,
             predictor,
         })
@@ -266,6 +276,11 @@ impl Model {
     /// (kc, kp, max_influences, sigma_scale) as trained.
     pub fn local_options(&self) -> (usize, usize, usize, f64) {
         (self.kc, self.kp, self.max_influences, self.sigma_scale)
+    }
+
+    /// `γ`, the translation prior weight (0: the paper's solve).
+    pub fn translation_prior(&self) -> f64 {
+        self.translation_prior
     }
 
     /// #B, or 0 for the vertex baselines.
@@ -325,9 +340,9 @@ impl Model {
         match &self.predictor {
             Predictor::Bones(rig) => {
                 let t0 = Instant::now();
-                let rotations = rig.rotations(c, self.kp, self.method.pose_local());
+                let (rotations, prior) = rig.predict(c, self.kp, self.method.pose_local());
                 let t1 = Instant::now();
-                let translations = rig.poisson.solve(&rotations, c)?;
+                let translations = rig.poisson.solve(&rotations, c, prior.as_deref())?;
                 let t2 = Instant::now();
                 let transforms: Vec<RigidTransform> = rotations
                     .iter()
@@ -382,6 +397,7 @@ impl Model {
         w.f64(b"BETA", self.beta);
         w.u64(b"MAXI", self.max_influences as u64);
         w.f64(b"SIGS", self.sigma_scale);
+        w.f64(b"TPRI", self.translation_prior);
         w.u64(b"NEXM", self.n_examples as u64);
         match &self.predictor {
             Predictor::Bones(rig) => {
@@ -399,6 +415,11 @@ impl Model {
                     w.f64(b"BSIG", b.sigma);
                     w.u64(b"BNMO", b.models.len() as u64);
                     for m in &b.models {
+                        m.write(&mut w);
+                    }
+                    w.f64s(b"BEXT", &b.example_t.iter().flat_map(|t| t.data.0[0]).collect::<Vec<_>>());
+                    w.u64(b"BNTM", b.t_models.len() as u64);
+                    for m in &b.t_models {
                         m.write(&mut w);
                     }
                 }
@@ -433,6 +454,10 @@ impl Model {
         let beta = r.f64(b"BETA")?;
         let max_influences = r.usize(b"MAXI")?;
         let sigma_scale = r.f64(b"SIGS")?;
+        let translation_prior = r.f64(b"TPRI")?;
+        if !(translation_prior >= 0.0 && translation_prior.is_finite()) {
+            return Err(bad("translation prior weight"));
+        }
         let n_examples = r.usize(b"NEXM")?;
         let nv = rest.len();
         let predictor = if method.uses_bones() {
@@ -485,9 +510,23 @@ impl Model {
                 if models.len() != if method.pose_local() { n_examples } else { 1 } {
                     return Err(bad("the number of bone regressors"));
                 }
-                bones.push(BoneModel { inputs, example_x, example_q, sigma, models });
+                let example_t = triples(r.f64s(b"BEXT")?).ok_or_else(|| bad("bone translations"))?;
+                let n_t = r.usize(b"BNTM")?;
+                if example_t.len() != n_examples || n_t != if translation_prior > 0.0 { models.len() } else { 0 } {
+                    return Err(bad("bone translation regressors"));
+                }
+                let mut t_models = Vec::with_capacity(n_t);
+                for _ in 0..n_t {
+                    let m = KccaRegressor::read(&mut r)?;
+                    if m.input_dim() != 3 * inputs.len() || m.output_dim() != 3 {
+                        return Err(bad("a bone translation regressor's dimensions"));
+                    }
+                    t_models.push(m);
+                }
+                let example_t = example_t.into_iter().map(Vector3::from).collect();
+                bones.push(BoneModel { inputs, example_x, example_q, sigma, models, example_t, t_models });
             }
-            let poisson = PoissonTranslation::new(&rest, &mesh.edges(), &weights.influences, nb, &controls, beta)?;
+            let poisson = PoissonTranslation::new(&rest, &mesh.edges(), &weights.influences, nb, &controls, beta, translation_prior)?;
             Predictor::Bones(BoneRig { face_bone, weights, bones, lbs_errors, poisson })
         } else {
             let regressor = match method {
@@ -505,7 +544,7 @@ impl Model {
             Predictor::Vertex { regressor, examples }
         };
         r.finish()?;
-        Ok(Model { method, rest, faces, controls, kc, kp, beta, max_influences, sigma_scale, n_examples, predictor })
+        Ok(Model { method, rest, faces, controls, kc, kp, beta, max_influences, sigma_scale, translation_prior, n_examples, predictor })
     }
 }
 
@@ -533,17 +572,24 @@ impl BoneRig {
             .into_par_iter()
             .map(|j| BoneModel::fit(&bones, j, inputs[j].clone(), examples, controls, options))
             .collect::<Result<Vec<_>>>()?;
-        let poisson = PoissonTranslation::new(mesh.vertices(), &mesh.edges(), &weights.influences, nb, controls, options.beta)?;
+        let poisson = PoissonTranslation::new(mesh.vertices(), &mesh.edges(), &weights.influences, nb, controls, options.beta, options.translation_prior)?;
         Ok(BoneRig { face_bone: bones.face_bone, weights, bones: models, lbs_errors: errors, poisson })
     }
 
-    /// Every bone's predicted rotation for control positions `c` (#K), #B.
-    fn rotations(&self, c: &[Vec3], kp: usize, pose_local: bool) -> Vec<Matrix3<f64>> {
-        self.bones
+    /// Every bone's predicted rotation for control positions `c` (#K), #B, and with a
+    /// translation prior the predicted translations.
+    fn predict(&self, c: &[Vec3], kp: usize, pose_local: bool) -> (Vec<Matrix3<f64>>, Option<Vec<Vector3<f64>>>) {
+        let both: Vec<(Matrix3<f64>, Option<Vector3<f64>>)> = self
+            .bones
             .par_iter()
             .with_min_len(16)
-            .map(|b| b.predict(c, kp, pose_local).to_rotation_matrix().into_inner())
-            .collect()
+            .map(|b| {
+                let (q, t) = b.predict(c, kp, pose_local);
+                (q.to_rotation_matrix().into_inner(), t)
+            })
+            .collect();
+        let prior = both.iter().map(|e| e.1).collect::<Option<Vec<_>>>();
+        (both.into_iter().map(|e| e.0).collect(), prior)
     }
 }
 
@@ -558,6 +604,7 @@ impl BoneModel {
             .iter()
             .map(|t| hemisphere_aligned(&UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(t[j].rotation)), &identity))
             .collect();
+        let example_t: Vec<Vector3<f64>> = bones.transforms.iter().map(|t| t[j].translation).collect();
         let x_of = |i: usize| &example_x[i * dx..(i + 1) * dx];
         let dist = |a: usize, b: usize| squared_distance(x_of(a), x_of(b)).sqrt();
         // σ of Eq. (2): the mean distance from each example to its nearest other example.
@@ -568,33 +615,49 @@ impl BoneModel {
         } else {
             1.0
         };
-        let models = if options.method.pose_local() {
-            (0..n)
-                .map(|i| {
-                    let neighbours = nearest(&example_x, dx, x_of(i), options.kp.min(n));
-                    let x: Vec<f64> = neighbours.iter().flat_map(|&l| x_of(l).iter().copied()).collect();
-                    let y: Vec<f64> = neighbours
-                        .iter()
-                        .flat_map(|&l| to_vec4(&hemisphere_aligned(&relative_rotation(&example_q[i], &example_q[l]), &identity)))
-                        .collect();
-                    KccaRegressor::fit(&x, &y, neighbours.len(), options.kcca)
-                })
-                .collect::<Result<Vec<_>>>()?
+        let with_t = options.translation_prior > 0.0;
+        let mut models = Vec::new();
+        let mut t_models = Vec::new();
+        if options.method.pose_local() {
+            for i in 0..n {
+                let neighbours = nearest(&example_x, dx, x_of(i), options.kp.min(n));
+                let x: Vec<f64> = neighbours.iter().flat_map(|&l| x_of(l).iter().copied()).collect();
+                let y: Vec<f64> = neighbours
+                    .iter()
+                    .flat_map(|&l| to_vec4(&hemisphere_aligned(&relative_rotation(&example_q[i], &example_q[l]), &identity)))
+                    .collect();
+                models.push(KccaRegressor::fit(&x, &y, neighbours.len(), options.kcca)?);
+                if with_t {
+                    // T_i⁻¹ T_l = (R_iᵀ R_l, R_iᵀ (t_l − t_i)): the translation in pose i's frame.
+                    let inv = example_q[i].inverse();
+                    let yt: Vec<f64> = neighbours.iter().flat_map(|&l| (inv * (example_t[l] - example_t[i])).data.0[0]).collect();
+                    t_models.push(KccaRegressor::fit(&x, &yt, neighbours.len(), options.kcca)?);
+                }
+            }
         } else {
             let y: Vec<f64> = example_q.iter().flat_map(to_vec4).collect();
-            vec![KccaRegressor::fit(&example_x, &y, n, options.kcca)?]
-        };
-        Ok(BoneModel { inputs, example_x, example_q, sigma, models })
+            models.push(KccaRegressor::fit(&example_x, &y, n, options.kcca)?);
+            if with_t {
+                let yt: Vec<f64> = example_t.iter().flat_map(|t| t.data.0[0]).collect();
+                t_models.push(KccaRegressor::fit(&example_x, &yt, n, options.kcca)?);
+            }
+        }
+        Ok(BoneModel { inputs, example_x, example_q, sigma, models, example_t, t_models })
     }
 
     /// Eq. (3): the heat-kernel blend of the `kp` nearest poses' local predictions, each
     /// brought from its pose's frame to the rest frame (`q_l · d_l(c)`).
-    fn predict(&self, c: &[Vec3], kp: usize, pose_local: bool) -> UnitQuaternion<f64> {
+    fn predict(&self, c: &[Vec3], kp: usize, pose_local: bool) -> (UnitQuaternion<f64>, Option<Vector3<f64>>) {
         let x: Vec<f64> = self.inputs.iter().flat_map(|&s| c[s]).collect();
         let mut out = [0.0; 4];
+        let mut out_t = [0.0; 3];
         if !pose_local {
             self.models[0].predict_into(&x, &mut out);
-            return from_vec4(out).unwrap_or_else(|_| UnitQuaternion::identity());
+            let t = self.t_models.first().map(|m| {
+                m.predict_into(&x, &mut out_t);
+                Vector3::from(out_t)
+            });
+            return (from_vec4(out).unwrap_or_else(|_| UnitQuaternion::identity()), t);
         }
         let dx = x.len();
         let n = self.example_q.len();
@@ -606,13 +669,21 @@ impl BoneModel {
         let two_s2 = 2.0 * self.sigma * self.sigma;
         let mut qs = Vec::with_capacity(near.len());
         let mut ws = Vec::with_capacity(near.len());
+        let mut t_sum = Vector3::zeros();
         for (&l, &d) in near.iter().zip(&d2) {
             self.models[l].predict_into(&x, &mut out);
             let local = from_vec4(out).unwrap_or_else(|_| UnitQuaternion::identity());
+            let w = (-(d - d0) / two_s2).exp();
             qs.push(self.example_q[l] * local);
-            ws.push((-(d - d0) / two_s2).exp());
+            ws.push(w);
+            if let Some(m) = self.t_models.get(l) {
+                // T_l · T_rel: t = t_l + R_l Δt.
+                m.predict_into(&x, &mut out_t);
+                t_sum += w * (self.example_t[l] + self.example_q[l] * Vector3::from(out_t));
+            }
         }
-        blend(&qs, &ws).unwrap_or(qs[0])
+        let t = (!self.t_models.is_empty()).then(|| t_sum / ws.iter().sum::<f64>());
+        (blend(&qs, &ws).unwrap_or(qs[0]), t)
     }
 }
 

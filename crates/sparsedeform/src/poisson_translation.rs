@@ -91,6 +91,8 @@ pub struct PoissonTranslation {
     controls: Vec<usize>,
     /// `β`.
     beta: f64,
+    /// `γ·s`: the weight of the translation prior (0: none), `s` the mean diagonal of `N`.
+    prior_scale: f64,
     /// Cholesky factor of `N`.
     llt: Llt<f64>,
 }
@@ -104,6 +106,9 @@ impl PoissonTranslation {
     /// * `n_bones`: `#B`; every bone index must be below it.
     /// * `controls`: control vertex indices, `#K ≥ 1` (they fix the global translation).
     /// * `beta`: `β > 0`, the weight of the control term.
+    /// * `prior_weight`: `γ ≥ 0`, the weight of a prior `γ s Σ_j |t_j − t̂_j|²` towards
+    ///   predicted translations `t̂` (relative to `s`, the mean diagonal of `N`); 0 for the
+    ///   paper's solve. See [`PoissonTranslation::solve`].
     pub fn new<W: AsRef<[(usize, f64)]>>(
         rest: &[Vec3],
         edges: &[[usize; 2]],
@@ -111,7 +116,11 @@ impl PoissonTranslation {
         n_bones: usize,
         controls: &[usize],
         beta: f64,
+        prior_weight: f64,
     ) -> Result<Self> {
+        if !(prior_weight >= 0.0 && prior_weight.is_finite()) {
+            return Err(Error::InvalidInput(format!("the translation prior weight must be finite and non-negative, got {prior_weight}")));
+        }
         let nv = rest.len();
         crate::mesh::validate_points("rest vertex", rest)?;
         if weights.len() != nv {
@@ -192,7 +201,9 @@ impl PoissonTranslation {
         }
         let constrained: Vec<f64> = diag.iter().cloned().filter(|&d| d > 1e-12 * max_diag).collect();
         let mean_diag = constrained.iter().sum::<f64>() / constrained.len() as f64;
+        let prior_scale = prior_weight * mean_diag;
         for (j, &d) in diag.iter().enumerate() {
+            n[(j, j)] += prior_scale;
             if d <= 1e-12 * max_diag {
                 n[(j, j)] += mean_diag;
             }
@@ -221,6 +232,7 @@ impl PoissonTranslation {
             edge_blend,
             controls: controls.to_vec(),
             beta,
+            prior_scale,
             llt,
         })
     }
@@ -242,8 +254,25 @@ impl PoissonTranslation {
 
     /// Bone translations `t_j` (`#B`) for the bone rotations `rotations` (`#B`, world_from_rest,
     /// about the rest-pose origin) and control targets `controls_pos` (`#K`, in the order of
-    /// the control indices given to [`PoissonTranslation::new`]).
-    pub fn solve(&self, rotations: &[Matrix3<f64>], controls_pos: &[Vec3]) -> Result<Vec<Vector3<f64>>> {
+    /// the control indices given to [`PoissonTranslation::new`]). `prior`: predicted
+    /// translations `t̂` (`#B`), required exactly when the solve was built with `γ > 0`.
+    ///
+    /// Why a prior: at a joint, LBS's own edge `a_a − a_b` differs from the blended-rotation
+    /// edge `R̃_e d_e` (skin stretches there, rotations cannot), and the least-squares
+    /// translations compensate joint by joint, drifting along long chains of bones. A
+    /// prior towards regressed translations anchors every bone.
+    pub fn solve(&self, rotations: &[Matrix3<f64>], controls_pos: &[Vec3], prior: Option<&[Vector3<f64>]>) -> Result<Vec<Vector3<f64>>> {
+        match (prior, self.prior_scale > 0.0) {
+            (Some(p), true) if p.len() != self.n_bones => {
+                return Err(Error::ShapeMismatch { what: "translation prior", expected: self.n_bones, got: p.len() })
+            }
+            (Some(_), false) => return Err(Error::InvalidInput("a translation prior was given to a solve built without one (γ = 0)".into())),
+            (None, true) => return Err(Error::InvalidInput("this translation solve needs a prior (γ > 0)".into())),
+            _ => {}
+        }
+        if let Some(index) = prior.and_then(|p| p.iter().position(|t| t.iter().any(|x| !x.is_finite()))) {
+            return Err(Error::NonFinite { what: "translation prior", index });
+        }
         if rotations.len() != self.n_bones {
             return Err(Error::ShapeMismatch { what: "bone rotations", expected: self.n_bones, got: rotations.len() });
         }
@@ -308,6 +337,13 @@ impl PoissonTranslation {
             for (&j, &x) in bs.iter().zip(ws) {
                 for d in 0..3 {
                     rhs[(j, d)] += x * r[d];
+                }
+            }
+        }
+        if let Some(p) = prior {
+            for (j, t) in p.iter().enumerate() {
+                for d in 0..3 {
+                    rhs[(j, d)] += self.prior_scale * t[d];
                 }
             }
         }
@@ -432,10 +468,10 @@ mod tests {
             let t = Vector3::new(0.3, -2.0, 5.0);
             let moved: Vec<Vec3> = rig.rest.iter().map(|p| (r * Vector3::from(*p) + t).into()).collect();
             for &beta in &[1e-3, 1.0, 1e3] {
-                let solver = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &ctrl, beta).unwrap();
+                let solver = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &ctrl, beta, 0.0).unwrap();
                 let c: Vec<Vec3> = ctrl.iter().map(|&k| moved[k]).collect();
                 let rots = vec![r; rig.n_bones];
-                let ts = solver.solve(&rots, &c).unwrap();
+                let ts = solver.solve(&rots, &c, None).unwrap();
                 for tj in &ts {
                     assert!((tj - t).norm() < 1e-9, "m {m} β {beta}: {tj:?}");
                 }
@@ -465,8 +501,8 @@ mod tests {
         let mut last = f64::INFINITY;
         let mut first = None;
         for &beta in &[1e-3, 1e-1, 1.0, 10.0, 1e3] {
-            let solver = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &ctrl, beta).unwrap();
-            let ts = solver.solve(&rots, &c).unwrap();
+            let solver = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &ctrl, beta, 0.0).unwrap();
+            let ts = solver.solve(&rots, &c, None).unwrap();
             let p = skinned(&rig, &rots, &ts);
             let err: f64 = ctrl.iter().zip(&c).map(|(&k, ck)| (p[k] - Vector3::from(*ck)).norm_squared()).sum();
             assert!(err <= last * (1.0 + 1e-9), "β {beta}: {err} after {last}");
@@ -482,10 +518,10 @@ mod tests {
         let rig = grid_rig(10, 3, 4);
         let ctrl = controls(rig.rest.len(), 4);
         // Bone 9 exists but no vertex uses it.
-        let solver = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, 10, &ctrl, 1.0).unwrap();
+        let solver = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, 10, &ctrl, 1.0, 0.0).unwrap();
         let t = Vector3::new(1.0, 2.0, 3.0);
         let c: Vec<Vec3> = ctrl.iter().map(|&k| (Vector3::from(rig.rest[k]) + t).into()).collect();
-        let ts = solver.solve(&vec![Matrix3::identity(); 10], &c).unwrap();
+        let ts = solver.solve(&vec![Matrix3::identity(); 10], &c, None).unwrap();
         assert!(ts[9].norm() < 1e-12);
         assert!(ts[..9].iter().all(|tj| (tj - t).norm() < 1e-9));
     }
@@ -494,17 +530,17 @@ mod tests {
     fn bad_input_is_an_error() {
         let rig = grid_rig(6, 2, 2);
         let ctrl = controls(rig.rest.len(), 3);
-        let s = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &ctrl, 1.0).unwrap();
+        let s = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &ctrl, 1.0, 0.0).unwrap();
         let c = vec![[0.0; 3]; 3];
-        assert!(matches!(s.solve(&vec![Matrix3::identity(); 3], &c), Err(Error::ShapeMismatch { what: "bone rotations", .. })));
-        assert!(matches!(s.solve(&vec![Matrix3::identity(); 4], &c[..2]), Err(Error::ShapeMismatch { .. })));
-        let new = |nb: usize, ctrl: &[usize], beta: f64| PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, nb, ctrl, beta);
+        assert!(matches!(s.solve(&vec![Matrix3::identity(); 3], &c, None), Err(Error::ShapeMismatch { what: "bone rotations", .. })));
+        assert!(matches!(s.solve(&vec![Matrix3::identity(); 4], &c[..2], None), Err(Error::ShapeMismatch { .. })));
+        let new = |nb: usize, ctrl: &[usize], beta: f64| PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, nb, ctrl, beta, 0.0);
         assert!(matches!(new(3, &ctrl, 1.0), Err(Error::IndexOutOfRange { .. })));
         assert!(new(4, &[], 1.0).is_err());
         assert!(new(4, &ctrl, 0.0).is_err());
         assert!(matches!(new(4, &[1000], 1.0), Err(Error::IndexOutOfRange { .. })));
         assert!(matches!(
-            PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights[1..], 4, &ctrl, 1.0),
+            PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights[1..], 4, &ctrl, 1.0, 0.0),
             Err(Error::ShapeMismatch { .. })
         ));
     }
@@ -517,7 +553,7 @@ mod tests {
         let ctrl = controls(rig.rest.len(), 50);
         let t_rig = t0.elapsed().as_secs_f64();
         let t0 = std::time::Instant::now();
-        let solver = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &ctrl, 1.0).unwrap();
+        let solver = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &ctrl, 1.0, 0.0).unwrap();
         let t_new = t0.elapsed().as_secs_f64();
         let mut seed = 1;
         let rots: Vec<Matrix3<f64>> = (0..rig.n_bones)
@@ -528,7 +564,7 @@ mod tests {
         let t0 = std::time::Instant::now();
         let mut acc = 0.0;
         for _ in 0..reps {
-            acc += solver.solve(&rots, &c).unwrap()[0].x;
+            acc += solver.solve(&rots, &c, None).unwrap()[0].x;
         }
         let t_solve = t0.elapsed().as_secs_f64() / reps as f64;
         println!(
@@ -540,5 +576,24 @@ mod tests {
             t_solve * 1e3,
             rayon::current_num_threads()
         );
+    }
+
+    #[test]
+    fn a_strong_prior_returns_the_prior_and_mismatches_are_errors() {
+        let rig = grid_rig(12, 3, 4);
+        let ctrl = [0, 143];
+        let c: Vec<Vec3> = ctrl.iter().map(|&k| rig.rest[k]).collect();
+        let rots = vec![Matrix3::identity(); rig.n_bones];
+        let prior: Vec<Vector3<f64>> = (0..rig.n_bones).map(|j| Vector3::new(j as f64, 1.0, -2.0)).collect();
+        let strong = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &ctrl, 1.0, 1e9).unwrap();
+        let t = strong.solve(&rots, &c, Some(&prior)).unwrap();
+        for (a, b) in t.iter().zip(&prior) {
+            assert!((a - b).norm() < 1e-6, "{a} vs {b}");
+        }
+        assert!(strong.solve(&rots, &c, None).is_err());
+        assert!(strong.solve(&rots, &c, Some(&prior[1..])).is_err());
+        let plain = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &ctrl, 1.0, 0.0).unwrap();
+        assert!(plain.solve(&rots, &c, Some(&prior)).is_err());
+        assert!(PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &ctrl, 1.0, -1.0).is_err());
     }
 }
