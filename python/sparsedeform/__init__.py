@@ -34,6 +34,11 @@ from .geometry import (
     suggest_controls,
     vertex_normals,
 )
+from .model import DEFAULT_METHOD, METHODS, Model
+from .evaluation import CrossvalResult, crossval
+from .synthesis import save_frames, synthesize_track
+from .bench import run_bench
+from .demo import run_demo
 
 __all__ = [
     "__version__",
@@ -42,6 +47,8 @@ __all__ = [
     "load_track", "save_track", "load_mesh", "save_mesh", "save_mesh_sequence",
     "Mesh", "RigidTransform", "Geodesic", "align_frames", "loop_subdivide", "rigid_align",
     "rms_error", "suggest_controls", "vertex_normals",
+    "Model", "METHODS", "DEFAULT_METHOD", "crossval", "CrossvalResult",
+    "synthesize_track", "save_frames", "run_bench", "run_demo",
     "generate_hand",
 ]
 

@@ -12,7 +12,9 @@ import time
 from pathlib import Path
 from typing import Optional, Sequence
 
-from .errors import SparseDeformError
+import numpy as np
+
+from .errors import InputError, SparseDeformError
 
 EXIT_ERROR = 1
 EXIT_USAGE = 2
@@ -49,11 +51,52 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"sparsedeform {__version__}")
     sub = p.add_subparsers(title="commands", metavar="COMMAND")
 
-    demo = sub.add_parser("demo", help="run the main job on the built-in demo hand")
+    demo = sub.add_parser("demo", help="run the main job on the built-in demo hand",
+                          description="Generate the demo hand into DIR/hand, train the default method on its "
+                                      "examples (DIR/hand.model), synthesise its novel test track (DIR/synth.npz) "
+                                      "and score it against the ground truth (DIR/report.json).")
     demo.add_argument("--out", default="sparsedeform-demo", help="output folder (default: %(default)s)")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--resolution", choices=["default", "small"], default="default")
     demo.set_defaults(run=_demo)
+
+    train = sub.add_parser("train", help="train a deformation model from example poses")
+    train.add_argument("examples", help="example set (.npz, mesh folder or mesh file)")
+    _add_fit_options(train)
+    train.add_argument("--kc", type=int, default=7, help="control points per bone, §6.1.1 (default: %(default)s)")
+    train.add_argument("--kp", type=int, default=7, help="neighbouring poses per local model, §6.1.2 (default: %(default)s)")
+    train.add_argument("--max-influences", type=int, default=4, help="skinning influences per vertex, 1..8 (default: %(default)s)")
+    train.add_argument("--no-align", action="store_true",
+                       help="train on the examples as they are (already registered), without rigid alignment to frame 0")
+    train.add_argument("-o", "--output", required=True, help="model file to write (e.g. hand.model)")
+    train.set_defaults(run=_train)
+
+    synth = sub.add_parser("synth", help="synthesise the poses of a control-point track")
+    synth.add_argument("model", help="model file written by `train`")
+    synth.add_argument("track", help="control-point track (.npz or .csv), in the model's rest frame")
+    synth.add_argument("-o", "--output", required=True,
+                       help="OUT.npz (all frames), or OUT.obj/.ply (one frame; several: OUT_0000.obj, ...)")
+    synth.set_defaults(run=_synth)
+
+    cv = sub.add_parser("crossval", help="leave-one-out or held-out-frame evaluation (Table 2 error)")
+    cv.add_argument("examples", help="example set (.npz, mesh folder or mesh file)")
+    _add_fit_options(cv, all_methods=True)
+    cv.add_argument("--train-frames", metavar="LIST",
+                    help="comma-separated frames to train on once (e.g. 0,12,24); the others are predicted "
+                         "(default: leave-one-out over every frame)")
+    cv.add_argument("--out", required=True, metavar="PRED.npz",
+                    help="predictions: frames, vertices (in the input's own frame), faces")
+    cv.add_argument("--json", required=True, metavar="REPORT.json", help="the report")
+    cv.set_defaults(run=_crossval)
+
+    bench = sub.add_parser("bench", help="time training and the synthesis stages on novel poses")
+    bench.add_argument("examples", help="example set (.npz, mesh folder or mesh file)")
+    _add_fit_options(bench, beta=False)
+    bench.add_argument("--subdivisions", type=int, default=0,
+                       help="Loop-subdivide every example this many times first, 0..4 (default: %(default)s)")
+    bench.add_argument("--frames", type=int, default=50, help="novel poses to time (default: %(default)s)")
+    bench.add_argument("--json", required=True, metavar="OUT.json", help="the benchmark report")
+    bench.set_defaults(run=_bench)
 
     gen = sub.add_parser("generate", help="generate built-in data sets")
     gsub = gen.add_subparsers(title="data sets", metavar="DATASET")
@@ -66,7 +109,7 @@ def _parser() -> argparse.ArgumentParser:
                       help="Loop levels of the high-res mesh (default: %(default)s)")
     hand.set_defaults(run=_generate_hand)
 
-    info = sub.add_parser("info", help="describe a file or example folder")
+    info = sub.add_parser("info", help="describe a model, data file, example folder or demo folder")
     info.add_argument("path")
     info.set_defaults(run=_info)
 
@@ -88,17 +131,201 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _add_fit_options(p: argparse.ArgumentParser, *, all_methods: bool = False, beta: bool = True) -> None:
+    from .model import DEFAULT_METHOD, METHODS
+
+    p.add_argument("--controls", metavar="FILE", help="control-point file (default: the example set's controls)")
+    extra = "; 'all' runs every method" if all_methods else ""
+    p.add_argument("--method", default=DEFAULT_METHOD,
+                   help=f"one of {', '.join(METHODS)}{extra} (default: %(default)s)")
+    p.add_argument("--bones", type=int, help="abstract bone count (default: triangles / 40, clamped to 50..1500)")
+    if beta:
+        p.add_argument("--beta", type=float, default=3.0,
+                       help="weight of the control term of the Poisson solve (default: %(default)s)")
+
+
+def _load_examples_and_controls(args: argparse.Namespace):
+    from .formats import load_controls, load_examples
+
+    ex = load_examples(args.examples)
+    if args.controls:
+        idx = load_controls(args.controls, ex.n_vertices)[0]
+    elif ex.controls is None:
+        raise InputError(f"{args.examples}: the example set has no control points; give --controls FILE")
+    else:
+        idx = ex.controls
+    return ex, idx
+
+
+def _check_output(path: str, option: str, suffixes: Optional[Sequence[str]] = None) -> Path:
+    """Fail before any work on an output that cannot be written."""
+    target = Path(path)
+    if suffixes is not None and target.suffix.lower() not in suffixes:
+        raise InputError(f"{option} {target}: expected a {' or '.join(suffixes)} file")
+    if target.is_dir():
+        raise InputError(f"{option} {target} is a folder")
+    if not target.parent.is_dir():
+        raise InputError(f"{option} {target}: folder {target.parent} does not exist")
+    return target
+
+
 def _demo(args: argparse.Namespace) -> None:
-    from .hand import generate_hand
+    from .demo import run_demo, summary
 
     out = Path(args.out)
-    t0 = time.perf_counter()
-    from .info import describe
+    report = run_demo(out, seed=args.seed, resolution=args.resolution, log=print)
+    print(summary(report))
+    print(f"written to {out}: hand/, hand.model, synth.npz, report.json")
 
-    generate_hand(out / "hand", seed=args.seed, resolution=args.resolution)
-    dt = time.perf_counter() - t0
-    print(describe(out / "hand"))
-    print(f"demo hand generated in {out / 'hand'} in {dt:.1f} s")
+
+def _train(args: argparse.Namespace) -> None:
+    from .model import Model
+
+    out = _check_output(args.output, "-o")
+    ex, idx = _load_examples_and_controls(args)
+    t0 = time.perf_counter()
+    model = Model.fit(ex, controls=idx, method=args.method, bones=args.bones, kc=args.kc, kp=args.kp,
+                      beta=args.beta, max_influences=args.max_influences, align=not args.no_align)
+    seconds = time.perf_counter() - t0
+    model.save(out)
+    print(f"trained {model.method} on {ex.n_frames} examples in {seconds:.2f} s: {ex.n_vertices} vertices, "
+          f"{model.n_bones} bones, {len(idx)} controls")
+    lbs = model.lbs_errors
+    if lbs is not None and len(lbs) > 1:
+        print(f"LBS fitting error (Table 2 units, {len(lbs) - 1} non-reference examples): "
+              f"mean {float(lbs[1:].mean()):.5f}, max {float(lbs[1:].max()):.5f}")
+    print(f"model written to {out}")
+
+
+def _synth(args: argparse.Namespace) -> None:
+    from .formats import load_track
+    from .model import Model
+    from .synthesis import check_frames_path, save_frames, synthesize_track
+
+    out = check_frames_path(args.output)
+    model = Model.load(args.model)
+    track = load_track(args.track)
+    t0 = time.perf_counter()
+    vertices = synthesize_track(model, track, source=str(args.track))
+    seconds = time.perf_counter() - t0
+    written = save_frames(out, vertices, model.faces)
+    where = str(written[0]) if len(written) == 1 else f"{written[0]} .. {written[-1].name}"
+    print(f"{track.n_frames} frames synthesised in {seconds:.2f} s "
+          f"({1e3 * seconds / track.n_frames:.2f} ms per frame), written to {where}")
+
+
+def _parse_frames(text: str, option: str) -> list[int]:
+    frames = []
+    for token in text.split(","):
+        token = token.strip()
+        if not token:
+            raise InputError(f"{option} {text!r}: empty entry (expected comma-separated frame numbers, e.g. 0,12,24)")
+        try:
+            f = int(token)
+        except ValueError:
+            raise InputError(f"{option}: {token!r} is not a frame number") from None
+        if f < 0:
+            raise InputError(f"{option}: frame {f} is negative")
+        if f in frames:
+            raise InputError(f"{option}: frame {f} is listed twice")
+        frames.append(f)
+    return frames
+
+
+def _progress(desc: str):
+    """A tqdm progress callback ``(done, total)`` on stderr, or None when stderr is no terminal."""
+    if not sys.stderr.isatty():
+        return None
+    from tqdm import tqdm
+
+    bar = {}
+
+    def update(done: int, total: int) -> None:
+        if "bar" not in bar:
+            bar["bar"] = tqdm(total=total, desc=desc, unit="fold", leave=False, file=sys.stderr)
+        bar["bar"].update(done - bar["bar"].n)
+        if done >= total:
+            bar["bar"].close()
+
+    return update
+
+
+def _crossval(args: argparse.Namespace) -> None:
+    from .report import write_json
+    from .evaluation import crossval
+    from .formats import save_mesh_sequence
+    from .model import DEFAULT_METHOD, METHODS
+
+    pred_path = _check_output(args.out, "--out", (".npz",))
+    json_path = _check_output(args.json, "--json", (".json",))
+    if pred_path.resolve() == json_path.resolve():
+        raise InputError("--out and --json name the same file")
+    if args.method == "all":
+        methods = list(METHODS)
+    elif args.method in METHODS:
+        methods = [args.method]
+    else:
+        raise InputError(f"unknown method {args.method!r}; choose one of {', '.join(METHODS)} or all")
+    ex, idx = _load_examples_and_controls(args)
+    train_frames = None
+    if args.train_frames is not None:
+        train_frames = _parse_frames(args.train_frames, "--train-frames")
+        bad = [f for f in train_frames if f >= ex.n_frames]
+        if bad:
+            raise InputError(f"--train-frames: frame {bad[0]} is out of range ({args.examples} has "
+                             f"{ex.n_frames} frames, 0..{ex.n_frames - 1})")
+        if len(train_frames) == ex.n_frames:
+            raise InputError("--train-frames lists every frame: nothing is left to predict")
+    fit = {"beta": args.beta}
+    if args.bones is not None:
+        fit["bones"] = args.bones
+    results = []
+    for m in methods:
+        results.append(crossval(ex, idx, method=m, train_frames=train_frames, progress=_progress(m), **fit))
+    pred = next((r for r in results if r.method == DEFAULT_METHOD), results[0])
+    header = {"examples": str(args.examples), "vertices": ex.n_vertices, "controls": int(len(idx))}
+    if args.method == "all":
+        report = {**header, "methods": [r.report() for r in results],
+                  "best": min(results, key=lambda r: r.mean_rms).method, "predictions": pred.method}
+    else:
+        report = {**results[0].report(), **header}
+    existed = pred_path.exists()
+    save_mesh_sequence(pred_path, pred.vertices, ex.faces, frames=pred.frames.astype(np.int64))
+    try:
+        write_json(json_path, report)
+    except BaseException:
+        if not existed:
+            pred_path.unlink(missing_ok=True)
+        raise
+    print(f"{'method':<16} {'mean RMS':>9} {'max RMS':>9} {'train s':>8} {'synth ms':>9}")
+    for r in results:
+        print(f"{r.method:<16} {r.mean_rms:9.5f} {float(np.max(r.rms)):9.5f} "
+              f"{float(np.mean(r.train_seconds)):8.2f} {float(np.median(r.synth_ms)):9.2f}")
+    kind = "leave-one-out" if train_frames is None else f"trained on frames {','.join(map(str, sorted(train_frames)))}"
+    print(f"{kind}: {len(pred.frames)} frames predicted; predictions ({pred.method}) written to {pred_path}, "
+          f"report to {json_path}")
+
+
+def _bench(args: argparse.Namespace) -> None:
+    from .bench import run_bench
+    from .report import write_json
+
+    out = _check_output(args.json, "--json", (".json",))
+    if args.frames < 1:
+        raise InputError(f"--frames must be at least 1, got {args.frames}")
+    if not 0 <= args.subdivisions <= 4:
+        raise InputError(f"--subdivisions must be in 0..4, got {args.subdivisions}")
+    ex, idx = _load_examples_and_controls(args)
+    result = run_bench(ex, idx, method=args.method, bones=args.bones, subdivisions=args.subdivisions,
+                       frames=args.frames)
+    result["examples"] = str(args.examples)
+    write_json(out, result)
+    ms = result["synth_ms"]
+    stages = ", ".join(f"{k} {v:.2f}" for k, v in ms.items() if k != "total")
+    print(f"{result['method']}: {result['vertices']} vertices, {result['bones']} bones; training "
+          f"{result['train_seconds']:.2f} s; synthesis {ms['total']:.2f} ms per frame ({stages}) "
+          f"over {result['frames']} novel poses on {result['cpu_count']} CPUs")
+    print(f"written to {out}")
 
 
 def _generate_hand(args: argparse.Namespace) -> None:

@@ -10,8 +10,11 @@ import numpy as np
 
 from .errors import FormatError
 
-# Files of a generated demo folder, described in this order.
-_KNOWN = ("examples.npz", "details.npz", "skeleton.json", "track.npz", "truth.npz")
+# Files of a generated hand folder, then of a demo output folder, described in this order.
+_KNOWN = ("examples.npz", "details.npz", "skeleton.json", "track.npz", "truth.npz",
+          "hand.model", "synth.npz", "report.json")
+# The first bytes of every model file (see Model.save).
+_MODEL_MAGIC = b"SPDFMODL"
 
 
 def describe(path) -> str:
@@ -21,18 +24,24 @@ def describe(path) -> str:
         raise FormatError(f"{p}: no such file or folder")
     if p.is_dir():
         known = [p / k for k in _KNOWN if (p / k).exists()]
-        if known:
-            return "\n".join(f"{k.name}: {_describe_file(k)}" for k in known)
+        lines = [f"{k.name}: {_describe_file(k)}" for k in known]
+        if "hand.model" in {k.name for k in known} and (p / "hand").is_dir():
+            # A demo output folder: its generated data set sits in hand/.
+            lines = [f"hand/{line}" for line in describe(p / "hand").splitlines()] + lines
+        if lines:
+            return "\n".join(lines)
         return f"{p}: {_describe_examples(p)}"
     return f"{p.name}: {_describe_file(p)}"
 
 
 def _describe_file(p: Path) -> str:
     suffix = p.suffix.lower()
+    if suffix == ".model" or _has_model_magic(p):
+        return _describe_model(p)
     if suffix == ".npz":
         return _describe_npz(p)
     if suffix == ".json":
-        return _describe_skeleton(p)
+        return _describe_json(p)
     if suffix in (".obj", ".ply"):
         return _describe_examples(p)
     if suffix == ".csv":
@@ -44,7 +53,43 @@ def _describe_file(p: Path) -> str:
         entries = [ln for ln in lines if ln]
         labelled = sum(len(ln) > 1 for ln in entries)
         return f"control points: {len(entries)} indices ({labelled} labelled)"
-    raise FormatError(f"{p}: unknown file type {suffix!r} (expected .npz, .obj, .ply, .csv, .json or .txt)")
+    raise FormatError(f"{p}: unknown file type {suffix!r} (expected .model, .npz, .obj, .ply, .csv, .json or .txt)")
+
+
+def _has_model_magic(p: Path) -> bool:
+    try:
+        with open(p, "rb") as fh:
+            return fh.read(len(_MODEL_MAGIC)) == _MODEL_MAGIC
+    except OSError:
+        return False
+
+
+def _describe_model(p: Path) -> str:
+    from .model import Model
+
+    m = Model.load(p)
+    options = dict(m.options, beta=m.beta)
+    opts = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in options.items())
+    return (f"model: method {m.method}, {len(m.rest)} vertices, {len(m.faces)} triangles, "
+            f"{len(m.controls)} controls, {m.n_bones} bones, {m.n_examples} examples; options {opts}")
+
+
+def _describe_json(p: Path) -> str:
+    try:
+        data = json.loads(p.read_text())
+    except (OSError, ValueError) as e:
+        raise FormatError(f"{p}: not a readable JSON file ({e})") from None
+    if isinstance(data, dict) and "joints" in data:
+        return _describe_skeleton(p)
+    if isinstance(data, dict) and isinstance(data.get("rms"), dict) and "track_frames" in data:
+        return (f"demo report: method {data.get('method')}, {data.get('bones')} bones, "
+                f"track of {data['track_frames']} frames, RMS mean {data['rms']['mean']:.4f}, "
+                f"max {data['rms']['max']:.4f}")
+    if isinstance(data, dict) and "synth_ms" in data and "train_seconds" in data and "vertices" in data:
+        return (f"benchmark: method {data.get('method')}, {data['vertices']} vertices, {data.get('bones')} bones, "
+                f"training {data['train_seconds']:.2f} s, synthesis {data['synth_ms'].get('total', float('nan')):.2f} ms "
+                f"per frame")
+    return _describe_skeleton(p)
 
 
 def _describe_npz(p: Path) -> str:

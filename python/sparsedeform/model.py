@@ -22,8 +22,9 @@ __all__ = ["Model", "METHODS", "DEFAULT_METHOD"]
 
 #: Every method name `Model.fit` accepts: the paper's, its ablations and two baselines.
 METHODS: tuple[str, ...] = tuple(_core.METHODS)
-#: The best method on our data sets (see the README's table); the paper's until beaten.
-DEFAULT_METHOD = "local"
+#: The best method on our data sets (see the README's table): the paper's local method
+#: with stretch-aware edges in the translation solve.
+DEFAULT_METHOD = "local-stretch"
 
 
 class Model:
@@ -56,7 +57,7 @@ class Model:
         sigma_scale: float = 1.0,
         translation_prior: float = 0.0,
         kcca_regularization: float = 1e-3,
-        kcca_width: float = 1.0,
+        kcca_width: float = 2.0,
     ) -> "Model":
         """Train a model.
 

@@ -8,6 +8,7 @@
 
 pub mod abstract_bones;
 pub mod deformation_gradient;
+pub mod edge_stretch;
 pub mod error;
 pub mod farthest_point;
 pub mod geodesic;

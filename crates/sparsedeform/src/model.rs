@@ -8,6 +8,7 @@
 //! The ablations of Fig. 6 and two plain baselines share the same interface.
 
 use crate::abstract_bones::{abstract_bones, AbstractBones, BoneOptions};
+use crate::edge_stretch::EdgeStretch;
 use crate::geodesic::{HeatGeodesic, HeatOptions};
 use crate::kcca::{KccaOptions, KccaRegressor};
 use crate::local_controls::{bone_centre_vertices, control_distances, geometry_local_controls};
@@ -34,6 +35,9 @@ pub enum Method {
     GeometryLocal,
     /// Local in pose space only (Fig. 6c).
     PoseLocal,
+    /// Ours: `Local` with stretch-aware edges in the translation solve
+    /// ([`crate::edge_stretch`]), so skin that stretches no longer makes the bones drift.
+    LocalStretch,
     /// Baseline: linear ridge regression from the control vector to vertex positions.
     Ridge,
     /// Baseline: Gaussian RBF pose-space interpolation of vertex positions.
@@ -41,7 +45,7 @@ pub enum Method {
 }
 
 impl Method {
-    pub const ALL: [Method; 6] = [Method::Local, Method::Global, Method::GeometryLocal, Method::PoseLocal, Method::Ridge, Method::Rbf];
+    pub const ALL: [Method; 7] = [Method::LocalStretch, Method::Local, Method::Global, Method::GeometryLocal, Method::PoseLocal, Method::Ridge, Method::Rbf];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -49,6 +53,7 @@ impl Method {
             Method::Global => "global",
             Method::GeometryLocal => "geometry-local",
             Method::PoseLocal => "pose-local",
+            Method::LocalStretch => "local-stretch",
             Method::Ridge => "ridge",
             Method::Rbf => "rbf",
         }
@@ -66,11 +71,15 @@ impl Method {
     }
 
     fn geometry_local(self) -> bool {
-        matches!(self, Method::Local | Method::GeometryLocal)
+        matches!(self, Method::Local | Method::GeometryLocal | Method::LocalStretch)
     }
 
     fn pose_local(self) -> bool {
-        matches!(self, Method::Local | Method::PoseLocal)
+        matches!(self, Method::Local | Method::PoseLocal | Method::LocalStretch)
+    }
+
+    fn stretch(self) -> bool {
+        matches!(self, Method::LocalStretch)
     }
 }
 
@@ -111,7 +120,9 @@ impl Default for ModelOptions {
             refits: 1,
             sigma_scale: 1.0,
             translation_prior: 0.0,
-            kcca: KccaOptions::default(),
+            // σ = 2 × the mean pairwise input distance: smoother, closer to linear
+            // extrapolation than 1×, and better on every data set we measured.
+            kcca: KccaOptions { width_scale: 2.0, ..KccaOptions::default() },
         }
     }
 }
@@ -166,6 +177,8 @@ struct BoneRig {
     lbs_errors: Vec<f64>,
     /// Rebuilt from `rest`, the edges, `weights`, `controls` and `beta` when loaded.
     poisson: PoissonTranslation,
+    /// Stretch-aware edge targets (`LocalStretch` only).
+    stretch: Option<EdgeStretch>,
 }
 
 /// Everything one bone needs at synthesis time.
@@ -342,7 +355,8 @@ impl Model {
                 let t0 = Instant::now();
                 let (rotations, prior) = rig.predict(c, self.kp, self.method.pose_local());
                 let t1 = Instant::now();
-                let translations = rig.poisson.solve(&rotations, c, prior.as_deref())?;
+                let edges = rig.stretch.as_ref().map(|s| s.predict(&c.iter().flatten().copied().collect::<Vec<_>>()));
+                let translations = rig.poisson.solve(&rotations, c, prior.as_deref(), edges.as_deref())?;
                 let t2 = Instant::now();
                 let transforms: Vec<RigidTransform> = rotations
                     .iter()
@@ -422,6 +436,9 @@ impl Model {
                     for m in &b.t_models {
                         m.write(&mut w);
                     }
+                }
+                if let Some(st) = &rig.stretch {
+                    st.write(&mut w);
                 }
             }
             Predictor::Vertex { regressor, examples } => {
@@ -527,7 +544,12 @@ impl Model {
                 bones.push(BoneModel { inputs, example_x, example_q, sigma, models, example_t, t_models });
             }
             let poisson = PoissonTranslation::new(&rest, &mesh.edges(), &weights.influences, nb, &controls, beta, translation_prior)?;
-            Predictor::Bones(BoneRig { face_bone, weights, bones, lbs_errors, poisson })
+            let stretch = if method.stretch() {
+                Some(EdgeStretch::read(&mut r, poisson.edges().len(), n_examples, 3 * controls.len())?)
+            } else {
+                None
+            };
+            Predictor::Bones(BoneRig { face_bone, weights, bones, lbs_errors, poisson, stretch })
         } else {
             let regressor = match method {
                 Method::Ridge => VertexRegressor::Ridge(RidgeRegressor::read(&mut r)?),
@@ -573,7 +595,14 @@ impl BoneRig {
             .map(|j| BoneModel::fit(&bones, j, inputs[j].clone(), examples, controls, options))
             .collect::<Result<Vec<_>>>()?;
         let poisson = PoissonTranslation::new(mesh.vertices(), &mesh.edges(), &weights.influences, nb, controls, options.beta, options.translation_prior)?;
-        Ok(BoneRig { face_bone: bones.face_bone, weights, bones: models, lbs_errors: errors, poisson })
+        let stretch = if options.method.stretch() {
+            let rotations: Vec<Vec<Matrix3<f64>>> = bones.transforms.iter().map(|t| t.iter().map(|b| b.rotation).collect()).collect();
+            let x: Vec<f64> = examples.iter().flat_map(|ex| controls.iter().flat_map(move |&c| ex[c])).collect();
+            Some(EdgeStretch::fit(examples, &rotations, &x, &poisson)?)
+        } else {
+            None
+        };
+        Ok(BoneRig { face_bone: bones.face_bone, weights, bones: models, lbs_errors: errors, poisson, stretch })
     }
 
     /// Every bone's predicted rotation for control positions `c` (#K), #B, and with a
@@ -787,7 +816,6 @@ mod tests {
             }
             let rest = m.synthesize(&gather(&ex[0], &c)).unwrap();
             let err = crate::rms_error::rms_error(&rest, &ex[0], &ex[0]).unwrap();
-            eprintln!("{}: rest error {err}", method.name());
             assert!(err < 1e-2, "{}: rest error {err}", method.name());
         }
     }
@@ -839,5 +867,29 @@ mod tests {
         short[3].pop();
         assert!(Model::fit(&short, &f, &c, 0, &options(Method::Local)).err().unwrap().to_string().contains("example 3"));
         assert!(Method::parse("nope").unwrap_err().to_string().contains("local"));
+    }
+
+    #[test]
+    fn stretch_aware_edges_reproduce_stretching_examples() {
+        // A bar that bends and also stretches along its length: rotations alone cannot
+        // explain the edges, so the paper's translation solve drifts; local-stretch does not.
+        let n = 21;
+        let faces = bar(n, 0.0).1;
+        let poses = [(0.0, 1.0), (0.3, 1.15), (0.6, 1.3), (-0.4, 0.85), (0.9, 1.1), (-0.8, 1.25)];
+        let examples: Vec<Vec<Vec3>> = poses
+            .iter()
+            .map(|&(a, s)| bar(n, a).0.into_iter().map(|q| [1.0 + (q[0] - 1.0) * s, q[1], q[2]]).collect())
+            .collect();
+        let c = vec![0, 2, 4 * 5, 4 * 15 + 1, 4 * (n - 1), 4 * (n - 1) + 2];
+        let worst = |method: Method| {
+            let m = Model::fit(&examples, &faces, &c, 0, &ModelOptions { n_bones: Some(20), ..options(method) }).unwrap();
+            examples
+                .iter()
+                .map(|e| crate::rms_error::rms_error(&m.synthesize(&gather(e, &c)).unwrap(), e, &examples[0]).unwrap())
+                .fold(0.0, f64::max)
+        };
+        let (plain, ours) = (worst(Method::Local), worst(Method::LocalStretch));
+        assert!(ours < 0.5 * plain, "local-stretch {ours} vs local {plain}");
+        assert!(ours < 5e-3, "local-stretch training error {ours}");
     }
 }

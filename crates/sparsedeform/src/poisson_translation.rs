@@ -9,16 +9,17 @@
 //! `c_k`):
 //!
 //! ```text
-//! E(t) = Σ_e |p(a) − p(b) − R̃_e (a^r − b^r)|²  +  β Σ_k |p(k) − c_k|²
+//! E(t) = Σ_e |p(a) − p(b) − R̃_e (a^r − b^r)|²  +  β (#E/#K) Σ_k |p(k) − c_k|²
 //! ```
 //!
 //! Writing `p = a(R) + W t` with `a_v = Σ_j w_vj R_j v^r`, the minimiser solves, for x, y and z
-//! alike, `N t = Σ_e (w_a − w_b) (R̃_e d_e − (a_a − a_b)) + β Σ_k w_k (c_k − a_k)` with
+//! alike, `N t = Σ_e (w_a − w_b) (R̃_e d_e − (a_a − a_b)) + β′ Σ_k w_k (c_k − a_k)` with
 //! `d_e = a^r − b^r` and the normal matrix
 //!
 //! ```text
-//! N = Σ_e (w_a − w_b)(w_a − w_b)ᵀ + β Σ_k w_k w_kᵀ + ε        (#B × #B, dense)
+//! N = Σ_e (w_a − w_b)(w_a − w_b)ᵀ + β′ Σ_k w_k w_kᵀ + ε        (#B × #B, dense)
 //! ```
+//! with `β′ = β·#E/#K`.
 //!
 //! which depends only on the weights, edges, control indices and β: it is factorised once
 //! (dense Cholesky, faer) in [`PoissonTranslation::new`]. `ε` is a Tikhonov term: the mean
@@ -89,8 +90,10 @@ pub struct PoissonTranslation {
     edge_blend: SparseRows,
     /// Control vertex indices, `#K`.
     controls: Vec<usize>,
-    /// `β`.
+    /// `β`, as given.
     beta: f64,
+    /// `β·#E/#K`: the weight of one control residual (see [`PoissonTranslation::new`]).
+    control_weight: f64,
     /// `γ·s`: the weight of the translation prior (0: none), `s` the mean diagonal of `N`.
     prior_scale: f64,
     /// Cholesky factor of `N`.
@@ -105,7 +108,11 @@ impl PoissonTranslation {
     /// * `weights`: per vertex its `(bone, weight)` pairs (typically ≤ 8, rows summing to 1), `#V`.
     /// * `n_bones`: `#B`; every bone index must be below it.
     /// * `controls`: control vertex indices, `#K ≥ 1` (they fix the global translation).
-    /// * `beta`: `β > 0`, the weight of the control term.
+    /// * `beta`: `β > 0`, the weight of the control term, relative: the energy is
+    ///   `mean_e |edge residual|² + β mean_k |control residual|²`, i.e. each control
+    ///   residual weighs `β·#E/#K` edge residuals, so one `β` means the same on a coarse
+    ///   or a fine mesh with few or many control points (3: keyframes, follows the controls
+    ///   closely; 0.3: noisy capture).
     /// * `prior_weight`: `γ ≥ 0`, the weight of a prior `γ s Σ_j |t_j − t̂_j|²` towards
     ///   predicted translations `t̂` (relative to `s`, the mean diagonal of `N`); 0 for the
     ///   paper's solve. See [`PoissonTranslation::solve`].
@@ -143,6 +150,7 @@ impl PoissonTranslation {
                 return Err(Error::IndexOutOfRange { what: "edge vertex", index, len: nv });
             }
         }
+        let control_weight = beta * edges.len().max(1) as f64 / controls.len() as f64;
         let mut w = SparseRows { offsets: vec![0], ..Default::default() };
         let mut buf: Vec<(usize, f64)> = Vec::new();
         for (v, row) in weights.iter().enumerate() {
@@ -192,7 +200,7 @@ impl PoissonTranslation {
         }
         for &k in controls {
             let (bs, vs) = w.row(k);
-            add_outer(bs, vs, beta);
+            add_outer(bs, vs, control_weight);
         }
         let diag: Vec<f64> = (0..n_bones).map(|j| n[(j, j)]).collect();
         let max_diag = diag.iter().cloned().fold(0.0, f64::max);
@@ -232,6 +240,7 @@ impl PoissonTranslation {
             edge_blend,
             controls: controls.to_vec(),
             beta,
+            control_weight,
             prior_scale,
             llt,
         })
@@ -261,7 +270,22 @@ impl PoissonTranslation {
     /// edge `R̃_e d_e` (skin stretches there, rotations cannot), and the least-squares
     /// translations compensate joint by joint, drifting along long chains of bones. A
     /// prior towards regressed translations anchors every bone.
-    pub fn solve(&self, rotations: &[Matrix3<f64>], controls_pos: &[Vec3], prior: Option<&[Vector3<f64>]>) -> Result<Vec<Vector3<f64>>> {
+    ///
+    /// `rest_edges`: replaces the rest edge vectors `d_e = a^r − b^r` (#E, in the order of
+    /// the edges given to [`PoissonTranslation::new`]) by other rest-frame edge vectors, e.g.
+    /// predicted stretched edges; `R̃_e` still rotates them. `None`: the rest edges.
+    pub fn solve(
+        &self,
+        rotations: &[Matrix3<f64>],
+        controls_pos: &[Vec3],
+        prior: Option<&[Vector3<f64>]>,
+        rest_edges: Option<&[Vector3<f64>]>,
+    ) -> Result<Vec<Vector3<f64>>> {
+        if let Some(d) = rest_edges {
+            if d.len() != self.edges.len() {
+                return Err(Error::ShapeMismatch { what: "rest edge vectors", expected: self.edges.len(), got: d.len() });
+            }
+        }
         match (prior, self.prior_scale > 0.0) {
             (Some(p), true) if p.len() != self.n_bones => {
                 return Err(Error::ShapeMismatch { what: "translation prior", expected: self.n_bones, got: p.len() })
@@ -310,7 +334,7 @@ impl PoissonTranslation {
                 let end = ((chunk + 1) * EDGE_CHUNK).min(self.edges.len());
                 for e in chunk * EDGE_CHUNK..end {
                     let [va, vb] = self.edges[e];
-                    let d = self.rest[va] - self.rest[vb];
+                    let d = rest_edges.map_or_else(|| self.rest[va] - self.rest[vb], |d| d[e]);
                     let target = self.edge_rotation(e, &quats).transform_vector(&d);
                     let r = target - (a[va] - a[vb]);
                     let (bs, cs) = self.edge_diff.row(e);
@@ -332,7 +356,7 @@ impl PoissonTranslation {
             }
         }
         for (&k, c) in self.controls.iter().zip(controls_pos) {
-            let r = (Vector3::from(*c) - a[k]) * self.beta;
+            let r = (Vector3::from(*c) - a[k]) * self.control_weight;
             let (bs, ws) = self.weights.row(k);
             for (&j, &x) in bs.iter().zip(ws) {
                 for d in 0..3 {
@@ -349,6 +373,20 @@ impl PoissonTranslation {
         }
         self.llt.solve_in_place(rhs.as_mut());
         Ok((0..nb).map(|j| Vector3::new(rhs[(j, 0)], rhs[(j, 1)], rhs[(j, 2)])).collect())
+    }
+
+    /// The rest edges `(a, b)`, #E, in the order `solve`'s `rest_edges` uses.
+    pub fn edges(&self) -> &[[usize; 2]] {
+        &self.edges
+    }
+
+    /// `R̃_e` of every edge (#E) for bone rotations `rotations` (#B).
+    pub fn edge_rotations(&self, rotations: &[Matrix3<f64>]) -> Vec<UnitQuaternion<f64>> {
+        let quats: Vec<Quaternion<f64>> = rotations
+            .iter()
+            .map(|r| UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(*r)).into_inner())
+            .collect();
+        (0..self.edges.len()).into_par_iter().with_min_len(4096).map(|e| self.edge_rotation(e, &quats)).collect()
     }
 
     /// `R̃_e`: the normalised, sign-aligned quaternion blend of the bone rotations with the
@@ -471,7 +509,7 @@ mod tests {
                 let solver = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &ctrl, beta, 0.0).unwrap();
                 let c: Vec<Vec3> = ctrl.iter().map(|&k| moved[k]).collect();
                 let rots = vec![r; rig.n_bones];
-                let ts = solver.solve(&rots, &c, None).unwrap();
+                let ts = solver.solve(&rots, &c, None, None).unwrap();
                 for tj in &ts {
                     assert!((tj - t).norm() < 1e-9, "m {m} β {beta}: {tj:?}");
                 }
@@ -502,7 +540,7 @@ mod tests {
         let mut first = None;
         for &beta in &[1e-3, 1e-1, 1.0, 10.0, 1e3] {
             let solver = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &ctrl, beta, 0.0).unwrap();
-            let ts = solver.solve(&rots, &c, None).unwrap();
+            let ts = solver.solve(&rots, &c, None, None).unwrap();
             let p = skinned(&rig, &rots, &ts);
             let err: f64 = ctrl.iter().zip(&c).map(|(&k, ck)| (p[k] - Vector3::from(*ck)).norm_squared()).sum();
             assert!(err <= last * (1.0 + 1e-9), "β {beta}: {err} after {last}");
@@ -521,7 +559,7 @@ mod tests {
         let solver = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, 10, &ctrl, 1.0, 0.0).unwrap();
         let t = Vector3::new(1.0, 2.0, 3.0);
         let c: Vec<Vec3> = ctrl.iter().map(|&k| (Vector3::from(rig.rest[k]) + t).into()).collect();
-        let ts = solver.solve(&vec![Matrix3::identity(); 10], &c, None).unwrap();
+        let ts = solver.solve(&vec![Matrix3::identity(); 10], &c, None, None).unwrap();
         assert!(ts[9].norm() < 1e-12);
         assert!(ts[..9].iter().all(|tj| (tj - t).norm() < 1e-9));
     }
@@ -532,8 +570,8 @@ mod tests {
         let ctrl = controls(rig.rest.len(), 3);
         let s = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &ctrl, 1.0, 0.0).unwrap();
         let c = vec![[0.0; 3]; 3];
-        assert!(matches!(s.solve(&vec![Matrix3::identity(); 3], &c, None), Err(Error::ShapeMismatch { what: "bone rotations", .. })));
-        assert!(matches!(s.solve(&vec![Matrix3::identity(); 4], &c[..2], None), Err(Error::ShapeMismatch { .. })));
+        assert!(matches!(s.solve(&vec![Matrix3::identity(); 3], &c, None, None), Err(Error::ShapeMismatch { what: "bone rotations", .. })));
+        assert!(matches!(s.solve(&vec![Matrix3::identity(); 4], &c[..2], None, None), Err(Error::ShapeMismatch { .. })));
         let new = |nb: usize, ctrl: &[usize], beta: f64| PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, nb, ctrl, beta, 0.0);
         assert!(matches!(new(3, &ctrl, 1.0), Err(Error::IndexOutOfRange { .. })));
         assert!(new(4, &[], 1.0).is_err());
@@ -564,7 +602,7 @@ mod tests {
         let t0 = std::time::Instant::now();
         let mut acc = 0.0;
         for _ in 0..reps {
-            acc += solver.solve(&rots, &c, None).unwrap()[0].x;
+            acc += solver.solve(&rots, &c, None, None).unwrap()[0].x;
         }
         let t_solve = t0.elapsed().as_secs_f64() / reps as f64;
         println!(
@@ -586,14 +624,14 @@ mod tests {
         let rots = vec![Matrix3::identity(); rig.n_bones];
         let prior: Vec<Vector3<f64>> = (0..rig.n_bones).map(|j| Vector3::new(j as f64, 1.0, -2.0)).collect();
         let strong = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &ctrl, 1.0, 1e9).unwrap();
-        let t = strong.solve(&rots, &c, Some(&prior)).unwrap();
+        let t = strong.solve(&rots, &c, Some(&prior), None).unwrap();
         for (a, b) in t.iter().zip(&prior) {
             assert!((a - b).norm() < 1e-6, "{a} vs {b}");
         }
-        assert!(strong.solve(&rots, &c, None).is_err());
-        assert!(strong.solve(&rots, &c, Some(&prior[1..])).is_err());
+        assert!(strong.solve(&rots, &c, None, None).is_err());
+        assert!(strong.solve(&rots, &c, Some(&prior[1..]), None).is_err());
         let plain = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &ctrl, 1.0, 0.0).unwrap();
-        assert!(plain.solve(&rots, &c, Some(&prior)).is_err());
+        assert!(plain.solve(&rots, &c, Some(&prior), None).is_err());
         assert!(PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &ctrl, 1.0, -1.0).is_err());
     }
 }
