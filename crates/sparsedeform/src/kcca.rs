@@ -253,6 +253,52 @@ impl KccaRegressor {
     }
 }
 
+impl KccaRegressor {
+    /// The kernel step of [`Self::predict_into`]: `k(x, x_i)` for every centre into `k`
+    /// (`n`), returning their sum. Models with the same centres and width (all bones that
+    /// share a control set, §6.1.1) share this step; [`Self::predict_from_kernel`] finishes.
+    #[track_caller]
+    pub fn kernel_into(&self, x: &[f64], k: &mut [f64]) -> f64 {
+        assert_eq!(x.len(), self.dx, "KCCA input has the wrong dimension");
+        assert_eq!(k.len(), self.n_samples(), "KCCA kernel buffer has the wrong length");
+        if self.inv_two_sigma2 == 0.0 {
+            k.fill(0.0);
+            return 0.0;
+        }
+        let mut sum = 0.0;
+        for (kv, centre) in k.iter_mut().zip(self.centres.chunks_exact(self.dx)) {
+            *kv = (-squared_distance(x, centre) * self.inv_two_sigma2).exp();
+            sum += *kv;
+        }
+        sum
+    }
+
+    /// The linear head of [`Self::predict_into`] given [`Self::kernel_into`]'s output (`k`
+    /// and its sum), written to `out` (`dy`). Exactly equal to `predict_into`.
+    #[track_caller]
+    pub fn predict_from_kernel(&self, k: &[f64], k_sum: f64, out: &mut [f64]) {
+        assert_eq!(out.len(), self.dy, "KCCA output buffer has the wrong dimension");
+        out.copy_from_slice(&self.offset);
+        if self.inv_two_sigma2 == 0.0 {
+            return;
+        }
+        for (&kv, p) in k.iter().zip(self.projection.chunks_exact(self.dy)) {
+            for (o, &pc) in out.iter_mut().zip(p) {
+                *o += kv * pc;
+            }
+        }
+        for (o, &t) in out.iter_mut().zip(&self.row_sum_term) {
+            *o -= t * k_sum;
+        }
+    }
+
+    /// Whether `other` has the same centres and kernel width, so a kernel vector computed
+    /// by one is valid for the other.
+    pub fn shares_kernel_with(&self, other: &KccaRegressor) -> bool {
+        self.dx == other.dx && self.inv_two_sigma2.to_bits() == other.inv_two_sigma2.to_bits() && self.centres == other.centres
+    }
+}
+
 /// `argmin_G |U G − Y|²` (minimum norm) for the small `n × d` `U`, via its SVD.
 fn least_squares(u: &DMatrix<f64>, y: &DMatrix<f64>) -> DMatrix<f64> {
     let svd = u.clone().svd(true, true);
@@ -470,5 +516,21 @@ mod tests {
         }
         let t = t0.elapsed().as_secs_f64() / reps as f64;
         println!("KCCA n={n} dx={dx} dy={dy}: fit {:.1} µs, predict_into {:.1} ns (acc {acc:.3})", fit_t * 1e6, t * 1e9);
+    }
+
+    #[test]
+    fn split_prediction_equals_the_direct_one() {
+        let n = 9;
+        let x: Vec<f64> = (0..n * 3).map(|i| ((i * 7919) % 13) as f64 / 13.0).collect();
+        let y: Vec<f64> = (0..n * 4).map(|i| ((i * 104729) % 17) as f64 / 17.0).collect();
+        let m = KccaRegressor::fit(&x, &y, n, KccaOptions::default()).unwrap();
+        let q = [0.3, 0.1, 0.8];
+        let mut k = vec![0.0; n];
+        let sum = m.kernel_into(&q, &mut k);
+        let (mut a, mut b) = ([0.0; 4], [0.0; 4]);
+        m.predict_from_kernel(&k, sum, &mut a);
+        m.predict_into(&q, &mut b);
+        assert_eq!(a.map(f64::to_bits), b.map(f64::to_bits));
+        assert!(m.shares_kernel_with(&m.clone()));
     }
 }

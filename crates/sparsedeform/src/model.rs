@@ -179,6 +179,9 @@ struct BoneRig {
     poisson: PoissonTranslation,
     /// Stretch-aware edge targets (`LocalStretch` only).
     stretch: Option<EdgeStretch>,
+    /// Bones sharing one control set also share their neighbouring poses and the kernel
+    /// step of every local model; derived from `bones` (see [`kernel_groups`]).
+    groups: Vec<Vec<usize>>,
 }
 
 /// Everything one bone needs at synthesis time.
@@ -549,7 +552,8 @@ impl Model {
             } else {
                 None
             };
-            Predictor::Bones(BoneRig { face_bone, weights, bones, lbs_errors, poisson, stretch })
+            let groups = kernel_groups(&bones);
+            Predictor::Bones(BoneRig { face_bone, weights, bones, lbs_errors, poisson, stretch, groups })
         } else {
             let regressor = match method {
                 Method::Ridge => VertexRegressor::Ridge(RidgeRegressor::read(&mut r)?),
@@ -602,24 +606,70 @@ impl BoneRig {
         } else {
             None
         };
-        Ok(BoneRig { face_bone: bones.face_bone, weights, bones: models, lbs_errors: errors, poisson, stretch })
+        let groups = kernel_groups(&models);
+        Ok(BoneRig { face_bone: bones.face_bone, weights, bones: models, lbs_errors: errors, poisson, stretch, groups })
     }
 
     /// Every bone's predicted rotation for control positions `c` (#K), #B, and with a
     /// translation prior the predicted translations.
     fn predict(&self, c: &[Vec3], kp: usize, pose_local: bool) -> (Vec<Matrix3<f64>>, Option<Vec<Vector3<f64>>>) {
-        let both: Vec<(Matrix3<f64>, Option<Vector3<f64>>)> = self
-            .bones
+        let mut both: Vec<(Matrix3<f64>, Option<Vector3<f64>>)> = vec![(Matrix3::identity(), None); self.bones.len()];
+        let per_group: Vec<Vec<(usize, (UnitQuaternion<f64>, Option<Vector3<f64>>))>> = self
+            .groups
             .par_iter()
-            .with_min_len(16)
-            .map(|b| {
-                let (q, t) = b.predict(c, kp, pose_local);
-                (q.to_rotation_matrix().into_inner(), t)
+            .map(|members| {
+                let leader = &self.bones[members[0]];
+                if !pose_local {
+                    return members.iter().map(|&j| (j, self.bones[j].predict_single(c))).collect();
+                }
+                let frame = leader.pose_frame(c, kp);
+                members.iter().map(|&j| (j, self.bones[j].predict_with(&frame))).collect()
             })
             .collect();
+        for (j, (q, t)) in per_group.into_iter().flatten() {
+            both[j] = (q.to_rotation_matrix().into_inner(), t);
+        }
         let prior = both.iter().map(|e| e.1).collect::<Option<Vec<_>>>();
         (both.into_iter().map(|e| e.0).collect(), prior)
     }
+}
+
+/// What all bones of one control set share for one frame (Eq. 3): the input vector, the
+/// `kp` nearest example poses with their heat-kernel weights, and each of those poses'
+/// local-model kernel vector.
+struct PoseFrame {
+    x: Vec<f64>,
+    near: Vec<usize>,
+    weights: Vec<f64>,
+    /// Per nearest pose: `k(x, x_i)` over its model's centres, and their sum.
+    kernels: Vec<(Vec<f64>, f64)>,
+}
+
+/// Groups of bones (#groups lists of bone indices, each sorted, first = leader) whose
+/// models have the same inputs and, model by model, the same centres and kernel width, so
+/// that a kernel vector computed with the leader's model is exact for every member. Built
+/// by construction at training; checked again on loading, so a file that breaks it only
+/// loses speed, never correctness.
+fn kernel_groups(bones: &[BoneModel]) -> Vec<Vec<usize>> {
+    let mut by_inputs: std::collections::BTreeMap<&[usize], Vec<usize>> = std::collections::BTreeMap::new();
+    for (j, b) in bones.iter().enumerate() {
+        by_inputs.entry(b.inputs.as_slice()).or_default().push(j);
+    }
+    let mut groups = Vec::new();
+    for members in by_inputs.into_values() {
+        let leader = &bones[members[0]];
+        let (same, alone): (Vec<usize>, Vec<usize>) = members.iter().partition(|&&j| {
+            let b = &bones[j];
+            b.models.len() == leader.models.len()
+                && b.example_x == leader.example_x
+                && b.sigma.to_bits() == leader.sigma.to_bits()
+                && b.models.iter().zip(&leader.models).all(|(m, l)| m.shares_kernel_with(l))
+        });
+        groups.push(same);
+        groups.extend(alone.into_iter().map(|j| vec![j]));
+    }
+    groups.sort();
+    groups
 }
 
 impl BoneModel {
@@ -674,45 +724,65 @@ impl BoneModel {
         Ok(BoneModel { inputs, example_x, example_q, sigma, models, example_t, t_models })
     }
 
-    /// Eq. (3): the heat-kernel blend of the `kp` nearest poses' local predictions, each
-    /// brought from its pose's frame to the rest frame (`q_l · d_l(c)`).
-    fn predict(&self, c: &[Vec3], kp: usize, pose_local: bool) -> (UnitQuaternion<f64>, Option<Vector3<f64>>) {
+    /// A global (not pose-local) bone: its one model, predicting the rotation itself.
+    fn predict_single(&self, c: &[Vec3]) -> (UnitQuaternion<f64>, Option<Vector3<f64>>) {
         let x: Vec<f64> = self.inputs.iter().flat_map(|&s| c[s]).collect();
         let mut out = [0.0; 4];
         let mut out_t = [0.0; 3];
-        if !pose_local {
-            self.models[0].predict_into(&x, &mut out);
-            let t = self.t_models.first().map(|m| {
-                m.predict_into(&x, &mut out_t);
-                Vector3::from(out_t)
-            });
-            return (from_vec4(out).unwrap_or_else(|_| UnitQuaternion::identity()), t);
-        }
+        self.models[0].predict_into(&x, &mut out);
+        let t = self.t_models.first().map(|m| {
+            m.predict_into(&x, &mut out_t);
+            Vector3::from(out_t)
+        });
+        (from_vec4(out).unwrap_or_else(|_| UnitQuaternion::identity()), t)
+    }
+
+    /// The shared part of Eq. (3) for this bone's control set (see [`PoseFrame`]).
+    fn pose_frame(&self, c: &[Vec3], kp: usize) -> PoseFrame {
+        let x: Vec<f64> = self.inputs.iter().flat_map(|&s| c[s]).collect();
         let dx = x.len();
         let n = self.example_q.len();
-        let near = nearest(&self.example_x, dx, &x, kp.min(n));
-        let d2: Vec<f64> = near.iter().map(|&l| squared_distance(&x, &self.example_x[l * dx..(l + 1) * dx])).collect();
+        let mut d2: Vec<(f64, usize)> = (0..n).map(|l| (squared_distance(&x, &self.example_x[l * dx..(l + 1) * dx]), l)).collect();
+        d2.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        d2.truncate(kp.min(n));
         // Shift by the nearest distance: the normalised weights are the same, but a query
         // far from every example no longer underflows to all-zero weights.
-        let d0 = d2[0];
+        let d0 = d2[0].0;
         let two_s2 = 2.0 * self.sigma * self.sigma;
-        let mut qs = Vec::with_capacity(near.len());
-        let mut ws = Vec::with_capacity(near.len());
+        let weights = d2.iter().map(|&(d, _)| (-(d - d0) / two_s2).exp()).collect();
+        let near: Vec<usize> = d2.iter().map(|e| e.1).collect();
+        let kernels = near
+            .iter()
+            .map(|&l| {
+                let m = &self.models[l];
+                let mut k = vec![0.0; m.n_samples()];
+                let sum = m.kernel_into(&x, &mut k);
+                (k, sum)
+            })
+            .collect();
+        PoseFrame { x, near, weights, kernels }
+    }
+
+    /// Eq. (3): the heat-kernel blend of the `kp` nearest poses' local predictions, each
+    /// brought from its pose's frame to the rest frame (`q_l · d_l(c)`).
+    fn predict_with(&self, frame: &PoseFrame) -> (UnitQuaternion<f64>, Option<Vector3<f64>>) {
+        let mut out = [0.0; 4];
+        let mut out_t = [0.0; 3];
+        let mut qs = Vec::with_capacity(frame.near.len());
         let mut t_sum = Vector3::zeros();
-        for (&l, &d) in near.iter().zip(&d2) {
-            self.models[l].predict_into(&x, &mut out);
+        for (&l, (k, k_sum)) in frame.near.iter().zip(&frame.kernels) {
+            self.models[l].predict_from_kernel(k, *k_sum, &mut out);
             let local = from_vec4(out).unwrap_or_else(|_| UnitQuaternion::identity());
-            let w = (-(d - d0) / two_s2).exp();
             qs.push(self.example_q[l] * local);
-            ws.push(w);
             if let Some(m) = self.t_models.get(l) {
                 // T_l · T_rel: t = t_l + R_l Δt.
-                m.predict_into(&x, &mut out_t);
+                m.predict_into(&frame.x, &mut out_t);
+                let w = frame.weights[qs.len() - 1];
                 t_sum += w * (self.example_t[l] + self.example_q[l] * Vector3::from(out_t));
             }
         }
-        let t = (!self.t_models.is_empty()).then(|| t_sum / ws.iter().sum::<f64>());
-        (blend(&qs, &ws).unwrap_or(qs[0]), t)
+        let t = (!self.t_models.is_empty()).then(|| t_sum / frame.weights.iter().sum::<f64>());
+        (blend(&qs, &frame.weights).unwrap_or(qs[0]), t)
     }
 }
 

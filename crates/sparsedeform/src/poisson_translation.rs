@@ -17,12 +17,12 @@
 //! `d_e = a^r − b^r` and the normal matrix
 //!
 //! ```text
-//! N = Σ_e (w_a − w_b)(w_a − w_b)ᵀ + β′ Σ_k w_k w_kᵀ + ε        (#B × #B, dense)
+//! N = Σ_e (w_a − w_b)(w_a − w_b)ᵀ + β′ Σ_k w_k w_kᵀ + ε        (#B × #B, sparse)
 //! ```
 //! with `β′ = β·#E/#K`.
 //!
 //! which depends only on the weights, edges, control indices and β: it is factorised once
-//! (dense Cholesky, faer) in [`PoissonTranslation::new`]. `ε` is a Tikhonov term: the mean
+//! (sparse Cholesky, faer: `N` couples only bones that share a vertex) in [`PoissonTranslation::new`]. `ε` is a Tikhonov term: the mean
 //! diagonal for bones that no edge and no control constrains (their translation is then 0);
 //! only when `N` is still singular (bones with proportional weights everywhere) is
 //! `1e-12` (then `1e-9`, `1e-6`) of the mean diagonal added for every bone. This is the
@@ -39,10 +39,12 @@
 //! # Per-frame cost
 //! `#B` matrix→quaternion conversions, `O(#V · nnz/vertex)` for `a`, `O(#E · nnz/edge)` for the
 //! right-hand side (parallel over fixed edge chunks, summed in a fixed order: deterministic),
-//! and one dense triangular solve pair with 3 right-hand sides, `O(#B²)`.
+//! and one sparse triangular solve pair with 3 right-hand sides, `O(nnz(L))`.
 
 use crate::{Error, Result, Vec3};
-use faer::linalg::solvers::{Llt, Solve};
+use faer::linalg::solvers::SolveCore;
+use faer::sparse::linalg::solvers::{Llt as SparseLlt, SymbolicLlt};
+use faer::sparse::{SparseColMat, Triplet};
 use faer::{Mat, Side};
 use nalgebra::{Matrix3, Quaternion, Rotation3, UnitQuaternion, Vector3};
 use rayon::prelude::*;
@@ -86,8 +88,6 @@ pub struct PoissonTranslation {
     edges: Vec<[usize; 2]>,
     /// `w_a − w_b` per edge, merged by bone (`#E` rows).
     edge_diff: SparseRows,
-    /// `½(w_a + w_b)` per edge, merged by bone, zeros dropped (`#E` rows).
-    edge_blend: SparseRows,
     /// Control vertex indices, `#K`.
     controls: Vec<usize>,
     /// `β`, as given.
@@ -97,7 +97,7 @@ pub struct PoissonTranslation {
     /// `γ·s`: the weight of the translation prior (0: none), `s` the mean diagonal of `N`.
     prior_scale: f64,
     /// Cholesky factor of `N`.
-    llt: Llt<f64>,
+    llt: SparseLlt<usize, f64>,
 }
 
 impl PoissonTranslation {
@@ -169,7 +169,6 @@ impl PoissonTranslation {
         }
 
         let mut edge_diff = SparseRows { offsets: vec![0], ..Default::default() };
-        let mut edge_blend = SparseRows { offsets: vec![0], ..Default::default() };
         for &[a, b] in edges {
             let (ba, va) = w.row(a);
             let (bb, vb) = w.row(b);
@@ -178,11 +177,6 @@ impl PoissonTranslation {
             buf.extend(bb.iter().zip(vb).map(|(&j, &x)| (j, -x)));
             merge(&mut buf);
             edge_diff.push(&buf);
-            buf.clear();
-            buf.extend(ba.iter().zip(va).map(|(&j, &x)| (j, 0.5 * x)));
-            buf.extend(bb.iter().zip(vb).map(|(&j, &x)| (j, 0.5 * x)));
-            merge(&mut buf);
-            edge_blend.push(&buf);
         }
 
         // N, lower triangle only (rows are sorted by bone, so p ≥ q means bone_p ≥ bone_q).
@@ -219,25 +213,40 @@ impl PoissonTranslation {
         // Weight patterns that leave a combination of bones unconstrained (two bones with
         // proportional weights everywhere, say) make N singular: regularise only then, so
         // that well-posed rigs are solved exactly.
-        let mut llt = n.llt(Side::Lower);
+        // N couples only bones that share a vertex, so it is very sparse; a sparse Cholesky
+        // makes the per-frame solve cost O(nnz(L)) instead of O(#B²).
+        let sparse = |shift: f64| -> Result<SparseColMat<usize, f64>> {
+            let mut trip = Vec::new();
+            for j in 0..n_bones {
+                for i in j..n_bones {
+                    let v = n[(i, j)] + if i == j { shift } else { 0.0 };
+                    if v != 0.0 {
+                        trip.push(Triplet::new(i, j, v));
+                    }
+                }
+            }
+            SparseColMat::try_new_from_triplets(n_bones, n_bones, &trip)
+                .map_err(|e| Error::Numerical(format!("translation normal matrix assembly: {e:?}")))
+        };
+        let factor = |m: &SparseColMat<usize, f64>| -> Result<std::result::Result<SparseLlt<usize, f64>, String>> {
+            let symbolic = SymbolicLlt::try_new(m.symbolic(), Side::Lower)
+                .map_err(|e| Error::Numerical(format!("symbolic Cholesky of the translation normal matrix: {e:?}")))?;
+            Ok(SparseLlt::try_new_with_symbolic(symbolic, m.as_ref(), Side::Lower).map_err(|e| format!("{e:?}")))
+        };
+        let mut llt = factor(&sparse(0.0)?)?;
         for eps in [1e-12, 1e-9, 1e-6] {
             if llt.is_ok() {
                 break;
             }
-            let mut shifted = n.clone();
-            for j in 0..n_bones {
-                shifted[(j, j)] += eps * mean_diag;
-            }
-            llt = shifted.llt(Side::Lower);
+            llt = factor(&sparse(eps * mean_diag)?)?;
         }
-        let llt = llt.map_err(|e| Error::Numerical(format!("Cholesky of the translation normal matrix: {e:?}")))?;
+        let llt = llt.map_err(|e| Error::Numerical(format!("Cholesky of the translation normal matrix: {e}")))?;
         Ok(Self {
             n_bones,
             rest: rest.iter().map(|&q| Vector3::from(q)).collect(),
             weights: w,
             edges: edges.to_vec(),
             edge_diff,
-            edge_blend,
             controls: controls.to_vec(),
             beta,
             control_weight,
@@ -308,12 +317,9 @@ impl PoissonTranslation {
         }
         crate::mesh::validate_points("control position", controls_pos)?;
         let nb = self.n_bones;
-        let quats: Vec<Quaternion<f64>> = rotations
-            .iter()
-            .map(|r| UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(*r)).into_inner())
-            .collect();
-        // a_v = Σ_j w_vj R_j v^r.
-        let a: Vec<Vector3<f64>> = (0..self.rest.len())
+        let quats = unit_quaternions(rotations);
+        // a_v = Σ_j w_vj R_j v^r, and the vertex's blended (unnormalised) quaternion.
+        let (a, vq): (Vec<Vector3<f64>>, Vec<Quaternion<f64>>) = (0..self.rest.len())
             .into_par_iter()
             .with_min_len(4096)
             .map(|v| {
@@ -322,9 +328,9 @@ impl PoissonTranslation {
                 for (&j, &x) in bs.iter().zip(ws) {
                     m += rotations[j] * x;
                 }
-                m * self.rest[v]
+                (m * self.rest[v], blend_row(bs, ws, &quats))
             })
-            .collect();
+            .unzip();
 
         // Right-hand side, #B × 3, from fixed edge chunks summed in order.
         let partials: Vec<Vec<f64>> = (0..self.edges.len().div_ceil(EDGE_CHUNK))
@@ -335,7 +341,7 @@ impl PoissonTranslation {
                 for e in chunk * EDGE_CHUNK..end {
                     let [va, vb] = self.edges[e];
                     let d = rest_edges.map_or_else(|| self.rest[va] - self.rest[vb], |d| d[e]);
-                    let target = self.edge_rotation(e, &quats).transform_vector(&d);
+                    let target = edge_rotation(&vq[va], &vq[vb]).transform_vector(&d);
                     let r = target - (a[va] - a[vb]);
                     let (bs, cs) = self.edge_diff.row(e);
                     for (&j, &c) in bs.iter().zip(cs) {
@@ -371,7 +377,7 @@ impl PoissonTranslation {
                 }
             }
         }
-        self.llt.solve_in_place(rhs.as_mut());
+        self.llt.solve_in_place_with_conj(faer::Conj::No, rhs.as_mut());
         Ok((0..nb).map(|j| Vector3::new(rhs[(j, 0)], rhs[(j, 1)], rhs[(j, 2)])).collect())
     }
 
@@ -380,34 +386,50 @@ impl PoissonTranslation {
         &self.edges
     }
 
-    /// `R̃_e` of every edge (#E) for bone rotations `rotations` (#B).
+    /// `R̃_e` of every edge (#E) for bone rotations `rotations` (#B), as [`Self::solve`] uses it.
     pub fn edge_rotations(&self, rotations: &[Matrix3<f64>]) -> Vec<UnitQuaternion<f64>> {
-        let quats: Vec<Quaternion<f64>> = rotations
-            .iter()
-            .map(|r| UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(*r)).into_inner())
+        let quats = unit_quaternions(rotations);
+        let vq: Vec<Quaternion<f64>> = (0..self.rest.len())
+            .into_par_iter()
+            .with_min_len(4096)
+            .map(|v| {
+                let (bs, ws) = self.weights.row(v);
+                blend_row(bs, ws, &quats)
+            })
             .collect();
-        (0..self.edges.len()).into_par_iter().with_min_len(4096).map(|e| self.edge_rotation(e, &quats)).collect()
+        self.edges.par_iter().with_min_len(4096).map(|&[a, b]| edge_rotation(&vq[a], &vq[b])).collect()
     }
+}
 
-    /// `R̃_e`: the normalised, sign-aligned quaternion blend of the bone rotations with the
-    /// edge-midpoint weights; identity for an edge that no bone influences.
-    fn edge_rotation(&self, e: usize, quats: &[Quaternion<f64>]) -> UnitQuaternion<f64> {
-        let (bs, ws) = self.edge_blend.row(e);
-        let Some(anchor) = (0..bs.len()).max_by(|&p, &q| ws[p].total_cmp(&ws[q]).then(q.cmp(&p))) else {
-            return UnitQuaternion::identity();
-        };
-        let reference = quats[bs[anchor]];
-        let mut sum = Quaternion::new(0.0, 0.0, 0.0, 0.0);
-        for (&j, &x) in bs.iter().zip(ws) {
-            let q = quats[j];
-            sum += if q.coords.dot(&reference.coords) < 0.0 { q * -x } else { q * x };
-        }
-        let norm = sum.norm();
-        if norm > 0.0 {
-            UnitQuaternion::new_unchecked(sum / norm)
-        } else {
-            UnitQuaternion::identity()
-        }
+fn unit_quaternions(rotations: &[Matrix3<f64>]) -> Vec<Quaternion<f64>> {
+    rotations.iter().map(|r| UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(*r)).into_inner()).collect()
+}
+
+/// `Σ_j w_j q_j` over one vertex's bones, each `q_j` sign-aligned to the largest-weight
+/// bone's; zero for a vertex no bone influences.
+fn blend_row(bones: &[usize], weights: &[f64], quats: &[Quaternion<f64>]) -> Quaternion<f64> {
+    let Some(anchor) = (0..bones.len()).max_by(|&p, &q| weights[p].total_cmp(&weights[q]).then(q.cmp(&p))) else {
+        return Quaternion::new(0.0, 0.0, 0.0, 0.0);
+    };
+    let reference = quats[bones[anchor]];
+    let mut sum = Quaternion::new(0.0, 0.0, 0.0, 0.0);
+    for (&j, &x) in bones.iter().zip(weights) {
+        let q = quats[j];
+        sum += if q.coords.dot(&reference.coords) < 0.0 { q * -x } else { q * x };
+    }
+    sum
+}
+
+/// `R̃_e`: the normalised, sign-aligned sum of the edge's two vertex blends — the quaternion
+/// blend with the midpoint weights `½(w_a + w_b)`, computed per vertex once instead of per
+/// edge; identity for an edge that no bone influences.
+fn edge_rotation(qa: &Quaternion<f64>, qb: &Quaternion<f64>) -> UnitQuaternion<f64> {
+    let sum = if qa.coords.dot(&qb.coords) < 0.0 { qa - qb } else { qa + qb };
+    let norm = sum.norm();
+    if norm > 0.0 {
+        UnitQuaternion::new_unchecked(sum / norm)
+    } else {
+        UnitQuaternion::identity()
     }
 }
 
