@@ -22,9 +22,9 @@ __all__ = ["Model", "METHODS", "DEFAULT_METHOD"]
 
 #: Every method name `Model.fit` accepts: the paper's, its ablations and two baselines.
 METHODS: tuple[str, ...] = tuple(_core.METHODS)
-#: The best method on our data sets (see the README's table): the paper's local method
-#: with stretch-aware edges in the translation solve.
-DEFAULT_METHOD = "local-stretch"
+#: The best method on our data sets (see the README's table): bone rotations local in
+#: geometry space (§6.1.1) with stretch-aware edges in the translation solve.
+DEFAULT_METHOD = "geometry-stretch"
 
 
 class Model:

@@ -38,6 +38,8 @@ pub enum Method {
     /// Ours: `Local` with stretch-aware edges in the translation solve
     /// ([`crate::edge_stretch`]), so skin that stretches no longer makes the bones drift.
     LocalStretch,
+    /// Ours: `GeometryLocal` with stretch-aware edges.
+    GeometryStretch,
     /// Baseline: linear ridge regression from the control vector to vertex positions.
     Ridge,
     /// Baseline: Gaussian RBF pose-space interpolation of vertex positions.
@@ -45,7 +47,7 @@ pub enum Method {
 }
 
 impl Method {
-    pub const ALL: [Method; 7] = [Method::LocalStretch, Method::Local, Method::Global, Method::GeometryLocal, Method::PoseLocal, Method::Ridge, Method::Rbf];
+    pub const ALL: [Method; 8] = [Method::GeometryStretch, Method::LocalStretch, Method::Local, Method::Global, Method::GeometryLocal, Method::PoseLocal, Method::Ridge, Method::Rbf];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -54,6 +56,7 @@ impl Method {
             Method::GeometryLocal => "geometry-local",
             Method::PoseLocal => "pose-local",
             Method::LocalStretch => "local-stretch",
+            Method::GeometryStretch => "geometry-stretch",
             Method::Ridge => "ridge",
             Method::Rbf => "rbf",
         }
@@ -71,7 +74,7 @@ impl Method {
     }
 
     fn geometry_local(self) -> bool {
-        matches!(self, Method::Local | Method::GeometryLocal | Method::LocalStretch)
+        matches!(self, Method::Local | Method::GeometryLocal | Method::LocalStretch | Method::GeometryStretch)
     }
 
     fn pose_local(self) -> bool {
@@ -79,7 +82,7 @@ impl Method {
     }
 
     fn stretch(self) -> bool {
-        matches!(self, Method::LocalStretch)
+        matches!(self, Method::LocalStretch | Method::GeometryStretch)
     }
 }
 
@@ -177,7 +180,7 @@ struct BoneRig {
     lbs_errors: Vec<f64>,
     /// Rebuilt from `rest`, the edges, `weights`, `controls` and `beta` when loaded.
     poisson: PoissonTranslation,
-    /// Stretch-aware edge targets (`LocalStretch` only).
+    /// Stretch-aware edge targets (the `*-stretch` methods only).
     stretch: Option<EdgeStretch>,
     /// Bones sharing one control set also share their neighbouring poses and the kernel
     /// step of every local model; derived from `bones` (see [`kernel_groups`]).
