@@ -58,14 +58,19 @@ def _random_rotation(seed):
 # ---------------------------------------------------------------------------- training poses
 
 
+def test_stretch_aware_method_beats_the_paper_on_training_poses(models, examples, aligned):
+    ours = _rms(models(DEFAULT_METHOD).synthesize(aligned[:, examples.controls]), aligned, aligned[0])
+    paper = _rms(models("local").synthesize(aligned[:, examples.controls]), aligned, aligned[0])
+    assert ours.mean() < 0.5 * paper.mean(), (ours, paper)
+
+
 def test_default_method_reproduces_every_training_pose(models, examples, aligned):
     model = models(DEFAULT_METHOD)
     err = _rms(model.synthesize(aligned[:, examples.controls]), aligned, aligned[0])
-    # The reference is reproduced almost exactly; the others within 2.5 % of the hand's length
-    # (the LBS fit itself is within 0.2 %; the rest is the rotation regression and the
-    # Poisson solve, which are smooth in the controls).
-    assert err[0] < 1e-3, err
-    assert err.max() < 0.025, err
+    # Every training pose within 0.5 % of the hand's length: the LBS fit itself is within
+    # 0.2 %, and the stretch-aware translation solve adds little (the paper's solve drifts
+    # by several times that; see test_stretch_aware_method_beats_the_paper_on_training_poses).
+    assert err.max() < 0.005, err
 
 
 @pytest.mark.parametrize("method", BASELINES)
