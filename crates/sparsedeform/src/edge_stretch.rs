@@ -59,6 +59,16 @@ impl EdgeStretch {
         Ok(Self { blend, rest, delta })
     }
 
+    /// #E.
+    pub fn n_edges(&self) -> usize {
+        self.rest.len()
+    }
+
+    /// The control vector's dimension, 3K.
+    pub fn input_dim(&self) -> usize {
+        self.blend.input_dim()
+    }
+
     /// The predicted rest-frame edges `s_e(c)`, #E, for the full control vector `x` (3K).
     pub fn predict(&self, x: &[f64]) -> Vec<Vector3<f64>> {
         let beta = self.blend.predict(x);
@@ -74,6 +84,33 @@ impl EdgeStretch {
                 s
             })
             .collect()
+    }
+
+    /// [`Self::predict`] written to `out` (#E); allocates only the #F coefficients.
+    ///
+    /// Panics when `x` (3K) or `out` has the wrong length (a caller bug).
+    #[track_caller]
+    pub fn predict_into(&self, x: &[f64], out: &mut [Vector3<f64>]) {
+        assert_eq!(out.len(), self.rest.len(), "edge stretch output has the wrong length");
+        let beta = self.coefficients(x);
+        out.par_iter_mut().with_min_len(4096).enumerate().for_each(|(e, s)| *s = self.edge(e, &beta));
+    }
+
+    /// `β(c)`, #F, for the full control vector `x` (3K).
+    #[track_caller]
+    pub(crate) fn coefficients(&self, x: &[f64]) -> Vec<f64> {
+        self.blend.predict(x)
+    }
+
+    /// `s_e = d_e + Σ_l β_l (s_e^l − d_e)` for the coefficients `beta` (#F).
+    #[inline]
+    pub(crate) fn edge(&self, e: usize, beta: &[f64]) -> Vector3<f64> {
+        let ne = self.rest.len();
+        let mut s = self.rest[e];
+        for (l, &b) in beta.iter().enumerate() {
+            s += b * self.delta[l * ne + e];
+        }
+        s
     }
 
     pub(crate) fn write(&self, w: &mut Writer) {

@@ -361,8 +361,10 @@ impl Model {
                 let t0 = Instant::now();
                 let (rotations, prior) = rig.predict(c, self.kp, self.method.pose_local());
                 let t1 = Instant::now();
-                let edges = rig.stretch.as_ref().map(|s| s.predict(&c.iter().flatten().copied().collect::<Vec<_>>()));
-                let translations = rig.poisson.solve(&rotations, c, prior.as_deref(), edges.as_deref())?;
+                let translations = match &rig.stretch {
+                    Some(s) => rig.poisson.solve_stretched(&rotations, c, prior.as_deref(), s, &c.iter().flatten().copied().collect::<Vec<_>>())?,
+                    None => rig.poisson.solve(&rotations, c, prior.as_deref(), None)?,
+                };
                 let t2 = Instant::now();
                 let transforms: Vec<RigidTransform> = rotations
                     .iter()

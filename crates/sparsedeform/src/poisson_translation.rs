@@ -41,39 +41,89 @@
 //! right-hand side (parallel over fixed edge chunks, summed in a fixed order: deterministic),
 //! and one sparse triangular solve pair with 3 right-hand sides, `O(nnz(L))`.
 
+use crate::edge_stretch::EdgeStretch;
 use crate::{Error, Result, Vec3};
-use faer::linalg::solvers::SolveCore;
-use faer::sparse::linalg::solvers::{Llt as SparseLlt, SymbolicLlt};
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::sparse::linalg::cholesky::{factorize_symbolic_cholesky, LltRef, SymbolicCholesky};
 use faer::sparse::{SparseColMat, Triplet};
-use faer::{Mat, Side};
+use faer::{Mat, Par, Side};
 use nalgebra::{Matrix3, Quaternion, Rotation3, UnitQuaternion, Vector3};
 use rayon::prelude::*;
+use std::sync::Mutex;
 
-/// Edges per parallel chunk of the right-hand side; fixed so that sums are reproducible.
-const EDGE_CHUNK: usize = 8192;
+/// Edges (or vertices) per parallel work item; fixed so that the work split is reproducible
+/// (every sum below is a gather in a fixed order, so results do not depend on it anyway).
+const EDGE_CHUNK: usize = 4096;
 
 /// A sparse row of `(bone, coefficient)` pairs in compressed form.
 #[derive(Debug, Clone, Default)]
 struct SparseRows {
     /// Row `r` is `bone[offsets[r]..offsets[r + 1]]`, `value[..]`.
     offsets: Vec<usize>,
-    bone: Vec<usize>,
+    bone: Vec<u32>,
     value: Vec<f64>,
 }
 
 impl SparseRows {
-    fn row(&self, r: usize) -> (&[usize], &[f64]) {
+    #[inline]
+    fn row(&self, r: usize) -> (&[u32], &[f64]) {
         let (s, e) = (self.offsets[r], self.offsets[r + 1]);
         (&self.bone[s..e], &self.value[s..e])
     }
 
     fn push(&mut self, entries: &[(usize, f64)]) {
         for &(b, v) in entries {
-            self.bone.push(b);
+            self.bone.push(b as u32);
             self.value.push(v);
         }
         self.offsets.push(self.bone.len());
     }
+
+    /// The transpose, `n_cols` rows (columns of `self` become rows, entries in row order).
+    fn transpose(&self, n_cols: usize) -> SparseRows {
+        let mut offsets = vec![0usize; n_cols + 1];
+        for &b in &self.bone {
+            offsets[b as usize + 1] += 1;
+        }
+        for j in 0..n_cols {
+            offsets[j + 1] += offsets[j];
+        }
+        let mut next = offsets.clone();
+        let (mut bone, mut value) = (vec![0u32; self.bone.len()], vec![0.0; self.bone.len()]);
+        for r in 0..self.offsets.len() - 1 {
+            let (bs, vs) = self.row(r);
+            for (&b, &v) in bs.iter().zip(vs) {
+                let at = &mut next[b as usize];
+                bone[*at] = r as u32;
+                value[*at] = v;
+                *at += 1;
+            }
+        }
+        SparseRows { offsets, bone, value }
+    }
+}
+
+/// Per-vertex quantities of one frame, one cache line per vertex: the edge pass reads both
+/// for both ends of every edge.
+#[derive(Debug, Clone, Copy, Default)]
+#[repr(C, align(64))]
+struct VertexFrame {
+    /// Blended (unnormalised) quaternion, `[w, i, j, k]`.
+    q: [f64; 4],
+    /// `a_v = Σ_j w_vj R_j v^r`.
+    a: [f64; 3],
+}
+
+/// Per-frame buffers, kept between solves: fresh multi-megabyte vectors cost a page fault
+/// per 4 KiB on first touch, as much as the arithmetic that fills them.
+#[derive(Default)]
+struct Scratch {
+    /// Per vertex, #V.
+    frame: Vec<VertexFrame>,
+    /// `r_e`, #E.
+    residual: Vec<[f64; 3]>,
+    /// `g_v`, #V.
+    g: Vec<[f64; 3]>,
 }
 
 /// The factorised translation solve for one rig and control layout.
@@ -82,12 +132,24 @@ pub struct PoissonTranslation {
     n_bones: usize,
     /// Rest positions, `#V`.
     rest: Vec<Vector3<f64>>,
-    /// LBS weights, one sparse row per vertex (`#V` rows).
+    /// LBS weights, one sparse row per vertex (`#V` rows, sorted by bone, no zeros).
     weights: SparseRows,
+    /// The bone of each vertex's largest weight (the sign reference of its quaternion
+    /// blend), `#V`; `u32::MAX` for a vertex no bone influences.
+    anchor: Vec<u32>,
+    /// `weights` transposed: per bone its `(vertex, weight)` pairs (`#B` rows).
+    bone_vertices: SparseRows,
     /// Rest edges `(a, b)`, `#E`.
     edges: Vec<[usize; 2]>,
-    /// `w_a − w_b` per edge, merged by bone (`#E` rows).
-    edge_diff: SparseRows,
+    /// The same edges, compact, for the per-frame pass.
+    edge_ends: Vec<[u32; 2]>,
+    /// Rest edge vectors `d_e = a^r − b^r`, `#E`.
+    rest_edges: Vec<[f64; 3]>,
+    /// Signed vertex–edge incidence: vertex `v`'s edges are
+    /// `incidence[incidence_offsets[v]..incidence_offsets[v + 1]]`, `e` where `v = a`
+    /// and `e | INCOMING` where `v = b`.
+    incidence_offsets: Vec<usize>,
+    incidence: Vec<u32>,
     /// Control vertex indices, `#K`.
     controls: Vec<usize>,
     /// `β`, as given.
@@ -96,9 +158,17 @@ pub struct PoissonTranslation {
     control_weight: f64,
     /// `γ·s`: the weight of the translation prior (0: none), `s` the mean diagonal of `N`.
     prior_scale: f64,
-    /// Cholesky factor of `N`.
-    llt: SparseLlt<usize, f64>,
+    /// Cholesky factor of `N`: its pattern and values (low-level faer, so that the
+    /// per-frame solve can run sequentially: for a few thousand bones and 3 right-hand
+    /// sides, parallel triangular solves cost several times the arithmetic).
+    llt_symbolic: SymbolicCholesky<usize>,
+    llt_values: Vec<f64>,
+    /// Reused by [`Self::solve`]; a concurrent solve that finds it taken allocates its own.
+    scratch: Mutex<Scratch>,
 }
+
+/// Marks an incidence entry whose vertex is the edge's second end `b` (sign −1).
+const INCOMING: u32 = 1 << 31;
 
 impl PoissonTranslation {
     /// Builds and factorises the normal matrix.
@@ -136,6 +206,13 @@ impl PoissonTranslation {
         if n_bones == 0 {
             return Err(Error::InvalidInput("the translation solve needs at least one bone".into()));
         }
+        // The per-frame pass stores bone, vertex and edge indices in 32 bits (edges: 31).
+        if n_bones >= u32::MAX as usize || nv >= u32::MAX as usize || edges.len() >= INCOMING as usize {
+            return Err(Error::InvalidInput(format!(
+                "the translation solve supports fewer than 2³¹ edges and 2³² vertices or bones, got {} edges, {nv} vertices, {n_bones} bones",
+                edges.len()
+            )));
+        }
         if !(beta > 0.0 && beta.is_finite()) {
             return Err(Error::InvalidInput(format!("the control weight β must be positive and finite, got {beta}")));
         }
@@ -167,34 +244,38 @@ impl PoissonTranslation {
             merge(&mut buf);
             w.push(&buf);
         }
+        // Ties go to the lowest bone, as in `crate::quaternion::blend`.
+        let anchor: Vec<u32> = (0..nv)
+            .map(|v| {
+                let (bs, ws) = w.row(v);
+                (0..bs.len()).max_by(|&p, &q| ws[p].total_cmp(&ws[q]).then(q.cmp(&p))).map_or(u32::MAX, |p| bs[p])
+            })
+            .collect();
 
-        let mut edge_diff = SparseRows { offsets: vec![0], ..Default::default() };
+        // N, lower triangle only (rows are sorted by bone, so p ≥ q means bone_p ≥ bone_q).
+        let mut n = Mat::<f64>::zeros(n_bones, n_bones);
+        let mut add_outer = |row: &[(usize, f64)], scale: f64| {
+            for p in 0..row.len() {
+                for q in 0..=p {
+                    n[(row[p].0, row[q].0)] += scale * row[p].1 * row[q].1;
+                }
+            }
+        };
+        // Each edge's row of `w_a − w_b`, merged by bone.
         for &[a, b] in edges {
             let (ba, va) = w.row(a);
             let (bb, vb) = w.row(b);
             buf.clear();
-            buf.extend(ba.iter().zip(va).map(|(&j, &x)| (j, x)));
-            buf.extend(bb.iter().zip(vb).map(|(&j, &x)| (j, -x)));
+            buf.extend(ba.iter().zip(va).map(|(&j, &x)| (j as usize, x)));
+            buf.extend(bb.iter().zip(vb).map(|(&j, &x)| (j as usize, -x)));
             merge(&mut buf);
-            edge_diff.push(&buf);
-        }
-
-        // N, lower triangle only (rows are sorted by bone, so p ≥ q means bone_p ≥ bone_q).
-        let mut n = Mat::<f64>::zeros(n_bones, n_bones);
-        let mut add_outer = |bones: &[usize], vals: &[f64], scale: f64| {
-            for p in 0..bones.len() {
-                for q in 0..=p {
-                    n[(bones[p], bones[q])] += scale * vals[p] * vals[q];
-                }
-            }
-        };
-        for e in 0..edges.len() {
-            let (bs, vs) = edge_diff.row(e);
-            add_outer(bs, vs, 1.0);
+            add_outer(&buf, 1.0);
         }
         for &k in controls {
             let (bs, vs) = w.row(k);
-            add_outer(bs, vs, control_weight);
+            buf.clear();
+            buf.extend(bs.iter().zip(vs).map(|(&j, &x)| (j as usize, x)));
+            add_outer(&buf, control_weight);
         }
         let diag: Vec<f64> = (0..n_bones).map(|j| n[(j, j)]).collect();
         let max_diag = diag.iter().cloned().fold(0.0, f64::max);
@@ -228,10 +309,18 @@ impl PoissonTranslation {
             SparseColMat::try_new_from_triplets(n_bones, n_bones, &trip)
                 .map_err(|e| Error::Numerical(format!("translation normal matrix assembly: {e:?}")))
         };
-        let factor = |m: &SparseColMat<usize, f64>| -> Result<std::result::Result<SparseLlt<usize, f64>, String>> {
-            let symbolic = SymbolicLlt::try_new(m.symbolic(), Side::Lower)
+        type Factor = (SymbolicCholesky<usize>, Vec<f64>);
+        let factor = |m: &SparseColMat<usize, f64>| -> Result<std::result::Result<Factor, String>> {
+            let symbolic = factorize_symbolic_cholesky(m.symbolic(), Side::Lower, Default::default(), Default::default())
                 .map_err(|e| Error::Numerical(format!("symbolic Cholesky of the translation normal matrix: {e:?}")))?;
-            Ok(SparseLlt::try_new_with_symbolic(symbolic, m.as_ref(), Side::Lower).map_err(|e| format!("{e:?}")))
+            let mut values = vec![0.0; symbolic.len_val()];
+            let par = faer::get_global_parallelism();
+            let mut buf = MemBuffer::new(symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default()));
+            let info = symbolic
+                .factorize_numeric_llt(&mut values, m.as_ref(), Side::Lower, Default::default(), par, MemStack::new(&mut buf), Default::default())
+                .map(|_| ())
+                .map_err(|e| format!("{e:?}"));
+            Ok(info.map(|()| (symbolic, values)))
         };
         let mut llt = factor(&sparse(0.0)?)?;
         for eps in [1e-12, 1e-9, 1e-6] {
@@ -240,18 +329,43 @@ impl PoissonTranslation {
             }
             llt = factor(&sparse(eps * mean_diag)?)?;
         }
-        let llt = llt.map_err(|e| Error::Numerical(format!("Cholesky of the translation normal matrix: {e}")))?;
+        let (llt_symbolic, llt_values) = llt.map_err(|e| Error::Numerical(format!("Cholesky of the translation normal matrix: {e}")))?;
+
+        let rest: Vec<Vector3<f64>> = rest.iter().map(|&q| Vector3::from(q)).collect();
+        let mut incidence_offsets = vec![0usize; nv + 1];
+        for &[a, b] in edges {
+            incidence_offsets[a + 1] += 1;
+            incidence_offsets[b + 1] += 1;
+        }
+        for v in 0..nv {
+            incidence_offsets[v + 1] += incidence_offsets[v];
+        }
+        let mut next = incidence_offsets.clone();
+        let mut incidence = vec![0u32; incidence_offsets[nv]];
+        for (e, &[a, b]) in edges.iter().enumerate() {
+            incidence[next[a]] = e as u32;
+            next[a] += 1;
+            incidence[next[b]] = e as u32 | INCOMING;
+            next[b] += 1;
+        }
         Ok(Self {
             n_bones,
-            rest: rest.iter().map(|&q| Vector3::from(q)).collect(),
+            bone_vertices: w.transpose(n_bones),
+            anchor,
             weights: w,
             edges: edges.to_vec(),
-            edge_diff,
+            edge_ends: edges.iter().map(|&[a, b]| [a as u32, b as u32]).collect(),
+            rest_edges: edges.iter().map(|&[a, b]| (rest[a] - rest[b]).into()).collect(),
+            rest,
+            incidence_offsets,
+            incidence,
             controls: controls.to_vec(),
             beta,
             control_weight,
             prior_scale,
-            llt,
+            llt_symbolic,
+            llt_values,
+            scratch: Mutex::new(Scratch::default()),
         })
     }
 
@@ -283,6 +397,8 @@ impl PoissonTranslation {
     /// `rest_edges`: replaces the rest edge vectors `d_e = a^r − b^r` (#E, in the order of
     /// the edges given to [`PoissonTranslation::new`]) by other rest-frame edge vectors, e.g.
     /// predicted stretched edges; `R̃_e` still rotates them. `None`: the rest edges.
+    /// [`Self::solve_stretched`] does the same for an [`EdgeStretch`] model without
+    /// materialising its `#E` edges.
     pub fn solve(
         &self,
         rotations: &[Matrix3<f64>],
@@ -290,11 +406,47 @@ impl PoissonTranslation {
         prior: Option<&[Vector3<f64>]>,
         rest_edges: Option<&[Vector3<f64>]>,
     ) -> Result<Vec<Vector3<f64>>> {
-        if let Some(d) = rest_edges {
-            if d.len() != self.edges.len() {
-                return Err(Error::ShapeMismatch { what: "rest edge vectors", expected: self.edges.len(), got: d.len() });
+        match rest_edges {
+            Some(d) => {
+                if d.len() != self.edges.len() {
+                    return Err(Error::ShapeMismatch { what: "rest edge vectors", expected: self.edges.len(), got: d.len() });
+                }
+                self.solve_with(rotations, controls_pos, prior, |e| d[e])
             }
+            None => self.solve_with(rotations, controls_pos, prior, |e| Vector3::from(self.rest_edges[e])),
         }
+    }
+
+    /// [`Self::solve`] with the rest-frame edges `s_e(c)` that `stretch` predicts for the
+    /// full control vector `x` (3K), i.e. `solve(…, Some(&stretch.predict(x)))` up to
+    /// rounding, fused: each `s_e` is blended where it is used, so no `#E` vector is
+    /// allocated, written and read back.
+    pub fn solve_stretched(
+        &self,
+        rotations: &[Matrix3<f64>],
+        controls_pos: &[Vec3],
+        prior: Option<&[Vector3<f64>]>,
+        stretch: &EdgeStretch,
+        x: &[f64],
+    ) -> Result<Vec<Vector3<f64>>> {
+        if stretch.n_edges() != self.edges.len() {
+            return Err(Error::ShapeMismatch { what: "edge stretch model edges", expected: self.edges.len(), got: stretch.n_edges() });
+        }
+        if x.len() != stretch.input_dim() {
+            return Err(Error::ShapeMismatch { what: "edge stretch control vector", expected: stretch.input_dim(), got: x.len() });
+        }
+        let beta = stretch.coefficients(x);
+        self.solve_with(rotations, controls_pos, prior, |e| stretch.edge(e, &beta))
+    }
+
+    /// The solve, with `target(e)` the rest-frame vector that `R̃_e` rotates for edge `e`.
+    fn solve_with(
+        &self,
+        rotations: &[Matrix3<f64>],
+        controls_pos: &[Vec3],
+        prior: Option<&[Vector3<f64>]>,
+        target: impl Fn(usize) -> Vector3<f64> + Sync,
+    ) -> Result<Vec<Vector3<f64>>> {
         match (prior, self.prior_scale > 0.0) {
             (Some(p), true) if p.len() != self.n_bones => {
                 return Err(Error::ShapeMismatch { what: "translation prior", expected: self.n_bones, got: p.len() })
@@ -317,59 +469,66 @@ impl PoissonTranslation {
         }
         crate::mesh::validate_points("control position", controls_pos)?;
         let nb = self.n_bones;
-        let quats = unit_quaternions(rotations);
-        // a_v = Σ_j w_vj R_j v^r, and the vertex's blended (unnormalised) quaternion.
-        let (a, vq): (Vec<Vector3<f64>>, Vec<Quaternion<f64>>) = (0..self.rest.len())
-            .into_par_iter()
-            .with_min_len(4096)
-            .map(|v| {
-                let (bs, ws) = self.weights.row(v);
-                let mut m = Matrix3::zeros();
-                for (&j, &x) in bs.iter().zip(ws) {
-                    m += rotations[j] * x;
-                }
-                (m * self.rest[v], blend_row(bs, ws, &quats))
-            })
-            .unzip();
+        let mut own = Scratch::default();
+        let mut guard = self.scratch.try_lock().ok();
+        let scratch = guard.as_deref_mut().unwrap_or(&mut own);
+        let Scratch { frame, residual, g } = scratch;
+        self.vertex_frame(rotations, true, frame);
+        let frame = &frame[..];
 
-        // Right-hand side, #B × 3, from fixed edge chunks summed in order.
-        let partials: Vec<Vec<f64>> = (0..self.edges.len().div_ceil(EDGE_CHUNK))
-            .into_par_iter()
-            .map(|chunk| {
-                let mut b = vec![0.0; 3 * nb];
-                let end = ((chunk + 1) * EDGE_CHUNK).min(self.edges.len());
-                for e in chunk * EDGE_CHUNK..end {
-                    let [va, vb] = self.edges[e];
-                    let d = rest_edges.map_or_else(|| self.rest[va] - self.rest[vb], |d| d[e]);
-                    let target = edge_rotation(&vq[va], &vq[vb]).transform_vector(&d);
-                    let r = target - (a[va] - a[vb]);
-                    let (bs, cs) = self.edge_diff.row(e);
-                    for (&j, &c) in bs.iter().zip(cs) {
-                        b[3 * j] += c * r.x;
-                        b[3 * j + 1] += c * r.y;
-                        b[3 * j + 2] += c * r.z;
+        // The right-hand side Σ_e (w_a − w_b) r_e + β′ Σ_k w_k (c_k − a_k), with the edge
+        // residual r_e = R̃_e s_e − (a_a − a_b), regrouped by vertex: Σ_v w_v g_v with
+        // g_v = Σ_{e = (v, ·)} r_e − Σ_{e = (·, v)} r_e (+ β′ (c_v − a_v) at controls).
+        // Three gathers (edges, vertices, bones) instead of scattering every edge's
+        // `w_a − w_b` row into per-thread #B × 3 partial sums.
+        residual.resize(self.edges.len(), [0.0; 3]);
+        residual.par_chunks_mut(EDGE_CHUNK).enumerate().for_each(|(chunk, out)| {
+            let first = chunk * EDGE_CHUNK;
+            for (i, r) in out.iter_mut().enumerate() {
+                let e = first + i;
+                let [a, b] = self.edge_ends[e];
+                let (fa, fb) = (&frame[a as usize], &frame[b as usize]);
+                let t = rotate_by_sum(&fa.q, &fb.q, &target(e));
+                *r = [t.x - (fa.a[0] - fb.a[0]), t.y - (fa.a[1] - fb.a[1]), t.z - (fa.a[2] - fb.a[2])];
+            }
+        });
+        let residual = &residual[..];
+        g.resize(self.rest.len(), [0.0; 3]);
+        g.par_chunks_mut(EDGE_CHUNK).enumerate().for_each(|(chunk, out)| {
+            let first = chunk * EDGE_CHUNK;
+            for (i, gv) in out.iter_mut().enumerate() {
+                let v = first + i;
+                let mut s = [0.0; 3];
+                for &e in &self.incidence[self.incidence_offsets[v]..self.incidence_offsets[v + 1]] {
+                    let r = &residual[(e & !INCOMING) as usize];
+                    if e & INCOMING == 0 {
+                        s = [s[0] + r[0], s[1] + r[1], s[2] + r[2]];
+                    } else {
+                        s = [s[0] - r[0], s[1] - r[1], s[2] - r[2]];
                     }
                 }
-                b
+                *gv = s;
+            }
+        });
+        for (&k, c) in self.controls.iter().zip(controls_pos) {
+            for d in 0..3 {
+                g[k][d] += (c[d] - frame[k].a[d]) * self.control_weight;
+            }
+        }
+        let rhs_rows: Vec<[f64; 3]> = (0..nb)
+            .into_par_iter()
+            .with_min_len(64)
+            .map(|j| {
+                let (vs, ws) = self.bone_vertices.row(j);
+                let mut s = [0.0; 3];
+                for (&v, &x) in vs.iter().zip(ws) {
+                    let gv = &g[v as usize];
+                    s = [s[0] + x * gv[0], s[1] + x * gv[1], s[2] + x * gv[2]];
+                }
+                s
             })
             .collect();
-        let mut rhs = Mat::<f64>::zeros(nb, 3);
-        for part in &partials {
-            for j in 0..nb {
-                for c in 0..3 {
-                    rhs[(j, c)] += part[3 * j + c];
-                }
-            }
-        }
-        for (&k, c) in self.controls.iter().zip(controls_pos) {
-            let r = (Vector3::from(*c) - a[k]) * self.control_weight;
-            let (bs, ws) = self.weights.row(k);
-            for (&j, &x) in bs.iter().zip(ws) {
-                for d in 0..3 {
-                    rhs[(j, d)] += x * r[d];
-                }
-            }
-        }
+        let mut rhs = Mat::<f64>::from_fn(nb, 3, |j, c| rhs_rows[j][c]);
         if let Some(p) = prior {
             for (j, t) in p.iter().enumerate() {
                 for d in 0..3 {
@@ -377,8 +536,45 @@ impl PoissonTranslation {
                 }
             }
         }
-        self.llt.solve_in_place_with_conj(faer::Conj::No, rhs.as_mut());
+        let mut buf = MemBuffer::new(self.llt_symbolic.solve_in_place_scratch::<f64>(3, Par::Seq));
+        LltRef::new(&self.llt_symbolic, &self.llt_values).solve_in_place_with_conj(faer::Conj::No, rhs.as_mut(), Par::Seq, MemStack::new(&mut buf));
         Ok((0..nb).map(|j| Vector3::new(rhs[(j, 0)], rhs[(j, 1)], rhs[(j, 2)])).collect())
+    }
+
+    /// Per vertex its blended quaternion and, with `skinned`, `a_v` (else zero).
+    fn vertex_frame(&self, rotations: &[Matrix3<f64>], skinned: bool, frame: &mut Vec<VertexFrame>) {
+        let quats = unit_quaternions(rotations);
+        frame.resize(self.rest.len(), VertexFrame::default());
+        frame.par_chunks_mut(EDGE_CHUNK).enumerate().for_each(|(chunk, out)| {
+            let first = chunk * EDGE_CHUNK;
+            for (i, f) in out.iter_mut().enumerate() {
+                let v = first + i;
+                let (bs, ws) = self.weights.row(v);
+                let anchor = self.anchor[v];
+                if anchor == u32::MAX {
+                    *f = VertexFrame::default();
+                    continue;
+                }
+                let reference = quats[anchor as usize];
+                let p = self.rest[v];
+                let (mut q, mut a) = ([0.0; 4], [0.0; 3]);
+                for (&j, &x) in bs.iter().zip(ws) {
+                    let qj = &quats[j as usize];
+                    let dot = qj[0] * reference[0] + qj[1] * reference[1] + qj[2] * reference[2] + qj[3] * reference[3];
+                    let xs = if dot < 0.0 { -x } else { x };
+                    for c in 0..4 {
+                        q[c] += xs * qj[c];
+                    }
+                    if skinned {
+                        let rp = rotations[j as usize] * p;
+                        for c in 0..3 {
+                            a[c] += x * rp[c];
+                        }
+                    }
+                }
+                *f = VertexFrame { q, a };
+            }
+        });
     }
 
     /// The rest edges `(a, b)`, #E, in the order `solve`'s `rest_edges` uses.
@@ -388,49 +584,57 @@ impl PoissonTranslation {
 
     /// `R̃_e` of every edge (#E) for bone rotations `rotations` (#B), as [`Self::solve`] uses it.
     pub fn edge_rotations(&self, rotations: &[Matrix3<f64>]) -> Vec<UnitQuaternion<f64>> {
-        let quats = unit_quaternions(rotations);
-        let vq: Vec<Quaternion<f64>> = (0..self.rest.len())
-            .into_par_iter()
-            .with_min_len(4096)
-            .map(|v| {
-                let (bs, ws) = self.weights.row(v);
-                blend_row(bs, ws, &quats)
+        let mut frame = Vec::new();
+        self.vertex_frame(rotations, false, &mut frame);
+        self.edge_ends
+            .par_iter()
+            .with_min_len(EDGE_CHUNK)
+            .map(|&[a, b]| {
+                let sum = aligned_sum(&frame[a as usize].q, &frame[b as usize].q);
+                let norm = sum.iter().map(|x| x * x).sum::<f64>().sqrt();
+                if norm > 0.0 {
+                    UnitQuaternion::new_unchecked(Quaternion::new(sum[0] / norm, sum[1] / norm, sum[2] / norm, sum[3] / norm))
+                } else {
+                    UnitQuaternion::identity()
+                }
             })
-            .collect();
-        self.edges.par_iter().with_min_len(4096).map(|&[a, b]| edge_rotation(&vq[a], &vq[b])).collect()
+            .collect()
     }
 }
 
-fn unit_quaternions(rotations: &[Matrix3<f64>]) -> Vec<Quaternion<f64>> {
-    rotations.iter().map(|r| UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(*r)).into_inner()).collect()
+/// `[w, i, j, k]` of each rotation's unit quaternion.
+fn unit_quaternions(rotations: &[Matrix3<f64>]) -> Vec<[f64; 4]> {
+    rotations
+        .iter()
+        .map(|r| {
+            let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(*r));
+            [q.w, q.i, q.j, q.k]
+        })
+        .collect()
 }
 
-/// `Σ_j w_j q_j` over one vertex's bones, each `q_j` sign-aligned to the largest-weight
-/// bone's; zero for a vertex no bone influences.
-fn blend_row(bones: &[usize], weights: &[f64], quats: &[Quaternion<f64>]) -> Quaternion<f64> {
-    let Some(anchor) = (0..bones.len()).max_by(|&p, &q| weights[p].total_cmp(&weights[q]).then(q.cmp(&p))) else {
-        return Quaternion::new(0.0, 0.0, 0.0, 0.0);
-    };
-    let reference = quats[bones[anchor]];
-    let mut sum = Quaternion::new(0.0, 0.0, 0.0, 0.0);
-    for (&j, &x) in bones.iter().zip(weights) {
-        let q = quats[j];
-        sum += if q.coords.dot(&reference.coords) < 0.0 { q * -x } else { q * x };
-    }
-    sum
+/// The sign-aligned sum of an edge's two vertex blends: the quaternion blend with the
+/// midpoint weights `½(w_a + w_b)`, computed per vertex once instead of per edge.
+#[inline]
+fn aligned_sum(qa: &[f64; 4], qb: &[f64; 4]) -> [f64; 4] {
+    let dot = qa[0] * qb[0] + qa[1] * qb[1] + qa[2] * qb[2] + qa[3] * qb[3];
+    let s = if dot < 0.0 { -1.0 } else { 1.0 };
+    [qa[0] + s * qb[0], qa[1] + s * qb[1], qa[2] + s * qb[2], qa[3] + s * qb[3]]
 }
 
-/// `R̃_e`: the normalised, sign-aligned sum of the edge's two vertex blends — the quaternion
-/// blend with the midpoint weights `½(w_a + w_b)`, computed per vertex once instead of per
-/// edge; identity for an edge that no bone influences.
-fn edge_rotation(qa: &Quaternion<f64>, qb: &Quaternion<f64>) -> UnitQuaternion<f64> {
-    let sum = if qa.coords.dot(&qb.coords) < 0.0 { qa - qb } else { qa + qb };
-    let norm = sum.norm();
-    if norm > 0.0 {
-        UnitQuaternion::new_unchecked(sum / norm)
-    } else {
-        UnitQuaternion::identity()
+/// `R̃_e v`, `R̃_e` the normalised [`aligned_sum`] of `qa` and `qb`; `v` itself for an edge
+/// that no bone influences. For `q = (w, u)` of any length the rotation by `q/|q|` is
+/// `((w² − |u|²) v + 2 (u·v) u + 2 w (u × v)) / |q|²`: no square root, one division.
+#[inline]
+fn rotate_by_sum(qa: &[f64; 4], qb: &[f64; 4], v: &Vector3<f64>) -> Vector3<f64> {
+    let [w, x, y, z] = aligned_sum(qa, qb);
+    let uu = x * x + y * y + z * z;
+    let n2 = w * w + uu;
+    if !(n2 > 0.0) {
+        return *v;
     }
+    let u = Vector3::new(x, y, z);
+    ((w * w - uu) * v + (2.0 * u.dot(v)) * u + (2.0 * w) * u.cross(v)) / n2
 }
 
 /// Sorts `(bone, value)` pairs by bone, sums repeats and drops exact zeros.
@@ -634,6 +838,77 @@ mod tests {
             rig.edges.len(),
             t_new * 1e3,
             t_solve * 1e3,
+            rayon::current_num_threads()
+        );
+    }
+
+    fn median_ms(mut t: Vec<f64>) -> f64 {
+        t.sort_by(f64::total_cmp);
+        t[t.len() / 2] * 1e3
+    }
+
+    /// The "translations" stage of synthesis at the paper's hand scale (§7: 50K vertices,
+    /// ~150K edges, ~1,500 bones, 14 examples, 20 controls): the edge-stretch prediction
+    /// followed by the Poisson solve, median over many frames.
+    #[test]
+    #[ignore]
+    fn timing_translation_stage_hand_scale() {
+        use crate::edge_stretch::EdgeStretch;
+        let rig = grid_rig(224, 39, 8); // 50176 vertices, 149633 edges, 1521 bones
+        let ctrl = controls(rig.rest.len(), 20);
+        let solver = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &ctrl, 3.0, 0.0).unwrap();
+        let mut seed = 7;
+        let n_examples = 14;
+        let mut rotations = Vec::new();
+        let mut examples = Vec::new();
+        let mut xs = Vec::new();
+        for _ in 0..n_examples {
+            let rots: Vec<Matrix3<f64>> = (0..rig.n_bones)
+                .map(|_| Rotation3::from_euler_angles(0.3 * lcg(&mut seed), 0.3 * lcg(&mut seed), 0.3 * lcg(&mut seed)).into_inner())
+                .collect();
+            let p: Vec<Vec3> = skinned(&rig, &rots, &vec![Vector3::zeros(); rig.n_bones])
+                .iter()
+                .map(|q| [q.x + 1e-3 * lcg(&mut seed), q.y + 1e-3 * lcg(&mut seed), q.z + 1e-3 * lcg(&mut seed)])
+                .collect();
+            xs.extend(ctrl.iter().flat_map(|&k| p[k]));
+            examples.push(p);
+            rotations.push(rots);
+        }
+        let stretch = EdgeStretch::fit(&examples, &rotations, &xs, &solver).unwrap();
+        let rots: Vec<Matrix3<f64>> = (0..rig.n_bones)
+            .map(|_| Rotation3::from_euler_angles(0.2 * lcg(&mut seed), 0.2 * lcg(&mut seed), 0.2 * lcg(&mut seed)).into_inner())
+            .collect();
+        let c: Vec<Vec3> = ctrl.iter().map(|&k| rig.rest[k]).collect();
+        let x: Vec<f64> = (0..xs.len() / n_examples).map(|i| 0.5 * (xs[i] + xs[xs.len() / n_examples + i])).collect();
+        let frames = 60;
+        let (mut t_predict, mut t_solve, mut t_stage, mut t_plain, mut t_fused) = (vec![], vec![], vec![], vec![], vec![]);
+        let mut acc = 0.0;
+        for _ in 0..frames {
+            let t0 = std::time::Instant::now();
+            let s = stretch.predict(&x);
+            let t1 = std::time::Instant::now();
+            acc += solver.solve(&rots, &c, None, Some(&s)).unwrap()[0].x;
+            let t2 = std::time::Instant::now();
+            acc += solver.solve(&rots, &c, None, None).unwrap()[0].x;
+            let t3 = std::time::Instant::now();
+            acc += solver.solve_stretched(&rots, &c, None, &stretch, &x).unwrap()[0].x;
+            t_fused.push(t3.elapsed().as_secs_f64());
+            t_predict.push((t1 - t0).as_secs_f64());
+            t_solve.push((t2 - t1).as_secs_f64());
+            t_stage.push((t2 - t0).as_secs_f64());
+            t_plain.push((t3 - t2).as_secs_f64());
+        }
+        println!(
+            "translation stage #B={} #V={} #E={} #F={n_examples} #K={}: stage {:.2} ms = predict {:.2} ms + solve {:.2} ms; fused solve_stretched {:.2} ms; plain solve {:.2} ms (median of {frames}; acc {acc:.6}, threads {})",
+            rig.n_bones,
+            rig.rest.len(),
+            rig.edges.len(),
+            ctrl.len(),
+            median_ms(t_stage),
+            median_ms(t_predict),
+            median_ms(t_solve),
+            median_ms(t_fused),
+            median_ms(t_plain),
             rayon::current_num_threads()
         );
     }
