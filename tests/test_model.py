@@ -236,8 +236,8 @@ def test_unknown_method_lists_every_method(examples):
     "kwargs,match",
     [
         (dict(controls=[0, 1, 99999]), "out of range"),
-        (dict(controls=[3, 3]), "listed twice"),
-        (dict(controls=[]), "non-empty"),
+        (dict(controls=[3, 3]), "both vertex 3"),
+        (dict(controls=[]), "list of control points is empty"),
         (dict(bones=0), "bones"),
         (dict(kc=0), "kc"),
         (dict(max_influences=9), "max_influences"),

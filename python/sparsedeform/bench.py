@@ -17,9 +17,9 @@ from typing import Optional
 import numpy as np
 
 from .errors import InputError
-from .formats import ExampleSet, load_controls, load_examples
+from .formats import ExampleSet, load_examples
 from .geometry import align_frames, loop_subdivide
-from .model import DEFAULT_METHOD, Model, load_controls_from_array
+from .model import DEFAULT_METHOD, Model, resolve_controls
 
 __all__ = ["run_bench", "subdivided_examples", "interpolated_poses", "machine_info"]
 
@@ -109,14 +109,7 @@ def run_bench(examples, controls=None, *, method: Optional[str] = None, bones: O
     if ex.n_frames < 2:
         raise InputError(f"{ex.source}: the benchmark interpolates between examples and needs at least 2, "
                          f"got {ex.n_frames}")
-    if controls is None:
-        if ex.controls is None:
-            raise InputError(f"{ex.source}: no control points given and the example set has none")
-        idx = ex.controls
-    elif isinstance(controls, (str, os.PathLike)):
-        idx = load_controls(controls, ex.n_vertices)[0]
-    else:
-        idx = load_controls_from_array(controls, ex.n_vertices)[0]
+    idx = resolve_controls(ex, controls)
     method = DEFAULT_METHOD if method is None else method
 
     ex = subdivided_examples(ex, int(subdivisions))

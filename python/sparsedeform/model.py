@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Optional, Sequence, Union
+from typing import Optional, Union
 
 import numpy as np
 
 from . import _core
 from .errors import FormatError, InputError
-from .formats import ExampleSet, atomic_write, load_controls, load_examples
+from .formats import ExampleSet, _as_indices, atomic_write, load_controls, load_examples
 from .geometry import align_frames
 
 __all__ = ["Model", "METHODS", "DEFAULT_METHOD"]
@@ -85,7 +85,7 @@ class Model:
             Rigidly align every example to the reference first (Kabsch over all vertices).
         """
         ex = _as_example_set(examples, faces)
-        idx = _controls_for(ex, controls)
+        idx = resolve_controls(ex, controls)
         method = DEFAULT_METHOD if method is None else str(method)
         if method not in METHODS:
             raise InputError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
@@ -230,7 +230,8 @@ def _as_example_set(examples, faces) -> ExampleSet:
     return ExampleSet(np.asarray(examples, dtype=np.float64), faces)
 
 
-def _controls_for(ex: ExampleSet, controls) -> np.ndarray:
+def resolve_controls(ex: ExampleSet, controls) -> np.ndarray:
+    """Control indices (K,) from an array, a control file, another example set, or ``ex``'s own."""
     if controls is None:
         if ex.controls is None:
             raise InputError(f"{ex.source}: no control points given and the example set has none")
@@ -238,21 +239,5 @@ def _controls_for(ex: ExampleSet, controls) -> np.ndarray:
     if isinstance(controls, (str, os.PathLike)):
         return load_controls(controls, ex.n_vertices)[0]
     if isinstance(controls, ExampleSet):
-        return _controls_for(controls, None)
-    idx, _ = load_controls_from_array(controls, ex.n_vertices)
-    return idx
-
-
-def load_controls_from_array(controls: Sequence[int], n_vertices: int) -> tuple[np.ndarray, None]:
-    """Validate an in-memory list of control indices the way control files are."""
-    a = np.asarray(controls)
-    if a.ndim != 1 or a.size == 0 or a.dtype.kind not in "iu":
-        raise InputError(f"controls must be a non-empty 1-D list of vertex indices, got {a.dtype} {a.shape}")
-    bad = np.flatnonzero((a < 0) | (a >= n_vertices))
-    if bad.size:
-        raise InputError(f"control point {bad[0]} is vertex {int(a[bad[0]])}, out of range (the mesh has {n_vertices} vertices)")
-    uniq, first = np.unique(a, return_index=True)
-    if uniq.size != a.size:
-        dup = [i for i in range(a.size) if i not in set(first.tolist())][0]
-        raise InputError(f"control vertex {int(a[dup])} is listed twice (control point {dup})")
-    return a.astype(np.int64), None
+        return resolve_controls(controls, None)
+    return _as_indices(controls, ex.n_vertices, "controls")
