@@ -625,7 +625,11 @@ impl BoneRig {
             .map(|members| {
                 let leader = &self.bones[members[0]];
                 if !pose_local {
-                    return members.iter().map(|&j| (j, self.bones[j].predict_single(c))).collect();
+                    // One model per bone, all with the leader's centres: one kernel step.
+                    let x: Vec<f64> = leader.inputs.iter().flat_map(|&s| c[s]).collect();
+                    let mut k = vec![0.0; leader.models[0].n_samples()];
+                    let k_sum = leader.models[0].kernel_into(&x, &mut k);
+                    return members.iter().map(|&j| (j, self.bones[j].predict_single(&x, &k, k_sum))).collect();
                 }
                 let frame = leader.pose_frame(c, kp);
                 members.iter().map(|&j| (j, self.bones[j].predict_with(&frame))).collect()
@@ -729,14 +733,14 @@ impl BoneModel {
         Ok(BoneModel { inputs, example_x, example_q, sigma, models, example_t, t_models })
     }
 
-    /// A global (not pose-local) bone: its one model, predicting the rotation itself.
-    fn predict_single(&self, c: &[Vec3]) -> (UnitQuaternion<f64>, Option<Vector3<f64>>) {
-        let x: Vec<f64> = self.inputs.iter().flat_map(|&s| c[s]).collect();
+    /// A global (not pose-local) bone: its one model, predicting the rotation itself, from
+    /// the input `x` and that model's kernel vector `k` (summing to `k_sum`).
+    fn predict_single(&self, x: &[f64], k: &[f64], k_sum: f64) -> (UnitQuaternion<f64>, Option<Vector3<f64>>) {
         let mut out = [0.0; 4];
         let mut out_t = [0.0; 3];
-        self.models[0].predict_into(&x, &mut out);
+        self.models[0].predict_from_kernel(k, k_sum, &mut out);
         let t = self.t_models.first().map(|m| {
-            m.predict_into(&x, &mut out_t);
+            m.predict_into(x, &mut out_t);
             Vector3::from(out_t)
         });
         (from_vec4(out).unwrap_or_else(|_| UnitQuaternion::identity()), t)
