@@ -310,6 +310,10 @@ def test_crossval_leave_one_out(moved_examples, tmp_path):
     assert r["method"] == DEFAULT_METHOD and r["frames"] == list(range(14)) and len(r["rms"]) == 14
     assert r["examples"] == str(path) and r["vertices"] == 2880 and r["controls"] == 20 and r["bones"] == 60
     assert r["train_seconds"]["folds"] == 14 and 0 < r["mean_rms"] < 0.1
+    # The predictions were mapped back exactly: their error in the input's own frame is the
+    # reported (reference-frame) error, frame by frame.
+    for h in range(14):
+        assert abs(sd.rms_error(vertices[h], v[h], v[0]) - r["rms"][h]) < 1e-9
     assert _only(tmp_path) == ["pred.npz", "report.json"]
 
 

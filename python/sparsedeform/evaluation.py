@@ -11,7 +11,7 @@ import numpy as np
 from .errors import InputError
 from .formats import ExampleSet
 from .geometry import align_frames, rms_error
-from .model import DEFAULT_METHOD, Model
+from .model import DEFAULT_METHOD, Model, resolve_controls
 
 __all__ = ["CrossvalResult", "crossval"]
 
@@ -68,9 +68,7 @@ def crossval(examples: ExampleSet, controls=None, *, method: Optional[str] = Non
     ex = examples
     if ex.n_frames < 2:
         raise InputError(f"{ex.source}: evaluation needs at least 2 frames, got {ex.n_frames}")
-    idx = ex.controls if controls is None else np.asarray(controls, dtype=np.int64)
-    if idx is None:
-        raise InputError(f"{ex.source}: no control points given and the example set has none")
+    idx = resolve_controls(ex, controls)
     aligned, transforms = align_frames(ex.vertices, 0)
     method = DEFAULT_METHOD if method is None else method
     if train_frames is None:
@@ -87,6 +85,7 @@ def crossval(examples: ExampleSet, controls=None, *, method: Optional[str] = Non
     frames, preds, errors, train_s, synth_ms = [], [], [], [], []
     n_bones = 0
     options = {}
+    beta = None
     for k, (train, held) in enumerate(folds):
         t0 = time.perf_counter()
         train_set = ExampleSet(aligned[train], ex.faces)
@@ -94,6 +93,7 @@ def crossval(examples: ExampleSet, controls=None, *, method: Optional[str] = Non
         train_s.append(time.perf_counter() - t0)
         n_bones = model.n_bones
         options = model.options
+        beta = model.beta
         for h in held:
             t1 = time.perf_counter()
             p = model.synthesize(aligned[h][idx])
@@ -112,5 +112,5 @@ def crossval(examples: ExampleSet, controls=None, *, method: Optional[str] = Non
         train_seconds=train_s,
         synth_ms=synth_ms,
         n_bones=n_bones,
-        options=dict(options, beta=fit_options.get("beta", 3.0)),
+        options=dict(options, beta=beta),
     )

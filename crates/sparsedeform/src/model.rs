@@ -86,7 +86,8 @@ impl Method {
     }
 }
 
-/// Training options; the defaults are the paper's.
+/// Training options. The defaults are the paper's (`kc = kp = 7`, `β = 3`, 4 influences)
+/// except the method (ours, [`Method::GeometryStretch`]) and the kernel width (2×).
 #[derive(Debug, Clone)]
 pub struct ModelOptions {
     pub method: Method,
@@ -111,10 +112,44 @@ pub struct ModelOptions {
     pub kcca: KccaOptions,
 }
 
+/// The most abstract bones a model may have: the translation solve assembles its normal
+/// matrix densely (#B²) before sparsifying it.
+pub const MAX_BONES: usize = 5000;
+
+impl ModelOptions {
+    /// Errors for any option out of range, before any work is done.
+    pub fn validate(&self) -> Result<()> {
+        let positive = |what: &str, x: f64| {
+            if x > 0.0 && x.is_finite() { Ok(()) } else { Err(Error::InvalidInput(format!("{what} must be positive and finite, got {x}"))) }
+        };
+        if self.kc == 0 || self.kp == 0 {
+            return Err(Error::InvalidInput(format!("kc and kp must be at least 1, got kc={} kp={}", self.kc, self.kp)));
+        }
+        if !(1..=crate::skinning_weights::MAX_INFLUENCES).contains(&self.max_influences) {
+            return Err(Error::InvalidInput(format!("max_influences must be in 1..=8, got {}", self.max_influences)));
+        }
+        if let Some(b) = self.n_bones {
+            if b == 0 || b > MAX_BONES {
+                return Err(Error::InvalidInput(format!("the bone count must be in 1..={MAX_BONES}, got {b}")));
+            }
+        }
+        positive("the control weight β", self.beta)?;
+        positive("sigma_scale", self.sigma_scale)?;
+        positive("the KCCA kernel width", self.kcca.width_scale)?;
+        if !(self.translation_prior >= 0.0 && self.translation_prior.is_finite()) {
+            return Err(Error::InvalidInput(format!("translation_prior must be finite and non-negative, got {}", self.translation_prior)));
+        }
+        if !(self.kcca.regularization >= 0.0 && self.kcca.regularization.is_finite()) {
+            return Err(Error::InvalidInput(format!("the KCCA regularisation must be finite and non-negative, got {}", self.kcca.regularization)));
+        }
+        Ok(())
+    }
+}
+
 impl Default for ModelOptions {
     fn default() -> Self {
         Self {
-            method: Method::Local,
+            method: Method::GeometryStretch,
             n_bones: None,
             kc: 7,
             kp: 7,
@@ -227,12 +262,7 @@ impl Model {
             }
         }
         validate_controls(controls, nv)?;
-        if options.kc == 0 || options.kp == 0 {
-            return Err(Error::InvalidInput(format!("kc and kp must be at least 1, got kc={} kp={}", options.kc, options.kp)));
-        }
-        if !(options.sigma_scale > 0.0 && options.sigma_scale.is_finite()) {
-            return Err(Error::InvalidInput(format!("sigma_scale must be positive, got {}", options.sigma_scale)));
-        }
+        options.validate()?;
         // Put the reference first: it is the rest pose of every bone.
         let mut ordered: Vec<Vec<Vec3>> = Vec::with_capacity(examples.len());
         ordered.push(examples[reference].clone());
@@ -480,10 +510,23 @@ impl Model {
         let max_influences = r.usize(b"MAXI")?;
         let sigma_scale = r.f64(b"SIGS")?;
         let translation_prior = r.f64(b"TPRI")?;
-        if !(translation_prior >= 0.0 && translation_prior.is_finite()) {
-            return Err(bad("translation prior weight"));
-        }
+        let stored = ModelOptions {
+            method,
+            n_bones: None,
+            kc,
+            kp,
+            beta,
+            max_influences,
+            refits: 0,
+            sigma_scale,
+            translation_prior,
+            kcca: KccaOptions::default(),
+        };
+        stored.validate().map_err(|e| Error::Format(format!("model file: {e}")))?;
         let n_examples = r.usize(b"NEXM")?;
+        if n_examples == 0 {
+            return Err(bad("no training examples"));
+        }
         let nv = rest.len();
         let predictor = if method.uses_bones() {
             let face_bone = r.usizes(b"FBON")?;
@@ -505,12 +548,18 @@ impl Model {
             }
             let weights = SkinningWeights { influences, n_bones: nb };
             let lbs_errors = r.f64s(b"LBSE")?;
-            let mut bones = Vec::with_capacity(nb.min(bytes.len()));
+            if lbs_errors.len() != n_examples || nb == 0 || nb > faces.len() {
+                return Err(bad("bone count or LBS errors"));
+            }
+            let mut bones = Vec::with_capacity(nb);
             for _ in 0..nb {
                 let inputs = r.usizes(b"BINP")?;
                 let example_x = r.f64s(b"BEXX")?;
                 let q = r.f64s(b"BEXQ")?;
                 let sigma = r.f64(b"BSIG")?;
+                if !(sigma > 0.0 && sigma.is_finite()) {
+                    return Err(bad("a bone's heat-kernel width"));
+                }
                 let n_models = r.usize(b"BNMO")?;
                 if inputs.iter().any(|&s| s >= controls.len()) || example_x.len() != n_examples * 3 * inputs.len() || q.len() != 4 * n_examples {
                     return Err(bad("a bone's inputs"));
@@ -970,5 +1019,48 @@ mod tests {
         let (plain, ours) = (worst(Method::Local), worst(Method::LocalStretch));
         assert!(ours < 0.5 * plain, "local-stretch {ours} vs local {plain}");
         assert!(ours < 5e-3, "local-stretch training error {ours}");
+    }
+
+    /// `bytes` with the 8-byte value after the first `tag` replaced and the checksum redone:
+    /// a well-formed file that says something impossible.
+    fn patched(bytes: &[u8], tag: &[u8; 4], value: [u8; 8]) -> Vec<u8> {
+        let mut b = bytes.to_vec();
+        let at = b.windows(4).position(|w| w == tag).expect("tag present") + 4;
+        b[at..at + 8].copy_from_slice(&value);
+        let sum = crate::model_format::checksum(&b[28..]);
+        b[20..28].copy_from_slice(&sum.to_le_bytes());
+        b
+    }
+
+    #[test]
+    fn impossible_values_in_a_well_formed_file_are_format_errors() {
+        let (ex, f, c) = training_set();
+        let bytes = Model::fit(&ex, &f, &c, 0, &options(Method::Local)).unwrap().to_bytes();
+        assert!(Model::from_bytes(&patched(&bytes, b"KC  ", 4u64.to_le_bytes())).is_ok());
+        for (tag, value) in [
+            (b"KP  ", 0u64.to_le_bytes()),
+            (b"NEXM", 0u64.to_le_bytes()),
+            (b"MAXI", 9u64.to_le_bytes()),
+            (b"BETA", f64::NAN.to_le_bytes()),
+            (b"BSIG", 0f64.to_le_bytes()),
+            (b"TPRI", (-1f64).to_le_bytes()),
+        ] {
+            let e = Model::from_bytes(&patched(&bytes, tag, value)).err().unwrap_or_else(|| panic!("{} accepted", String::from_utf8_lossy(tag)));
+            assert!(matches!(e, Error::Format(_)), "{}: {e}", String::from_utf8_lossy(tag));
+        }
+    }
+
+    #[test]
+    fn bad_options_fail_before_training() {
+        let (ex, f, c) = training_set();
+        for bad in [
+            ModelOptions { beta: -1.0, ..options(Method::Ridge) },
+            ModelOptions { translation_prior: f64::NAN, ..options(Method::Rbf) },
+            ModelOptions { n_bones: Some(MAX_BONES + 1), ..options(Method::Local) },
+            ModelOptions { max_influences: 0, ..options(Method::Local) },
+            ModelOptions { kcca: KccaOptions { width_scale: 0.0, ..KccaOptions::default() }, ..options(Method::Local) },
+        ] {
+            assert!(matches!(Model::fit(&ex, &f, &c, 0, &bad), Err(Error::InvalidInput(_))), "{bad:?}");
+        }
     }
 }
