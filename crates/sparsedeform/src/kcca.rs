@@ -340,6 +340,9 @@ impl KccaRegressor {
         if dx == 0 || dy == 0 || m.centres.len() != n * dx || m.projection.len() != n * dy || m.offset.len() != dy || m.row_sum_term.len() != dy {
             return Err(Error::Format("model file: a kernel CCA regressor has inconsistent shapes".into()));
         }
+        if m.centres.iter().any(|x| !x.is_finite()) || m.projection.iter().any(|x| !x.is_finite()) || m.offset.iter().any(|x| !x.is_finite()) || m.row_sum_term.iter().any(|x| !x.is_finite()) || !m.inv_two_sigma2.is_finite() {
+            return Err(Error::Format("model file: a kernel CCA regressor holds a non-finite value".into()));
+        }
         Ok(m)
     }
 }

@@ -537,7 +537,12 @@ impl Model {
             let counts = r.usizes(b"WCNT")?;
             let wb = r.usizes(b"WBON")?;
             let wv = r.f64s(b"WVAL")?;
-            if counts.len() != nv || counts.iter().sum::<usize>() != wb.len() || wb.len() != wv.len() || wb.iter().any(|&b| b >= nb) {
+            if counts.len() != nv
+                || counts.iter().sum::<usize>() != wb.len()
+                || wb.len() != wv.len()
+                || wb.iter().any(|&b| b >= nb)
+                || wv.iter().any(|w| !(w.is_finite() && *w >= 0.0))
+            {
                 return Err(bad("skinning weights"));
             }
             let mut influences = Vec::with_capacity(nv);
@@ -561,7 +566,11 @@ impl Model {
                     return Err(bad("a bone's heat-kernel width"));
                 }
                 let n_models = r.usize(b"BNMO")?;
-                if inputs.iter().any(|&s| s >= controls.len()) || example_x.len() != n_examples * 3 * inputs.len() || q.len() != 4 * n_examples {
+                if inputs.iter().any(|&s| s >= controls.len())
+                    || example_x.len() != n_examples * 3 * inputs.len()
+                    || q.len() != 4 * n_examples
+                    || example_x.iter().any(|x| !x.is_finite())
+                {
                     return Err(bad("a bone's inputs"));
                 }
                 // Stored unit quaternions are taken as they are (no renormalisation), so a
@@ -586,7 +595,10 @@ impl Model {
                 }
                 let example_t = triples(r.f64s(b"BEXT")?).ok_or_else(|| bad("bone translations"))?;
                 let n_t = r.usize(b"BNTM")?;
-                if example_t.len() != n_examples || n_t != if translation_prior > 0.0 { models.len() } else { 0 } {
+                if example_t.len() != n_examples
+                    || example_t.iter().flatten().any(|x| !x.is_finite())
+                    || n_t != if translation_prior > 0.0 { models.len() } else { 0 }
+                {
                     return Err(bad("bone translation regressors"));
                 }
                 let mut t_models = Vec::with_capacity(n_t);
@@ -618,7 +630,7 @@ impl Model {
                 VertexRegressor::Rbf(m) => (m.input_dim(), m.output_dim()),
             };
             let examples = triples(r.f64s(b"VEXM")?).ok_or_else(|| bad("example vertices"))?;
-            if dx != 3 * controls.len() || dy != n_examples || examples.len() != n_examples * nv {
+            if dx != 3 * controls.len() || dy != n_examples || examples.len() != n_examples * nv || examples.iter().flatten().any(|x| !x.is_finite()) {
                 return Err(bad("baseline regressor dimensions"));
             }
             Predictor::Vertex { regressor, examples }
@@ -1024,8 +1036,13 @@ mod tests {
     /// `bytes` with the 8-byte value after the first `tag` replaced and the checksum redone:
     /// a well-formed file that says something impossible.
     fn patched(bytes: &[u8], tag: &[u8; 4], value: [u8; 8]) -> Vec<u8> {
+        patched_at(bytes, tag, 0, value)
+    }
+
+    /// Like [`patched`], `skip` bytes further into the field (past an array's length, say).
+    fn patched_at(bytes: &[u8], tag: &[u8; 4], skip: usize, value: [u8; 8]) -> Vec<u8> {
         let mut b = bytes.to_vec();
-        let at = b.windows(4).position(|w| w == tag).expect("tag present") + 4;
+        let at = b.windows(4).position(|w| w == tag).expect("tag present") + 4 + skip;
         b[at..at + 8].copy_from_slice(&value);
         let sum = crate::model_format::checksum(&b[28..]);
         b[20..28].copy_from_slice(&sum.to_le_bytes());
@@ -1044,9 +1061,15 @@ mod tests {
             (b"BETA", f64::NAN.to_le_bytes()),
             (b"BSIG", 0f64.to_le_bytes()),
             (b"TPRI", (-1f64).to_le_bytes()),
+            (b"LBSE", 3u64.to_le_bytes()),
         ] {
             let e = Model::from_bytes(&patched(&bytes, tag, value)).err().unwrap_or_else(|| panic!("{} accepted", String::from_utf8_lossy(tag)));
             assert!(matches!(e, Error::Format(_)), "{}: {e}", String::from_utf8_lossy(tag));
+        }
+        // Non-finite numbers inside arrays: a regressor's projection, a skinning weight.
+        for tag in [b"KCpr", b"WVAL"] {
+            let e = Model::from_bytes(&patched_at(&bytes, tag, 8, f64::NAN.to_le_bytes())).err();
+            assert!(matches!(e, Some(Error::Format(_))), "{}: {e:?}", String::from_utf8_lossy(tag));
         }
     }
 

@@ -222,6 +222,9 @@ impl RbfRegressor {
         if dx == 0 || dy == 0 || m.centres.len() != n * dx || m.coefficients.len() != n * dy || m.mean.len() != dy {
             return Err(Error::Format("model file: an RBF regressor has inconsistent shapes".into()));
         }
+        if m.centres.iter().any(|x| !x.is_finite()) || m.coefficients.iter().any(|x| !x.is_finite()) || m.mean.iter().any(|x| !x.is_finite()) || !m.inv_two_sigma2.is_finite() {
+            return Err(Error::Format("model file: an RBF regressor holds a non-finite value".into()));
+        }
         Ok(m)
     }
 }

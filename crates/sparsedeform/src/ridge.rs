@@ -135,6 +135,9 @@ impl RidgeRegressor {
         if dx == 0 || dy == 0 || m.weights.len() != dx * dy || m.bias.len() != dy {
             return Err(Error::Format("model file: a ridge regressor has inconsistent shapes".into()));
         }
+        if m.weights.iter().any(|x| !x.is_finite()) || m.bias.iter().any(|x| !x.is_finite()) {
+            return Err(Error::Format("model file: a ridge regressor holds a non-finite value".into()));
+        }
         Ok(m)
     }
 }
