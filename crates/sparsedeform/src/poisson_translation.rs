@@ -103,15 +103,25 @@ impl SparseRows {
     }
 }
 
-/// Per-vertex quantities of one frame, one cache line per vertex: the edge pass reads both
-/// for both ends of every edge.
+/// `G`, the skinned part of the right-hand side as a function of the bone rotations: per
+/// bone `j` its `(k, G_jk)` pairs, `G_jk = Σ_e (w_aj − w_bj)(w_ak a^r − w_bk b^r) +
+/// β′ Σ_k' w_k'j w_k'k k'^r` (3-vectors), so that `Σ_e (w_a − w_b)(a_a − a_b) + β′ Σ_k w_k a_k`
+/// is `Σ_k R_k G_jk` in row `j`: no per-vertex `a_v` per frame.
+#[derive(Debug, Clone, Default)]
+struct RotationCoupling {
+    /// Row `j` is `bone[offsets[j]..offsets[j + 1]]`, `g[..]`.
+    offsets: Vec<usize>,
+    bone: Vec<u32>,
+    g: Vec<[f64; 3]>,
+}
+
+/// The aligned quaternion of one vertex, one half cache line: the edge pass reads it for
+/// both ends of every edge.
 #[derive(Debug, Clone, Copy, Default)]
-#[repr(C, align(64))]
+#[repr(C, align(32))]
 struct VertexFrame {
     /// Blended (unnormalised) quaternion, `[w, i, j, k]`.
     q: [f64; 4],
-    /// `a_v = Σ_j w_vj R_j v^r`.
-    a: [f64; 3],
 }
 
 /// Per-frame buffers, kept between solves: fresh multi-megabyte vectors cost a page fault
@@ -152,6 +162,8 @@ pub struct PoissonTranslation {
     incidence: Vec<u32>,
     /// Control vertex indices, `#K`.
     controls: Vec<usize>,
+    /// The skinned term of the right-hand side, linear in the rotations (#B rows).
+    coupling: RotationCoupling,
     /// `β`, as given.
     beta: f64,
     /// `β·#E/#K`: the weight of one control residual (see [`PoissonTranslation::new`]).
@@ -348,9 +360,12 @@ impl PoissonTranslation {
             incidence[next[b]] = e as u32 | INCOMING;
             next[b] += 1;
         }
+        let bone_vertices = w.transpose(n_bones);
+        let coupling = rotation_coupling(&w, &bone_vertices, &rest, edges, &incidence_offsets, &incidence, controls, control_weight, n_bones);
         Ok(Self {
             n_bones,
-            bone_vertices: w.transpose(n_bones),
+            coupling,
+            bone_vertices,
             anchor,
             weights: w,
             edges: edges.to_vec(),
@@ -473,7 +488,7 @@ impl PoissonTranslation {
         let mut guard = self.scratch.try_lock().ok();
         let scratch = guard.as_deref_mut().unwrap_or(&mut own);
         let Scratch { frame, residual, g } = scratch;
-        self.vertex_frame(rotations, true, frame);
+        self.vertex_frame(rotations, frame);
         let frame = &frame[..];
 
         // The right-hand side Σ_e (w_a − w_b) r_e + β′ Σ_k w_k (c_k − a_k), with the edge
@@ -489,7 +504,7 @@ impl PoissonTranslation {
                 let [a, b] = self.edge_ends[e];
                 let (fa, fb) = (&frame[a as usize], &frame[b as usize]);
                 let t = rotate_by_sum(&fa.q, &fb.q, &target(e));
-                *r = [t.x - (fa.a[0] - fb.a[0]), t.y - (fa.a[1] - fb.a[1]), t.z - (fa.a[2] - fb.a[2])];
+                *r = [t.x, t.y, t.z];
             }
         });
         let residual = &residual[..];
@@ -512,7 +527,7 @@ impl PoissonTranslation {
         });
         for (&k, c) in self.controls.iter().zip(controls_pos) {
             for d in 0..3 {
-                g[k][d] += (c[d] - frame[k].a[d]) * self.control_weight;
+                g[k][d] += c[d] * self.control_weight;
             }
         }
         let rhs_rows: Vec<[f64; 3]> = (0..nb)
@@ -524,6 +539,12 @@ impl PoissonTranslation {
                 for (&v, &x) in vs.iter().zip(ws) {
                     let gv = &g[v as usize];
                     s = [s[0] + x * gv[0], s[1] + x * gv[1], s[2] + x * gv[2]];
+                }
+                let c = &self.coupling;
+                for p in c.offsets[j]..c.offsets[j + 1] {
+                    let gk = Vector3::from(c.g[p]);
+                    let ra = rotations[c.bone[p] as usize] * gk;
+                    s = [s[0] - ra.x, s[1] - ra.y, s[2] - ra.z];
                 }
                 s
             })
@@ -541,8 +562,8 @@ impl PoissonTranslation {
         Ok((0..nb).map(|j| Vector3::new(rhs[(j, 0)], rhs[(j, 1)], rhs[(j, 2)])).collect())
     }
 
-    /// Per vertex its blended quaternion and, with `skinned`, `a_v` (else zero).
-    fn vertex_frame(&self, rotations: &[Matrix3<f64>], skinned: bool, frame: &mut Vec<VertexFrame>) {
+    /// Per vertex its blended quaternion.
+    fn vertex_frame(&self, rotations: &[Matrix3<f64>], frame: &mut Vec<VertexFrame>) {
         let quats = unit_quaternions(rotations);
         frame.resize(self.rest.len(), VertexFrame::default());
         frame.par_chunks_mut(EDGE_CHUNK).enumerate().for_each(|(chunk, out)| {
@@ -556,8 +577,7 @@ impl PoissonTranslation {
                     continue;
                 }
                 let reference = quats[anchor as usize];
-                let p = self.rest[v];
-                let (mut q, mut a) = ([0.0; 4], [0.0; 3]);
+                let mut q = [0.0; 4];
                 for (&j, &x) in bs.iter().zip(ws) {
                     let qj = &quats[j as usize];
                     let dot = qj[0] * reference[0] + qj[1] * reference[1] + qj[2] * reference[2] + qj[3] * reference[3];
@@ -565,14 +585,8 @@ impl PoissonTranslation {
                     for c in 0..4 {
                         q[c] += xs * qj[c];
                     }
-                    if skinned {
-                        let rp = rotations[j as usize] * p;
-                        for c in 0..3 {
-                            a[c] += x * rp[c];
-                        }
-                    }
                 }
-                *f = VertexFrame { q, a };
+                *f = VertexFrame { q };
             }
         });
     }
@@ -585,7 +599,7 @@ impl PoissonTranslation {
     /// `R̃_e` of every edge (#E) for bone rotations `rotations` (#B), as [`Self::solve`] uses it.
     pub fn edge_rotations(&self, rotations: &[Matrix3<f64>]) -> Vec<UnitQuaternion<f64>> {
         let mut frame = Vec::new();
-        self.vertex_frame(rotations, false, &mut frame);
+        self.vertex_frame(rotations, &mut frame);
         self.edge_ends
             .par_iter()
             .with_min_len(EDGE_CHUNK)
@@ -600,6 +614,94 @@ impl PoissonTranslation {
             })
             .collect()
     }
+}
+
+/// [`RotationCoupling`] for weights `w` (#V rows), their transpose `bone_vertices` (#B rows),
+/// the rest positions, edges and signed incidence, controls and `β′`. Per bone `j`, in
+/// parallel, a dense accumulator over the bones `k` it meets through an edge or a control.
+#[allow(clippy::too_many_arguments)]
+fn rotation_coupling(
+    w: &SparseRows,
+    bone_vertices: &SparseRows,
+    rest: &[Vector3<f64>],
+    edges: &[[usize; 2]],
+    incidence_offsets: &[usize],
+    incidence: &[u32],
+    controls: &[usize],
+    control_weight: f64,
+    n_bones: usize,
+) -> RotationCoupling {
+    // Per bone the controls it weighs: (vertex, w_kj), repeats kept (they count twice).
+    let mut control_rows: Vec<Vec<(usize, f64)>> = vec![Vec::new(); n_bones];
+    for &k in controls {
+        let (bs, ws) = w.row(k);
+        for (&j, &x) in bs.iter().zip(ws) {
+            control_rows[j as usize].push((k, x));
+        }
+    }
+    let rows: Vec<Vec<(u32, [f64; 3])>> = (0..n_bones)
+        .into_par_iter()
+        .with_min_len(16)
+        .map_init(
+            || (vec![[0.0f64; 3]; n_bones], vec![false; n_bones], Vec::<u32>::new()),
+            |(acc, seen, touched), j| {
+                let mut add = |k: u32, s: f64, p: &Vector3<f64>| {
+                    let ku = k as usize;
+                    if !seen[ku] {
+                        seen[ku] = true;
+                        touched.push(k);
+                    }
+                    let a = &mut acc[ku];
+                    a[0] += s * p.x;
+                    a[1] += s * p.y;
+                    a[2] += s * p.z;
+                };
+                let (vs, xs) = bone_vertices.row(j);
+                for (&v, &wvj) in vs.iter().zip(xs) {
+                    let v = v as usize;
+                    for &e in &incidence[incidence_offsets[v]..incidence_offsets[v + 1]] {
+                        let sign = if e & INCOMING == 0 { wvj } else { -wvj };
+                        let [a, b] = edges[(e & !INCOMING) as usize];
+                        let (ba, wa) = w.row(a);
+                        for (&k, &x) in ba.iter().zip(wa) {
+                            add(k, sign * x, &rest[a]);
+                        }
+                        let (bb, wb) = w.row(b);
+                        for (&k, &x) in bb.iter().zip(wb) {
+                            add(k, -sign * x, &rest[b]);
+                        }
+                    }
+                }
+                for &(c, wcj) in &control_rows[j] {
+                    let (bs, ws) = w.row(c);
+                    for (&k, &x) in bs.iter().zip(ws) {
+                        add(k, control_weight * wcj * x, &rest[c]);
+                    }
+                }
+                touched.sort_unstable();
+                let row: Vec<(u32, [f64; 3])> = touched
+                    .iter()
+                    .map(|&k| {
+                        let ku = k as usize;
+                        seen[ku] = false;
+                        (k, std::mem::replace(&mut acc[ku], [0.0; 3]))
+                    })
+                    .collect();
+                touched.clear();
+                row
+            },
+        )
+        .collect();
+    let mut out = RotationCoupling { offsets: Vec::with_capacity(n_bones + 1), ..Default::default() };
+    out.offsets.push(0);
+    for row in rows {
+        for (k, g) in row {
+            out.bone.push(k);
+            out.g.push(g);
+        }
+        out.offsets.push(out.bone.len());
+    }
+    out
 }
 
 /// `[w, i, j, k]` of each rotation's unit quaternion.
