@@ -86,16 +86,6 @@ impl EdgeStretch {
             .collect()
     }
 
-    /// [`Self::predict`] written to `out` (#E); allocates only the #F coefficients.
-    ///
-    /// Panics when `x` (3K) or `out` has the wrong length (a caller bug).
-    #[track_caller]
-    pub fn predict_into(&self, x: &[f64], out: &mut [Vector3<f64>]) {
-        assert_eq!(out.len(), self.rest.len(), "edge stretch output has the wrong length");
-        let beta = self.coefficients(x);
-        out.par_iter_mut().with_min_len(4096).enumerate().for_each(|(e, s)| *s = self.edge(e, &beta));
-    }
-
     /// `β(c)`, #F, for the full control vector `x` (3K).
     #[track_caller]
     pub(crate) fn coefficients(&self, x: &[f64]) -> Vec<f64> {
