@@ -17,6 +17,7 @@
 use crate::model_format::{Reader, Writer};
 use crate::poisson_translation::PoissonTranslation;
 use crate::rbf::{RbfOptions, RbfRegressor};
+use crate::regressor::Regressor;
 use crate::{Error, Result, Vec3};
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;

@@ -38,6 +38,7 @@
 //! that predicts the mean output `ȳ`.
 
 use crate::rbf::{check_non_negative, check_positive, column_means, kernel_matrix, kernel_width, sample_shapes, squared_distance};
+use crate::regressor::Regressor;
 use crate::{Error, Result};
 use nalgebra::{DMatrix, SymmetricEigen};
 
@@ -194,16 +195,6 @@ impl KccaRegressor {
         Ok(model)
     }
 
-    /// Input dimension `dx`.
-    pub fn input_dim(&self) -> usize {
-        self.dx
-    }
-
-    /// Output dimension `dy`.
-    pub fn output_dim(&self) -> usize {
-        self.dy
-    }
-
     /// Number of training samples `n`.
     pub fn n_samples(&self) -> usize {
         self.centres.len() / self.dx
@@ -220,37 +211,6 @@ impl KccaRegressor {
         &self.correlations
     }
 
-    /// Prediction at `x` (`dx`), a new `dy` vector.
-    #[track_caller]
-    pub fn predict(&self, x: &[f64]) -> Vec<f64> {
-        let mut out = vec![0.0; self.dy];
-        self.predict_into(x, &mut out);
-        out
-    }
-
-    /// Prediction at `x` (`dx`) written to `out` (`dy`); does not allocate. Cost `O(n·(dx + dy))`.
-    ///
-    /// Panics when `x` or `out` has the wrong length (a caller bug).
-    #[track_caller]
-    pub fn predict_into(&self, x: &[f64], out: &mut [f64]) {
-        assert_eq!(x.len(), self.dx, "KCCA input has the wrong dimension");
-        assert_eq!(out.len(), self.dy, "KCCA output buffer has the wrong dimension");
-        out.copy_from_slice(&self.offset);
-        if self.inv_two_sigma2 == 0.0 {
-            return;
-        }
-        let mut k_sum = 0.0;
-        for (centre, p) in self.centres.chunks_exact(self.dx).zip(self.projection.chunks_exact(self.dy)) {
-            let kv = (-squared_distance(x, centre) * self.inv_two_sigma2).exp();
-            k_sum += kv;
-            for (o, &pc) in out.iter_mut().zip(p) {
-                *o += kv * pc;
-            }
-        }
-        for (o, &t) in out.iter_mut().zip(&self.row_sum_term) {
-            *o -= t * k_sum;
-        }
-    }
 }
 
 impl KccaRegressor {
@@ -344,6 +304,38 @@ impl KccaRegressor {
             return Err(Error::Format("model file: a kernel CCA regressor holds a non-finite value".into()));
         }
         Ok(m)
+    }
+}
+
+impl Regressor for KccaRegressor {
+    fn input_dim(&self) -> usize {
+        self.dx
+    }
+
+    fn output_dim(&self) -> usize {
+        self.dy
+    }
+
+    /// Cost `O(n·(dx + dy))`.
+    #[track_caller]
+    fn predict_into(&self, x: &[f64], out: &mut [f64]) {
+        assert_eq!(x.len(), self.dx, "KCCA input has the wrong dimension");
+        assert_eq!(out.len(), self.dy, "KCCA output buffer has the wrong dimension");
+        out.copy_from_slice(&self.offset);
+        if self.inv_two_sigma2 == 0.0 {
+            return;
+        }
+        let mut k_sum = 0.0;
+        for (centre, p) in self.centres.chunks_exact(self.dx).zip(self.projection.chunks_exact(self.dy)) {
+            let kv = (-squared_distance(x, centre) * self.inv_two_sigma2).exp();
+            k_sum += kv;
+            for (o, &pc) in out.iter_mut().zip(p) {
+                *o += kv * pc;
+            }
+        }
+        for (o, &t) in out.iter_mut().zip(&self.row_sum_term) {
+            *o -= t * k_sum;
+        }
     }
 }
 

@@ -23,6 +23,7 @@ pub mod normals;
 pub mod poisson_translation;
 pub mod quaternion;
 pub mod rbf;
+pub mod regressor;
 pub mod ridge;
 pub mod rigid_alignment;
 pub mod rms_error;

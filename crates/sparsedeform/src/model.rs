@@ -19,6 +19,7 @@ use crate::rbf::{RbfOptions, RbfRegressor};
 use crate::ridge::{RidgeOptions, RidgeRegressor};
 use crate::rigid_alignment::RigidTransform;
 use crate::skinning_weights::{lbs, lbs_errors, refit_bone_transforms, skinning_weights, SkinningOptions, SkinningWeights};
+use crate::regressor::Regressor;
 use crate::{Error, Result, TriMesh, Vec3};
 use nalgebra::{Matrix3, Quaternion, Rotation3, UnitQuaternion, Vector3};
 use rayon::prelude::*;
@@ -204,6 +205,15 @@ enum Predictor {
 enum VertexRegressor {
     Ridge(RidgeRegressor),
     Rbf(RbfRegressor),
+}
+
+impl VertexRegressor {
+    fn get(&self) -> &dyn Regressor {
+        match self {
+            VertexRegressor::Ridge(r) => r,
+            VertexRegressor::Rbf(r) => r,
+        }
+    }
 }
 
 struct BoneRig {
@@ -410,10 +420,7 @@ impl Model {
             Predictor::Vertex { regressor, examples } => {
                 let t0 = Instant::now();
                 let x: Vec<f64> = c.iter().flatten().copied().collect();
-                let coef = match regressor {
-                    VertexRegressor::Ridge(r) => r.predict(&x),
-                    VertexRegressor::Rbf(r) => r.predict(&x),
-                };
+                let coef = regressor.get().predict(&x);
                 times.rotations = t0.elapsed().as_secs_f64();
                 let t1 = Instant::now();
                 let nv = self.rest.len();
@@ -625,10 +632,7 @@ impl Model {
                 Method::Ridge => VertexRegressor::Ridge(RidgeRegressor::read(&mut r)?),
                 _ => VertexRegressor::Rbf(RbfRegressor::read(&mut r)?),
             };
-            let (dx, dy) = match &regressor {
-                VertexRegressor::Ridge(m) => (m.input_dim(), m.output_dim()),
-                VertexRegressor::Rbf(m) => (m.input_dim(), m.output_dim()),
-            };
+            let (dx, dy) = (regressor.get().input_dim(), regressor.get().output_dim());
             let examples = triples(r.f64s(b"VEXM")?).ok_or_else(|| bad("example vertices"))?;
             if dx != 3 * controls.len() || dy != n_examples || examples.len() != n_examples * nv || examples.iter().flatten().any(|x| !x.is_finite()) {
                 return Err(bad("baseline regressor dimensions"));

@@ -16,6 +16,7 @@
 //! The kernel width is data driven and shared with kernel CCA ([`kernel_width`]):
 //! `σ = width_scale · (mean distance over all pairs of training inputs)`.
 
+use crate::regressor::Regressor;
 use crate::{Error, Result};
 use nalgebra::{DMatrix, SymmetricEigen};
 
@@ -90,42 +91,6 @@ impl RbfRegressor {
         Ok(model)
     }
 
-    /// Input dimension `dx`.
-    pub fn input_dim(&self) -> usize {
-        self.dx
-    }
-
-    /// Output dimension `dy`.
-    pub fn output_dim(&self) -> usize {
-        self.dy
-    }
-
-    /// Prediction at `x` (`dx`), a new `dy` vector.
-    #[track_caller]
-    pub fn predict(&self, x: &[f64]) -> Vec<f64> {
-        let mut out = vec![0.0; self.dy];
-        self.predict_into(x, &mut out);
-        out
-    }
-
-    /// Prediction at `x` (`dx`) written to `out` (`dy`); does not allocate. Cost `O(n·(dx + dy))`.
-    ///
-    /// Panics when `x` or `out` has the wrong length (a caller bug).
-    #[track_caller]
-    pub fn predict_into(&self, x: &[f64], out: &mut [f64]) {
-        assert_eq!(x.len(), self.dx, "RBF input has the wrong dimension");
-        assert_eq!(out.len(), self.dy, "RBF output buffer has the wrong dimension");
-        out.copy_from_slice(&self.mean);
-        if self.inv_two_sigma2 == 0.0 {
-            return;
-        }
-        for (centre, a) in self.centres.chunks_exact(self.dx).zip(self.coefficients.chunks_exact(self.dy)) {
-            let kv = (-squared_distance(x, centre) * self.inv_two_sigma2).exp();
-            for (o, &ac) in out.iter_mut().zip(a) {
-                *o += kv * ac;
-            }
-        }
-    }
 }
 
 /// The data-driven kernel width: the mean Euclidean distance over all `n(n−1)/2` pairs of
@@ -226,6 +191,33 @@ impl RbfRegressor {
             return Err(Error::Format("model file: an RBF regressor holds a non-finite value".into()));
         }
         Ok(m)
+    }
+}
+
+impl Regressor for RbfRegressor {
+    fn input_dim(&self) -> usize {
+        self.dx
+    }
+
+    fn output_dim(&self) -> usize {
+        self.dy
+    }
+
+    /// Cost `O(n·(dx + dy))`.
+    #[track_caller]
+    fn predict_into(&self, x: &[f64], out: &mut [f64]) {
+        assert_eq!(x.len(), self.dx, "RBF input has the wrong dimension");
+        assert_eq!(out.len(), self.dy, "RBF output buffer has the wrong dimension");
+        out.copy_from_slice(&self.mean);
+        if self.inv_two_sigma2 == 0.0 {
+            return;
+        }
+        for (centre, a) in self.centres.chunks_exact(self.dx).zip(self.coefficients.chunks_exact(self.dy)) {
+            let kv = (-squared_distance(x, centre) * self.inv_two_sigma2).exp();
+            for (o, &ac) in out.iter_mut().zip(a) {
+                *o += kv * ac;
+            }
+        }
     }
 }
 

@@ -14,6 +14,7 @@
 //! minimum-norm least-squares fit (exact on exactly linear data), whether `n > dx` or not.
 
 use crate::rbf::{check_non_negative, column_means, sample_shapes};
+use crate::regressor::Regressor;
 use crate::{Error, Result};
 use nalgebra::DMatrix;
 
@@ -74,16 +75,6 @@ impl RidgeRegressor {
         Ok(Self { dx, dy, weights, bias })
     }
 
-    /// Input dimension `dx`.
-    pub fn input_dim(&self) -> usize {
-        self.dx
-    }
-
-    /// Output dimension `dy`.
-    pub fn output_dim(&self) -> usize {
-        self.dy
-    }
-
     /// `W`, `dx × dy` row-major.
     pub fn weights(&self) -> &[f64] {
         &self.weights
@@ -94,28 +85,6 @@ impl RidgeRegressor {
         &self.bias
     }
 
-    /// Prediction at `x` (`dx`), a new `dy` vector.
-    #[track_caller]
-    pub fn predict(&self, x: &[f64]) -> Vec<f64> {
-        let mut out = vec![0.0; self.dy];
-        self.predict_into(x, &mut out);
-        out
-    }
-
-    /// Prediction at `x` (`dx`) written to `out` (`dy`); does not allocate. Cost `O(dx·dy)`.
-    ///
-    /// Panics when `x` or `out` has the wrong length (a caller bug).
-    #[track_caller]
-    pub fn predict_into(&self, x: &[f64], out: &mut [f64]) {
-        assert_eq!(x.len(), self.dx, "ridge input has the wrong dimension");
-        assert_eq!(out.len(), self.dy, "ridge output buffer has the wrong dimension");
-        out.copy_from_slice(&self.bias);
-        for (&xr, row) in x.iter().zip(self.weights.chunks_exact(self.dy)) {
-            for (o, &w) in out.iter_mut().zip(row) {
-                *o += xr * w;
-            }
-        }
-    }
 }
 
 impl RidgeRegressor {
@@ -139,6 +108,29 @@ impl RidgeRegressor {
             return Err(Error::Format("model file: a ridge regressor holds a non-finite value".into()));
         }
         Ok(m)
+    }
+}
+
+impl Regressor for RidgeRegressor {
+    fn input_dim(&self) -> usize {
+        self.dx
+    }
+
+    fn output_dim(&self) -> usize {
+        self.dy
+    }
+
+    /// Cost `O(dx·dy)`.
+    #[track_caller]
+    fn predict_into(&self, x: &[f64], out: &mut [f64]) {
+        assert_eq!(x.len(), self.dx, "ridge input has the wrong dimension");
+        assert_eq!(out.len(), self.dy, "ridge output buffer has the wrong dimension");
+        out.copy_from_slice(&self.bias);
+        for (&xr, row) in x.iter().zip(self.weights.chunks_exact(self.dy)) {
+            for (o, &w) in out.iter_mut().zip(row) {
+                *o += xr * w;
+            }
+        }
     }
 }
 
