@@ -41,6 +41,9 @@ pub enum Method {
     LocalStretch,
     /// Ours: `GeometryLocal` with stretch-aware edges.
     GeometryStretch,
+    /// Ablation: `Global` with stretch-aware edges, what the stretch fix alone gives
+    /// (isolates what geometry locality adds once the bones no longer drift).
+    GlobalStretch,
     /// Baseline: linear ridge regression from the control vector to vertex positions.
     Ridge,
     /// Baseline: Gaussian RBF pose-space interpolation of vertex positions.
@@ -48,7 +51,7 @@ pub enum Method {
 }
 
 impl Method {
-    pub const ALL: [Method; 8] = [Method::GeometryStretch, Method::LocalStretch, Method::Local, Method::Global, Method::GeometryLocal, Method::PoseLocal, Method::Ridge, Method::Rbf];
+    pub const ALL: [Method; 9] = [Method::GeometryStretch, Method::LocalStretch, Method::GlobalStretch, Method::Local, Method::Global, Method::GeometryLocal, Method::PoseLocal, Method::Ridge, Method::Rbf];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -58,6 +61,7 @@ impl Method {
             Method::PoseLocal => "pose-local",
             Method::LocalStretch => "local-stretch",
             Method::GeometryStretch => "geometry-stretch",
+            Method::GlobalStretch => "global-stretch",
             Method::Ridge => "ridge",
             Method::Rbf => "rbf",
         }
@@ -83,7 +87,7 @@ impl Method {
     }
 
     fn stretch(self) -> bool {
-        matches!(self, Method::LocalStretch | Method::GeometryStretch)
+        matches!(self, Method::LocalStretch | Method::GeometryStretch | Method::GlobalStretch)
     }
 }
 
