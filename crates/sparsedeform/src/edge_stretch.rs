@@ -28,8 +28,10 @@ pub struct EdgeStretch {
     blend: RbfRegressor,
     /// Rest edge vectors `d_e`, #E.
     rest: Vec<Vector3<f64>>,
-    /// `s_e^l − d_e`, #F × #E (example-major).
-    delta: Vec<Vector3<f64>>,
+    /// `s_e^l − d_e`, #E × #F (edge-major, so a frame streams it once), in `f32`: the
+    /// stretch is a small correction to `d_e`, and the per-frame blend is bound by memory
+    /// bandwidth. Stored in the model file as `f64` values, example-major.
+    delta: Vec<[f32; 3]>,
 }
 
 impl EdgeStretch {
@@ -46,8 +48,9 @@ impl EdgeStretch {
         let edges = poisson.edges();
         let rest_pose = &examples[0];
         let rest: Vec<Vector3<f64>> = edges.iter().map(|&[a, b]| Vector3::from(rest_pose[a]) - Vector3::from(rest_pose[b])).collect();
-        let mut delta = Vec::with_capacity(n * edges.len());
-        for (ex, rot) in examples.iter().zip(rotations) {
+        let ne = edges.len();
+        let mut delta = vec![[0f32; 3]; n * ne];
+        for (l, (ex, rot)) in examples.iter().zip(rotations).enumerate() {
             let r = poisson.edge_rotations(rot);
             let d: Vec<Vector3<f64>> = edges
                 .par_iter()
@@ -55,7 +58,9 @@ impl EdgeStretch {
                 .zip(&rest)
                 .map(|((&[a, b], q), d0)| q.inverse_transform_vector(&(Vector3::from(ex[a]) - Vector3::from(ex[b]))) - d0)
                 .collect();
-            delta.extend(d);
+            for (e, v) in d.iter().enumerate() {
+                delta[e * n + l] = [v.x as f32, v.y as f32, v.z as f32];
+            }
         }
         Ok(Self { blend, rest, delta })
     }
@@ -73,18 +78,7 @@ impl EdgeStretch {
     /// The predicted rest-frame edges `s_e(c)`, #E, for the full control vector `x` (3K).
     pub fn predict(&self, x: &[f64]) -> Vec<Vector3<f64>> {
         let beta = self.blend.predict(x);
-        let ne = self.rest.len();
-        (0..ne)
-            .into_par_iter()
-            .with_min_len(4096)
-            .map(|e| {
-                let mut s = self.rest[e];
-                for (l, &b) in beta.iter().enumerate() {
-                    s += b * self.delta[l * ne + e];
-                }
-                s
-            })
-            .collect()
+        (0..self.rest.len()).into_par_iter().with_min_len(4096).map(|e| self.edge(e, &beta)).collect()
     }
 
     /// `β(c)`, #F, for the full control vector `x` (3K).
@@ -96,18 +90,22 @@ impl EdgeStretch {
     /// `s_e = d_e + Σ_l β_l (s_e^l − d_e)` for the coefficients `beta` (#F).
     #[inline]
     pub(crate) fn edge(&self, e: usize, beta: &[f64]) -> Vector3<f64> {
-        let ne = self.rest.len();
-        let mut s = self.rest[e];
-        for (l, &b) in beta.iter().enumerate() {
-            s += b * self.delta[l * ne + e];
+        let n = beta.len();
+        let mut s = [0.0f64; 3];
+        for (d, &b) in self.delta[e * n..(e + 1) * n].iter().zip(beta) {
+            for k in 0..3 {
+                s[k] += b * d[k] as f64;
+            }
         }
-        s
+        self.rest[e] + Vector3::from(s)
     }
 
     pub(crate) fn write(&self, w: &mut Writer) {
         self.blend.write(w);
         w.f64s(b"ESRE", &self.rest.iter().flat_map(|v| v.data.0[0]).collect::<Vec<_>>());
-        w.f64s(b"ESDL", &self.delta.iter().flat_map(|v| v.data.0[0]).collect::<Vec<_>>());
+        let (ne, n) = (self.rest.len(), self.delta.len() / self.rest.len().max(1));
+        let example_major: Vec<f64> = (0..n).flat_map(|l| (0..ne).flat_map(move |e| self.delta[e * n + l].map(f64::from))).collect();
+        w.f64s(b"ESDL", &example_major);
     }
 
     pub(crate) fn read(r: &mut Reader, n_edges: usize, n_examples: usize, control_dim: usize) -> Result<Self> {
@@ -119,9 +117,18 @@ impl EdgeStretch {
         let delta = vecs(r.f64s(b"ESDL")?);
         match (rest, delta) {
             (Some(rest), Some(delta))
-                if rest.len() == n_edges && delta.len() == n_edges * n_examples && blend.input_dim() == control_dim && blend.output_dim() == n_examples =>
+                if rest.len() == n_edges
+                    && delta.len() == n_edges * n_examples
+                    && blend.input_dim() == control_dim
+                    && blend.output_dim() == n_examples
+                    && delta.iter().flatten().all(|x| x.is_finite() && x.abs() <= f32::MAX as f64) =>
             {
-                Ok(Self { blend, rest, delta })
+                let mut edge_major = vec![[0f32; 3]; delta.len()];
+                for (i, v) in delta.iter().enumerate() {
+                    let (l, e) = (i / n_edges, i % n_edges);
+                    edge_major[e * n_examples + l] = [v.x as f32, v.y as f32, v.z as f32];
+                }
+                Ok(Self { blend, rest, delta: edge_major })
             }
             _ => Err(Error::Format("model file is inconsistent: edge stretch model".into())),
         }
