@@ -14,6 +14,7 @@ use sparsedeform::normals::{vertex_normals as core_vertex_normals, NormalWeighti
 use sparsedeform::rigid_alignment::{rigid_alignment, AlignOptions};
 use sparsedeform::kcca::KccaOptions;
 use sparsedeform::model::{Method, Model as CoreModel, ModelOptions};
+use sparsedeform::ik::{IkOptions, Joint, Skeleton as CoreSkeleton};
 use sparsedeform::{Error, TriMesh, Vec3};
 
 pyo3::import_exception!(sparsedeform.errors, InputError);
@@ -360,6 +361,114 @@ impl Model {
     fn bone_inputs(&self) -> Option<Vec<Vec<usize>>> {
         self.inner.bone_inputs().map(|b| b.into_iter().map(|s| s.to_vec()).collect())
     }
+
+    /// The training examples' control positions (F, K, 3), reference first; None when some
+    /// control is the input of no bone.
+    #[getter]
+    fn example_controls<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyArray3<f64>>> {
+        let ex = self.inner.example_controls()?;
+        let k = self.inner.controls().len();
+        let flat: Vec<f64> = ex.iter().flatten().flatten().copied().collect();
+        Some(numpy::ndarray::Array3::from_shape_vec((ex.len(), k, 3), flat).expect("F×K×3").into_pyarray(py))
+    }
+
+    /// A copy whose Poisson translation solve uses another control weight β.
+    fn with_beta(&self, py: Python<'_>, beta: f64) -> PyResult<Self> {
+        let inner = py.allow_threads(|| self.inner.with_beta(beta)).map_err(to_py)?;
+        Ok(Self { inner })
+    }
+}
+
+/// A skeleton over the control points with damped-least-squares IK (the core's `ik::Skeleton`).
+#[pyclass(frozen, module = "sparsedeform._core")]
+struct Skeleton {
+    inner: CoreSkeleton,
+}
+
+fn ik_options(damping: f64, max_iterations: usize, tolerance: f64) -> IkOptions {
+    IkOptions { damping, max_iterations, tolerance }
+}
+
+#[pymethods]
+impl Skeleton {
+    /// Joints given as parallel lists (names, controls, parents; None for a root).
+    #[new]
+    fn new(names: Vec<String>, controls: Vec<usize>, parents: Vec<Option<usize>>, end_effectors: Vec<usize>, rest: PyReadonlyArray2<f64>) -> PyResult<Self> {
+        if names.len() != controls.len() || names.len() != parents.len() {
+            return Err(InputError::new_err(format!(
+                "joint lists differ in length: {} names, {} controls, {} parents",
+                names.len(),
+                controls.len(),
+                parents.len()
+            )));
+        }
+        let joints = names.into_iter().zip(controls).zip(parents).map(|((name, control), parent)| Joint { name, control, parent }).collect();
+        let inner = CoreSkeleton::new(joints, end_effectors, &points(&rest, "rest controls")?).map_err(to_py)?;
+        Ok(Self { inner })
+    }
+
+    #[getter]
+    fn n_controls(&self) -> usize {
+        self.inner.n_controls()
+    }
+
+    #[getter]
+    fn end_effectors(&self) -> Vec<usize> {
+        self.inner.end_effectors().to_vec()
+    }
+
+    #[getter]
+    fn internal_controls(&self) -> Vec<usize> {
+        self.inner.internal_controls()
+    }
+
+    #[getter]
+    fn scale(&self) -> f64 {
+        self.inner.scale()
+    }
+
+    #[getter]
+    fn rest<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        points_out(py, self.inner.rest())
+    }
+
+    /// One pose: (controls (K, 3), iterations, max_error).
+    fn solve<'py>(
+        &self,
+        py: Python<'py>,
+        start: PyReadonlyArray2<f64>,
+        targets: PyReadonlyArray2<f64>,
+        damping: f64,
+        max_iterations: usize,
+        tolerance: f64,
+    ) -> PyResult<(Bound<'py, PyArray2<f64>>, usize, f64)> {
+        let (s, t) = (points(&start, "start")?, points(&targets, "targets")?);
+        let o = ik_options(damping, max_iterations, tolerance);
+        let sol = py.allow_threads(|| self.inner.solve(&s, &t, &o)).map_err(to_py)?;
+        Ok((points_out(py, &sol.controls), sol.iterations, sol.max_error))
+    }
+
+    /// Frames (F, E, 3), each from the previous solution: (controls (F, K, 3), iterations (F,), max_error (F,)).
+    #[allow(clippy::type_complexity)]
+    fn solve_sequence<'py>(
+        &self,
+        py: Python<'py>,
+        start: PyReadonlyArray2<f64>,
+        targets: PyReadonlyArray3<f64>,
+        damping: f64,
+        max_iterations: usize,
+        tolerance: f64,
+    ) -> PyResult<(Bound<'py, PyArray3<f64>>, Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<f64>>)> {
+        let (s, t) = (points(&start, "start")?, frames(&targets, "targets")?);
+        let o = ik_options(damping, max_iterations, tolerance);
+        let sols = py.allow_threads(|| self.inner.solve_sequence(&s, &t, &o)).map_err(to_py)?;
+        let k = self.inner.n_controls();
+        let flat: Vec<f64> = sols.iter().flat_map(|x| x.controls.iter().flatten().copied()).collect();
+        let controls = numpy::ndarray::Array3::from_shape_vec((sols.len(), k, 3), flat).expect("F×K×3").into_pyarray(py);
+        let iterations: Vec<i64> = sols.iter().map(|x| x.iterations as i64).collect();
+        let errors: Vec<f64> = sols.iter().map(|x| x.max_error).collect();
+        Ok((controls, iterations.into_pyarray(py), errors.into_pyarray(py)))
+    }
 }
 
 #[pymodule]
@@ -373,6 +482,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(rms_error, m)?)?;
     m.add_class::<Geodesic>()?;
     m.add_class::<Model>()?;
+    m.add_class::<Skeleton>()?;
     m.add("METHODS", Method::ALL.iter().map(|m| m.name()).collect::<Vec<_>>())?;
     Ok(())
 }

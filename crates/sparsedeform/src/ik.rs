@@ -359,6 +359,29 @@ impl Skeleton {
         Ok(IkSolution { controls, iterations, max_error: max_norm(&err) })
     }
 
+    /// Solves a sequence of frames, each starting from the previous frame's solution (the
+    /// first from `start`): temporally coherent poses, and few iterations per frame.
+    ///
+    /// targets: #F frames of one position per end effector. Errors as [`Self::solve`], naming
+    /// the frame.
+    pub fn solve_sequence(&self, start: &[Vec3], targets: &[Vec<Vec3>], options: &IkOptions) -> Result<Vec<IkSolution>> {
+        let mut out: Vec<IkSolution> = Vec::with_capacity(targets.len());
+        for (f, t) in targets.iter().enumerate() {
+            let from = out.last().map_or(start, |s| s.controls.as_slice());
+            let sol = self.solve(from, t, options).map_err(|e| match e {
+                Error::NonFinite { what: "IK target", index } => {
+                    Error::InvalidInput(format!("frame {f}: non-finite IK target of end effector {index}"))
+                }
+                Error::ShapeMismatch { what: "IK target count", expected, got } => {
+                    Error::InvalidInput(format!("frame {f}: expected {expected} IK targets, got {got}"))
+                }
+                other => other,
+            })?;
+            out.push(sol);
+        }
+        Ok(out)
+    }
+
     /// Joint world rotations fitted to the bone directions of `start`, and root positions
     /// (end-effector roots on their targets).
     fn fit_start(&self, start: &[Vec3], targets: &[Vec3]) -> Pose {
@@ -673,5 +696,28 @@ mod tests {
             assert!(sk.solve(&rest, &targets, &IkOptions { damping, ..opts.clone() }).unwrap_err().to_string().contains("damping"));
         }
         assert!(sk.solve(&rest, &targets, &IkOptions { tolerance: f64::NAN, ..opts }).unwrap_err().to_string().contains("tolerance"));
+    }
+
+    #[test]
+    fn a_sequence_starts_each_frame_from_the_previous_one() {
+        let sk = skeleton();
+        let frames: Vec<Vec<Vec3>> = (0..6)
+            .map(|f| {
+                let truth = random_pose(&sk, 100 + f, 0.1 * f as f64);
+                sk.end_effectors().iter().map(|&e| truth[e]).collect()
+            })
+            .collect();
+        let seq = sk.solve_sequence(&sk.rest, &frames, &IkOptions::default()).unwrap();
+        assert_eq!(seq.len(), 6);
+        for (f, sol) in seq.iter().enumerate() {
+            let one = sk.solve(if f == 0 { &sk.rest } else { &seq[f - 1].controls }, &frames[f], &IkOptions::default()).unwrap();
+            assert_eq!(one.controls, sol.controls);
+            assert!(sol.max_error <= 1e-3 * sk.scale());
+        }
+        let mut bad = frames.clone();
+        bad[4][1][2] = f64::INFINITY;
+        assert!(sk.solve_sequence(&sk.rest, &bad, &IkOptions::default()).unwrap_err().to_string().contains("frame 4"));
+        bad[4].pop();
+        assert!(sk.solve_sequence(&sk.rest, &bad, &IkOptions::default()).unwrap_err().to_string().contains("frame 4: expected 4"));
     }
 }

@@ -892,6 +892,61 @@ fn validate_controls(controls: &[usize], nv: usize) -> Result<()> {
     Ok(())
 }
 
+/// Another control weight `β` for the same trained model (§8, Fig. 11: 3.0 for keyframes,
+/// 0.3 for noisy capture).
+impl Model {
+    /// A copy of this model whose Poisson translation solve (§6.1.3) uses `beta` (> 0,
+    /// finite). The rotation regressors, weights and stretch model are reused as trained;
+    /// only the normal matrix is rebuilt and factorised again. The vertex baselines have no
+    /// translation solve: for them only the stored value changes.
+    pub fn with_beta(&self, beta: f64) -> Result<Model> {
+        if !(beta > 0.0 && beta.is_finite()) {
+            return Err(Error::InvalidInput(format!("the control weight β must be positive and finite, got {beta}")));
+        }
+        // A deep copy through the model format (exact: a reloaded model predicts bit for bit
+        // what the saved one did), then only the β-dependent factorisation is redone.
+        let mut copy = Model::from_bytes(&self.to_bytes())?;
+        copy.beta = beta;
+        if let Predictor::Bones(rig) = &mut copy.predictor {
+            let edges = TriMesh::new(copy.rest.clone(), copy.faces.clone())?.edges();
+            rig.poisson = PoissonTranslation::new(&copy.rest, &edges, &rig.weights.influences, rig.weights.n_bones, &copy.controls, beta, copy.translation_prior)?;
+        }
+        Ok(copy)
+    }
+}
+
+/// The training examples' control positions, for filling occluded markers (§8).
+impl Model {
+    /// Each training example's control positions, #F × #K (reference first, in the rest
+    /// frame), gathered from what the model stores: the bones' input vectors (every control
+    /// that is an input of some bone) or the baselines' example meshes. `None` when some
+    /// control is the input of no bone (a geometry-local model can leave one out).
+    pub fn example_controls(&self) -> Option<Vec<Vec<Vec3>>> {
+        let k = self.controls.len();
+        match &self.predictor {
+            Predictor::Vertex { examples, .. } => {
+                let nv = self.rest.len();
+                Some((0..self.n_examples).map(|f| self.controls.iter().map(|&c| examples[f * nv + c]).collect()).collect())
+            }
+            Predictor::Bones(rig) => {
+                let mut out = vec![vec![[f64::NAN; 3]; k]; self.n_examples];
+                let mut seen = vec![false; k];
+                for bone in &rig.bones {
+                    let d = 3 * bone.inputs.len();
+                    for (f, row) in out.iter_mut().enumerate() {
+                        for (i, &slot) in bone.inputs.iter().enumerate() {
+                            let x = &bone.example_x[f * d + 3 * i..f * d + 3 * i + 3];
+                            row[slot] = [x[0], x[1], x[2]];
+                        }
+                    }
+                    bone.inputs.iter().for_each(|&slot| seen[slot] = true);
+                }
+                seen.iter().all(|&s| s).then_some(out)
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1088,6 +1143,51 @@ mod tests {
             ModelOptions { kcca: KccaOptions { width_scale: 0.0, ..KccaOptions::default() }, ..options(Method::Local) },
         ] {
             assert!(matches!(Model::fit(&ex, &f, &c, 0, &bad), Err(Error::InvalidInput(_))), "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn with_beta_equals_training_with_that_beta() {
+        let (ex, f, c) = training_set();
+        let query = gather(&bar(21, 0.45).0, &c);
+        for method in [Method::GeometryStretch, Method::Ridge] {
+            let keyframe = Model::fit(&ex, &f, &c, 0, &options(method)).unwrap();
+            let capture = keyframe.with_beta(0.3).unwrap();
+            assert_eq!(capture.beta(), 0.3);
+            assert_eq!(keyframe.beta(), 3.0);
+            let trained = Model::fit(&ex, &f, &c, 0, &ModelOptions { beta: 0.3, ..options(method) }).unwrap();
+            let (a, b) = (capture.synthesize(&query).unwrap(), trained.synthesize(&query).unwrap());
+            let worst = a.iter().zip(&b).flat_map(|(p, q)| (0..3).map(move |k| (p[k] - q[k]).abs())).fold(0.0, f64::max);
+            assert!(worst < 1e-9, "{}: {worst}", method.name());
+            // The new β is what a saved and reloaded copy uses too.
+            assert_eq!(Model::from_bytes(&capture.to_bytes()).unwrap().beta(), 0.3);
+            for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+                assert!(keyframe.with_beta(bad).err().expect("a bad β is an error").to_string().contains("β"));
+            }
+        }
+        // A lower β follows the controls less tightly (the bone method).
+        let m = Model::fit(&ex, &f, &c, 0, &options(Method::GeometryStretch)).unwrap();
+        let fit = |m: &Model| {
+            let v = m.synthesize(&query).unwrap();
+            c.iter().zip(&query).map(|(&k, q)| (0..3).map(|a| (v[k][a] - q[a]).powi(2)).sum::<f64>()).sum::<f64>()
+        };
+        assert!(fit(&m.with_beta(0.01).unwrap()) >= fit(&m));
+    }
+
+    #[test]
+    fn example_controls_are_the_training_control_positions() {
+        let (ex, f, c) = training_set();
+        for method in [Method::GeometryStretch, Method::Global, Method::Ridge] {
+            let m = Model::fit(&ex, &f, &c, 0, &options(method)).unwrap();
+            let Some(got) = m.example_controls() else {
+                // Only a geometry-local model may leave a control out of every bone.
+                assert!(method.geometry_local(), "{}", method.name());
+                continue;
+            };
+            assert_eq!(got.len(), ex.len());
+            for (g, e) in got.iter().zip(&ex) {
+                assert_eq!(g, &gather(e, &c), "{}", method.name());
+            }
         }
     }
 }
