@@ -38,6 +38,9 @@ from .model import DEFAULT_METHOD, METHODS, Model
 from .evaluation import CrossvalResult, crossval
 from .synthesis import save_frames, synthesize_track
 from .bench import run_bench
+from .skeleton import IkResult, Skeleton
+from .animation import Animation, CaptureSettings, save_animation
+from . import tracks
 from .demo import run_demo
 
 __all__ = [
@@ -50,6 +53,7 @@ __all__ = [
     "Model", "METHODS", "DEFAULT_METHOD", "crossval", "CrossvalResult",
     "synthesize_track", "save_frames", "run_bench", "run_demo",
     "generate_hand",
+    "Skeleton", "IkResult", "Animation", "CaptureSettings", "save_animation", "tracks",
 ]
 
 

@@ -78,6 +78,28 @@ def _parser() -> argparse.ArgumentParser:
                        help="OUT.npz (all frames), or OUT.obj/.ply (one frame; several: OUT_0000.obj, ...)")
     synth.set_defaults(run=_synth)
 
+    anim = sub.add_parser("animate", help="drive a model by a keyframed, captured (C3D) or end-effector track",
+                          description="Synthesise mesh frames from a track (.npz, .csv or .c3d): keyframes as they are, "
+                                      "motion capture with --mode capture (lower beta, rigid alignment and label mapping "
+                                      "with --markers, filling of invisible markers, zero-phase filtering), or only the "
+                                      "end effectors with --ik (damped-least-squares IK gives the other controls).")
+    anim.add_argument("model", help="model file written by `train`")
+    anim.add_argument("track", help="track (.npz, .csv or .c3d)")
+    anim.add_argument("-o", "--output", required=True,
+                      help="OUT.npz (vertices F x V x 3), OUT.obj/.ply (one file per frame) or OUT.usd/.usda/.usdc")
+    anim.add_argument("--ik", metavar="SKELETON", help="skeleton file (skeleton.json): read only the end effectors, solve the rest")
+    anim.add_argument("--mode", choices=["keyframe", "capture"], default="keyframe",
+                      help="keyframe: the model's beta, every point visible; capture: beta 0.3, filling, filtering "
+                           "(default: %(default)s)")
+    anim.add_argument("--markers", metavar="MAPPING", help="marker mapping (JSON: labels to controls, alignment markers); capture mode")
+    anim.add_argument("--format", choices=["npz", "obj", "ply", "usd"], help="output format (default: by the extension)")
+    anim.add_argument("--beta", type=float, help="capture mode: the Poisson control weight (default: 0.3)")
+    anim.add_argument("--filter-hz", type=float, default=8.0,
+                      help="capture mode: zero-phase low-pass cut-off in Hz, 0 for none (default: %(default)s)")
+    anim.add_argument("--c3d-scale", type=float, default=1.0,
+                      help="multiply C3D coordinates by this (0.001: millimetres to metres; default: %(default)s)")
+    anim.set_defaults(run=_animate)
+
     cv = sub.add_parser("crossval", help="leave-one-out or held-out-frame evaluation (Table 2 error)")
     cv.add_argument("examples", help="example set (.npz, mesh folder or mesh file)")
     _add_fit_options(cv, all_methods=True)
@@ -379,3 +401,52 @@ def _align(args: argparse.Namespace) -> None:
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())
+
+
+def _animate(args: argparse.Namespace) -> None:
+    from .animation import CAPTURE_BETA, CaptureSettings, animation_format, save_animation
+    from .model import Model
+    from .skeleton import Skeleton
+    from .synthesis import check_frames_path
+    from .tracks import load, load_mapping
+
+    fmt = animation_format(args.output, args.format)
+    out = Path(args.output)
+    if fmt in ("npz", "obj", "ply"):
+        check_frames_path(out)
+    elif not out.parent.is_dir():
+        raise InputError(f"cannot write {out}: folder {out.parent} does not exist")
+    if fmt == "usd":
+        from .usd import _pxr
+
+        _pxr()  # fail before any work when usd-core is missing
+    if args.mode != "capture":
+        for option, value in (("--markers", args.markers), ("--beta", args.beta)):
+            if value is not None:
+                raise InputError(f"{option} applies to captured input: add --mode capture")
+    model = Model.load(args.model)
+    track = load(args.track, scale=args.c3d_scale)
+    ik = None if args.ik is None else Skeleton.load(args.ik, model)
+    capture = None
+    if args.mode == "capture":
+        capture = CaptureSettings(beta=CAPTURE_BETA if args.beta is None else args.beta,
+                                  mapping=None if args.markers is None else load_mapping(args.markers),
+                                  filter_hz=args.filter_hz or None)
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    with tqdm(total=track.n_frames, desc="animate", unit="frame", disable=None, file=sys.stderr, leave=False) as bar:
+        result = model.animate(track, ik=ik, capture=capture, progress=lambda done, total: bar.update(done - bar.n))
+    seconds = time.perf_counter() - t0
+    written = save_animation(out, result, fmt)
+    where = str(written[0]) if len(written) == 1 else f"{written[0]} .. {written[-1].name}"
+    print(f"{result.n_frames} frames animated in {seconds:.2f} s ({1e3 * seconds / result.n_frames:.2f} ms per frame), "
+          f"written to {where}")
+    if capture is not None:
+        filled = result.filled_frames
+        shown = ", ".join(str(int(f)) for f in filled[:12]) + (", ..." if filled.size > 12 else "")
+        print(f"capture: beta {capture.beta:g}; {filled.size} frames had markers filled" + (f" ({shown})" if filled.size else "")
+              + (f"; {result.unaligned_frames.size} frames aligned from a neighbour" if result.unaligned_frames.size else ""))
+    if result.ik_max_error is not None:
+        print(f"IK: largest end-effector distance from its target {float(result.ik_max_error.max()):.3g} "
+              f"({float(result.ik_max_error.max()) / ik.scale:.2e} of the skeleton's bounding box)")

@@ -215,6 +215,54 @@ class Model:
         """Each bone's control-point slots (its geometry-local set)."""
         return self._m.bone_inputs
 
+    # ------------------------------------------------------------------ driving (§8)
+    def with_beta(self, beta: float) -> "Model":
+        """A copy that follows the controls with another weight ``β`` (no retraining).
+
+        Only the Poisson translation solve is factorised again; the paper uses 3.0 for
+        keyframes and 0.3 for motion capture (Fig. 11).
+        """
+        if isinstance(beta, bool) or not isinstance(beta, (int, float, np.floating, np.integer)):
+            raise InputError(f"beta must be a number, got {beta!r}")
+        return Model(self._m.with_beta(float(beta)))
+
+    @property
+    def example_controls(self) -> Optional[np.ndarray]:
+        """(F, K, 3) the training examples' control positions (reference first), or None
+        when the model does not store them all (a control that is the input of no bone)."""
+        return self._m.example_controls
+
+    def animate(self, track, *, ik=None, capture=None, progress=None):
+        """Mesh frames driven by a track: keyframes, motion capture or end-effector IK.
+
+        Parameters
+        ----------
+        track : Track or path
+            ``.npz``/``.csv``/``.c3d`` (see :mod:`sparsedeform.tracks`).
+        ik : Skeleton or path, optional
+            A skeleton (or skeleton file, whose rest pose is this model's): the track's
+            end-effector columns drive the IK, which gives all K controls.
+        capture : CaptureSettings or True, optional
+            Capture treatment: lower ``β``, rigid alignment, filling of missing markers,
+            zero-phase filtering (see :class:`sparsedeform.animation.CaptureSettings`).
+        progress : callable (done, total), optional
+
+        Returns
+        -------
+        Animation
+            ``vertices`` (F, V, 3), the driving ``controls``, the filled frames and more.
+        """
+        from .animation import animate
+        from .skeleton import Skeleton
+        from .tracks import load
+
+        source = str(track) if isinstance(track, (str, os.PathLike)) else "track"
+        if isinstance(track, (str, os.PathLike)):
+            track = load(track)
+        if isinstance(ik, (str, os.PathLike)):
+            ik = Skeleton.load(ik, self)
+        return animate(self, track, ik=ik, capture=capture, progress=progress, source=source)
+
     def __repr__(self) -> str:
         return (f"Model(method={self.method!r}, vertices={len(self.rest)}, bones={self.n_bones}, "
                 f"controls={len(self.controls)}, examples={self.n_examples})")
