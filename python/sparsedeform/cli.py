@@ -399,9 +399,6 @@ def _align(args: argparse.Namespace) -> None:
     print(f"{ex.n_frames} frames aligned to frame {args.reference}, written to {args.output}")
 
 
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
-
 
 def _animate(args: argparse.Namespace) -> None:
     from .animation import CAPTURE_BETA, CaptureSettings, animation_format, save_animation
@@ -450,3 +447,7 @@ def _animate(args: argparse.Namespace) -> None:
     if result.ik_max_error is not None:
         print(f"IK: largest end-effector distance from its target {float(result.ik_max_error.max()):.3g} "
               f"({float(result.ik_max_error.max()) / ik.scale:.2e} of the skeleton's bounding box)")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

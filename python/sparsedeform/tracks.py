@@ -267,6 +267,8 @@ def interpolate(key_frames, key_positions, fps: float, *, key_visible=None, labe
         mine = np.flatnonzero(vis[:, k])
         out[:, k] = _spline(frames[mine].astype(np.float64), pos[mine, k], query)
         out[frames[mine], k] = pos[mine, k]  # exactly, whatever the spline's rounding
+        out[: frames[mine[0]], k] = pos[mine[0], k]  # held before the first key and after the last
+        out[frames[mine[-1]] + 1:, k] = pos[mine[-1], k]
     return Track(out, np.ones((n, pos.shape[1]), dtype=bool), fps, labels)
 
 
