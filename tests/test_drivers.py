@@ -402,3 +402,14 @@ def test_cli_animate_capture_and_bad_input(model_path, hand_dir, tmp_path, track
     assert p.returncode == 1 and "--mode capture" in p.stderr
     p = run("animate", model_path, hand_dir / "track.npz", "-o", out, "--ik", hand_dir / "examples.npz")
     assert p.returncode == 1 and "skeleton" in p.stderr
+
+
+def test_usd_without_usd_core_is_a_clear_error(tmp_path, monkeypatch):
+    from sparsedeform.usd import save_usd
+
+    monkeypatch.setitem(sys.modules, "pxr", None)  # as if usd-core were not installed
+    with pytest.raises(FormatError, match="usd-core"):
+        save_usd(tmp_path / "a.usd", np.zeros((1, 3, 3)), np.array([[0, 1, 2]]), 30.0)
+    assert not list(tmp_path.iterdir())
+    with pytest.raises(FormatError, match="extension"):
+        save_usd(tmp_path / "a.abc", np.zeros((1, 3, 3)), np.array([[0, 1, 2]]), 30.0)

@@ -12,6 +12,8 @@
    training control vectors (each rigidly fitted to the visible ones first) and the blend
    gives the missing ones; the residual the marker had when last seen is carried on, fading,
    so there is no jump when it disappears or comes back. The filled frames are reported.
+   Lost alignment markers that drive controls are then estimated from the fill and the
+   alignment redone, so the rigid transform does not jump with the subset of markers seen.
 4. **Temporal filtering** (capture, optional): a zero-phase (forward-backward) Butterworth
    low-pass, so it removes jitter without lagging the motion.
 5. **IK** (with a skeleton): only the end-effector columns are read (a track may also hold just
@@ -178,10 +180,12 @@ def animate(model, track: Track, *, ik: Optional[Skeleton] = None,
 
     # 2. rigid alignment to the model's frame
     unaligned = np.zeros(0, dtype=np.int64)
+    raw = points
+    alignment = None
     if mapping is not None and mapping.alignment:
         acols = mapping.columns(track.labels, mapping.alignment, source)
-        points, unaligned = _align(points, track.positions[:, acols], track.visible[:, acols],
-                                   mapping.reference_positions(rest_controls))
+        alignment = (track.positions[:, acols], track.visible[:, acols], mapping.reference_positions(rest_controls))
+        points, unaligned, transforms = _align(raw, *alignment)
 
     # 3. missing markers
     missing = ~visible[:, driven]
@@ -191,9 +195,18 @@ def animate(model, track: Track, *, ik: Optional[Skeleton] = None,
             shown = ", ".join(str(int(f)) for f in frames[:8]) + (", ..." if frames.size > 8 else "")
             raise InputError(f"{source}: driven points are not visible in {frames.size} of {track.n_frames} "
                              f"frames ({shown}); use capture mode (--mode capture) to fill them")
-        examples = _example_controls(model, rest_controls)
+        examples = _example_controls(model, rest_controls)[:, driven]
         fade = float(np.exp(-1.0 / (capture.fill_fade_s * track.fps)))
-        points[:, driven] = _fill(points[:, driven], missing, examples[:, driven], capture.fill_damping, fade)
+        filled_points = _fill(points[:, driven], missing, examples, capture.fill_damping, fade)
+        if alignment is not None:
+            # Kabsch over a changing subset of markers that are not quite rigid jumps with
+            # the subset: redo the alignment with the lost alignment markers estimated (the
+            # filled controls mapped back to the capture's frame), then fill again.
+            estimated = _estimate_alignment_markers(alignment, transforms, filled_points, mapping, driven)
+            if estimated is not None:
+                points, _, transforms = _align(raw, *estimated)
+                filled_points = _fill(points[:, driven], missing, examples, capture.fill_damping, fade)
+        points[:, driven] = filled_points
     filled = np.zeros((track.n_frames, k), dtype=bool)
     filled[:, driven] = missing
 
@@ -249,8 +262,8 @@ def _detail_frames(model, controls: np.ndarray, vertices: np.ndarray) -> Optiona
 def _align(points: np.ndarray, markers: np.ndarray, visible: np.ndarray, reference: np.ndarray):
     """Per frame, Kabsch from the visible alignment markers onto ``reference``; apply it to ``points``.
 
-    Returns the aligned points and the frames that had fewer than 3 usable markers (they get
-    the transform of the nearest frame that had them).
+    Returns the aligned points, the frames that had fewer than 3 usable markers (they get the
+    transform of the nearest frame that had them) and the transform used in each frame.
     """
     n = len(points)
     transforms: list = [None] * n
@@ -266,10 +279,34 @@ def _align(points: np.ndarray, markers: np.ndarray, visible: np.ndarray, referen
         raise InputError("no frame has 3 or more visible, non-collinear alignment markers")
     ok = np.flatnonzero(good)
     out = np.empty_like(points)
+    used = []
     for f in range(n):
         t = transforms[f] if good[f] else transforms[ok[np.argmin(np.abs(ok - f))]]
+        used.append(t)
         out[f] = t.apply(points[f])  # NaN (invisible) stays NaN
-    return out, np.flatnonzero(~good)
+    return out, np.flatnonzero(~good), used
+
+
+def _estimate_alignment_markers(alignment, transforms, filled: np.ndarray, mapping: MarkerMapping, driven: np.ndarray):
+    """The alignment markers with the lost ones that drive a control estimated, or None if none can be.
+
+    ``filled`` (F, D, 3) are the filled driven controls in the model's frame; each lost
+    alignment marker that drives control ``driven[d]`` is placed at
+    ``transforms[f]⁻¹(filled[f, d])`` in the capture's frame.
+    """
+    markers, visible, reference = alignment
+    slot = {mapping.controls[c]: d for d, c in enumerate(driven)}
+    markers, visible = markers.copy(), visible.copy()
+    changed = False
+    for a, label in enumerate(mapping.alignment):
+        lost = np.flatnonzero(~visible[:, a])
+        if label not in slot or lost.size == 0:
+            continue
+        for f in lost:
+            markers[f, a] = transforms[f].inverse().apply(filled[f, slot[label]])
+        visible[lost, a] = True
+        changed = True
+    return (markers, visible, reference) if changed else None
 
 
 def _example_controls(model, rest_controls: np.ndarray) -> np.ndarray:
