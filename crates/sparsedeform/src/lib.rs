@@ -12,6 +12,7 @@ pub mod edge_stretch;
 pub mod error;
 pub mod farthest_point;
 pub mod geodesic;
+pub mod ik;
 pub mod kcca;
 pub mod laplacian;
 pub mod local_controls;
