@@ -128,6 +128,12 @@ def _parser() -> argparse.ArgumentParser:
     al.add_argument("--points", help="control-point file of corresponding vertices to align on (default: all)")
     al.add_argument("-o", "--output", required=True, help="aligned example set (.npz)")
     al.set_defaults(run=_align)
+
+    view = sub.add_parser("view", help="open a model (and a track) in the native viewer, sparsedeform-viewer")
+    view.add_argument("model")
+    view.add_argument("track", nargs="?", help="control-point track (.npz or .csv)")
+    view.add_argument("--ik", metavar="SKELETON", help="skeleton.json: start in IK end-effector mode")
+    view.set_defaults(run=_view)
     return p
 
 
@@ -375,6 +381,15 @@ def _align(args: argparse.Namespace) -> None:
     aligned, _ = align_frames(ex.vertices, args.reference, points)
     save_examples(args.output, dataclasses.replace(ex, vertices=aligned))
     print(f"{ex.n_frames} frames aligned to frame {args.reference}, written to {args.output}")
+
+
+
+def _view(args: argparse.Namespace) -> None:
+    from .viewer import launch_viewer
+
+    code = launch_viewer(args.model, args.track, ["--ik", args.ik] if args.ik else [])
+    if code != 0:
+        raise SystemExit(code)
 
 
 if __name__ == "__main__":  # pragma: no cover

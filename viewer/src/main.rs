@@ -1,18 +1,14 @@
-//! `sparsedeform-viewer`: the standalone viewer.
+//! `sparsedeform-viewer`: the standalone viewer of trained sparsedeform models.
 //!
-//! A placeholder until the viewer issue lands: it builds against the core crate (so the
-//! workspace's layering is exercised) and says plainly that it cannot show anything yet.
+//! ```text
+//! sparsedeform-viewer MODEL [TRACK] [--ik SKELETON] [--frame N] [--details on|off]
+//!                     [--screenshot OUT.png] [--size WxH] [--bench-frames N [--json OUT]]
+//! ```
+//! With `--screenshot` one frame is rendered offscreen and written as PNG; with
+//! `--bench-frames` that many frames are played offscreen and their timings printed as JSON;
+//! otherwise a window opens. Errors print one line and exit with code 1 (2: bad arguments).
 
-use std::process::ExitCode;
-
-fn main() -> ExitCode {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    if args.iter().any(|a| a == "--version") {
-        println!("sparsedeform-viewer {}", env!("CARGO_PKG_VERSION"));
-        return ExitCode::SUCCESS;
-    }
-    // Touch the core so the dependency is real, not only declared.
-    let _ = sparsedeform::Error::InvalidInput(String::new());
-    eprintln!("sparsedeform-viewer: the viewer is not implemented yet (only --version works)");
-    ExitCode::from(2)
+fn main() -> std::process::ExitCode {
+    sparsedeform_viewer::cli::main(std::env::args().skip(1).collect())
 }
+

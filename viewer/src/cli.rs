@@ -1,0 +1,147 @@
+//! The command line: arguments, the headless screenshot and benchmark, and the window.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use crate::app::{Gfx, Mode, ViewerApp};
+use crate::document::Document;
+use crate::{headless, ik_mode, track};
+
+
+pub const USAGE: &str = "usage: sparsedeform-viewer MODEL [TRACK] [--ik SKELETON] [--frame N] [--details on|off] \
+[--screenshot OUT.png] [--size WxH] [--bench-frames N [--json OUT]]";
+
+/// Parsed command line.
+#[derive(Debug, Default, PartialEq)]
+pub struct Args {
+    pub model: PathBuf,
+    pub track: Option<PathBuf>,
+    pub skeleton: Option<PathBuf>,
+    pub frame: usize,
+    pub details: bool,
+    pub screenshot: Option<PathBuf>,
+    pub size: [u32; 2],
+    pub bench_frames: Option<usize>,
+    pub json: Option<PathBuf>,
+}
+
+pub fn parse_args(args: &[String]) -> Result<Args, String> {
+    let mut out = Args { details: true, size: [960, 720], ..Default::default() };
+    let mut positional = Vec::new();
+    let mut it = args.iter();
+    while let Some(a) = it.next() {
+        let mut value = |name: &str| it.next().cloned().ok_or_else(|| format!("{name} needs a value"));
+        match a.as_str() {
+            "--ik" | "--skeleton" => out.skeleton = Some(value(a)?.into()),
+            "--frame" => out.frame = value(a)?.parse().map_err(|_| "--frame needs a frame number".to_string())?,
+            "--details" => {
+                out.details = match value(a)?.as_str() {
+                    "on" => true,
+                    "off" => false,
+                    v => return Err(format!("--details must be on or off, got {v:?}")),
+                }
+            }
+            "--screenshot" => out.screenshot = Some(value(a)?.into()),
+            "--size" => {
+                let v = value(a)?;
+                let parsed = v.split_once(['x', 'X']).and_then(|(w, h)| Some([w.parse().ok()?, h.parse().ok()?]));
+                out.size = parsed.filter(|s: &[u32; 2]| (1..=8192).contains(&s[0]) && (1..=8192).contains(&s[1])).ok_or_else(|| format!("--size must be WxH in pixels (up to 8192), got {v:?}"))?;
+            }
+            "--bench-frames" => out.bench_frames = Some(value(a)?.parse().ok().filter(|&n| n > 0).ok_or_else(|| "--bench-frames needs a positive count".to_string())?),
+            "--json" => out.json = Some(value(a)?.into()),
+            s if s.starts_with("--") => return Err(format!("unknown option {s}")),
+            _ => positional.push(PathBuf::from(a)),
+        }
+    }
+    match positional.len() {
+        1 | 2 => {
+            out.model = positional.remove(0);
+            out.track = positional.pop();
+        }
+        0 => return Err("a MODEL file is needed".into()),
+        _ => return Err(format!("too many arguments: {}", positional.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" "))),
+    }
+    Ok(out)
+}
+
+/// The app over the document, on `gfx`, at the frame, details and mode the arguments ask for.
+pub fn build_app(args: &Args, doc: Document, gfx: Gfx) -> Result<ViewerApp, String> {
+    if args.frame >= doc.n_frames() {
+        return Err(format!("--frame {} is out of range (the track has {} frames)", args.frame, doc.n_frames()));
+    }
+    let ik = match &doc.skeleton {
+        Some(_) => Some(ik_mode::IkRig::new(&doc)?),
+        None => None,
+    };
+    let mut app = ViewerApp::new(doc, gfx, ik);
+    app.set_frame(args.frame);
+    app.details = args.details;
+    if app.ik.is_some() {
+        app.mode = Mode::Ik;
+    }
+    Ok(app)
+}
+
+pub fn run(args: &Args) -> Result<(), String> {
+    let doc = Document::open(&args.model, args.track.as_deref(), args.skeleton.as_deref())?;
+    if args.screenshot.is_some() || args.bench_frames.is_some() {
+        let (gfx, adapter) = headless::device()?;
+        let mut app = build_app(args, doc, gfx)?;
+        if let Some(path) = &args.screenshot {
+            let pixels = app.snapshot(args.size)?;
+            headless::write_png(path, args.size, &pixels)?;
+        }
+        if let Some(n) = args.bench_frames {
+            let report = headless::bench(&mut app, adapter, args.size, n);
+            let text = serde_json::to_string_pretty(&report).expect("the report serialises");
+            match &args.json {
+                Some(path) => track::atomic_write(path, text.as_bytes())?,
+                None => println!("{text}"),
+            }
+        }
+        return Ok(());
+    }
+    let options = eframe::NativeOptions {
+        renderer: eframe::Renderer::Wgpu,
+        viewport: egui::ViewportBuilder::default().with_inner_size([1280.0, 860.0]).with_title("sparsedeform viewer"),
+        ..Default::default()
+    };
+    let title = format!("sparsedeform viewer: {}", args.model.display());
+    let mut doc = Some(doc);
+    eframe::run_native(
+        &title,
+        options,
+        Box::new(|cc| {
+            let rs = cc.wgpu_render_state.as_ref().ok_or("eframe started without wgpu")?;
+            let doc = doc.take().expect("the app is created once");
+            Ok(Box::new(build_app(args, doc, Gfx::from_render_state(rs))?))
+        }),
+    )
+    .map_err(|e| format!("cannot open the viewer window: {e}"))
+}
+
+/// Runs the viewer on `argv` (without the program name); the process exit code.
+pub fn main(argv: Vec<String>) -> ExitCode {
+    if argv.iter().any(|a| a == "--version") {
+        println!("sparsedeform-viewer {}", env!("CARGO_PKG_VERSION"));
+        return ExitCode::SUCCESS;
+    }
+    if argv.iter().any(|a| a == "--help" || a == "-h") {
+        println!("{USAGE}");
+        return ExitCode::SUCCESS;
+    }
+    let args = match parse_args(&argv) {
+        Ok(a) => a,
+        Err(e) => {
+            eprintln!("sparsedeform-viewer: {e}\n{USAGE}");
+            return ExitCode::from(2);
+        }
+    };
+    match run(&args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("sparsedeform-viewer: error: {e}");
+            ExitCode::from(1)
+        }
+    }
+}

@@ -1,0 +1,146 @@
+//! What the viewer has open: the model, the base track (gaps held), the keyframe edits on it
+//! and an optional skeleton; synthesis goes straight to the core crate.
+
+use std::path::{Path, PathBuf};
+
+use sparsedeform::model::Model;
+use sparsedeform::Vec3;
+
+use crate::skeleton_file::SkeletonFile;
+use crate::track::{Keys, Track};
+
+/// Frames and rate of the still track made when no track is given: room to key a motion.
+const STILL_FRAMES: usize = 120;
+const STILL_FPS: f64 = 30.0;
+
+/// An open model with its track and edits.
+pub struct Document {
+    pub model: Model,
+    pub model_path: PathBuf,
+    /// The base track, #F × #K, every point defined (gaps held from the nearest visible frame).
+    pub track: Track,
+    pub track_path: Option<PathBuf>,
+    /// Keyframe edits over [`Self::track`].
+    pub keys: Keys,
+    pub skeleton: Option<SkeletonFile>,
+    /// #V linear RGB colours by abstract bone (the paper's Fig. 4a); `None` for models without bones.
+    pub bone_colors: Option<Vec<[f32; 3]>>,
+}
+
+/// Reads a model file written by `Model.save` (Python) or [`Model::to_bytes`].
+pub fn load_model(path: &Path) -> Result<Model, String> {
+    let bytes = std::fs::read(path).map_err(|e| format!("{}: cannot read the model ({e})", path.display()))?;
+    Model::from_bytes(&bytes).map_err(|e| format!("{}: not a valid sparsedeform model: {e}", path.display()))
+}
+
+impl Document {
+    /// Opens a model, optionally a track (`.npz`/`.csv`) and a skeleton (`skeleton.json`).
+    pub fn open(model_path: &Path, track_path: Option<&Path>, skeleton_path: Option<&Path>) -> Result<Document, String> {
+        let model = load_model(model_path)?;
+        let skeleton = skeleton_path.map(|p| SkeletonFile::load(p, model.controls().len())).transpose()?;
+        let track = match track_path {
+            Some(p) => Some(Track::load(p)?),
+            None => None,
+        };
+        Document::new(model, model_path.to_path_buf(), track, track_path.map(Path::to_path_buf), skeleton)
+    }
+
+    /// A document over loaded parts; the track must have one point per model control.
+    pub fn new(model: Model, model_path: PathBuf, track: Option<Track>, track_path: Option<PathBuf>, skeleton: Option<SkeletonFile>) -> Result<Document, String> {
+        let rest: Vec<Vec3> = model.controls().iter().map(|&c| model.rest()[c]).collect();
+        let track = match track {
+            Some(mut t) => {
+                let source = track_path.as_ref().map_or("track".to_string(), |p| p.display().to_string());
+                if t.n_points() != rest.len() {
+                    return Err(format!("{source}: the track has {} points per frame, but the model has {} control points", t.n_points(), rest.len()));
+                }
+                hold_gaps(&mut t, &rest);
+                t
+            }
+            None => Track::constant(&rest, STILL_FRAMES, STILL_FPS),
+        };
+        let bone_colors = model.face_bone().map(|fb| vertex_bone_colors(model.rest().len(), model.faces(), fb));
+        Ok(Document { model, model_path, track, track_path, keys: Keys::default(), skeleton, bone_colors })
+    }
+
+    /// Frames in the track, #F ≥ 1.
+    pub fn n_frames(&self) -> usize {
+        self.track.n_frames()
+    }
+
+    /// The edited control positions at `frame` (#K).
+    pub fn pose(&self, frame: usize) -> Vec<Vec3> {
+        self.keys.pose(frame, &self.track.positions[frame.min(self.n_frames() - 1)])
+    }
+
+    /// Sets a key at `frame` so that its pose becomes `pose`.
+    pub fn set_key(&mut self, frame: usize, pose: &[Vec3]) {
+        let frame = frame.min(self.n_frames() - 1);
+        self.keys.set(frame, &self.track.positions[frame], pose);
+    }
+
+    /// Whether the model has a fine-scale detail layer to add on top of the bones. The detail
+    /// layer is another issue's work; until a model can carry one this is always false.
+    pub fn has_details(&self) -> bool {
+        false
+    }
+
+    /// The mesh for control positions `pose` (#K → #V); with `details`, the detail layer is
+    /// added when the model has one (see [`Self::has_details`]).
+    pub fn synthesize(&self, pose: &[Vec3], details: bool) -> Result<Vec<Vec3>, String> {
+        // The detail layer plugs in here, when `details && self.has_details()`.
+        let _ = details;
+        self.model.synthesize(pose).map_err(|e| format!("synthesis failed: {e}"))
+    }
+
+    /// The edited track: every frame's edited pose, every point visible; fps and labels kept.
+    pub fn edited_track(&self) -> Track {
+        let positions: Vec<Vec<Vec3>> = (0..self.n_frames()).map(|f| self.pose(f)).collect();
+        let k = positions[0].len();
+        Track { visible: vec![vec![true; k]; positions.len()], positions, fps: self.track.fps, labels: self.track.labels.clone() }
+    }
+}
+
+/// Fills every invisible point with its nearest earlier visible position (else the nearest
+/// later one, else the rest position) and marks it visible.
+fn hold_gaps(track: &mut Track, rest: &[Vec3]) {
+    let f = track.n_frames();
+    for k in 0..track.n_points() {
+        let first = (0..f).find(|&i| track.visible[i][k]);
+        let mut last = first.map_or(rest[k], |i| track.positions[i][k]);
+        for i in 0..f {
+            if track.visible[i][k] {
+                last = track.positions[i][k];
+            } else {
+                track.positions[i][k] = last;
+                track.visible[i][k] = true;
+            }
+        }
+    }
+}
+
+/// A colour per vertex: the bone of its first incident face, hues spread by the golden ratio.
+fn vertex_bone_colors(n_vertices: usize, faces: &[[usize; 3]], face_bone: &[usize]) -> Vec<[f32; 3]> {
+    let mut bone = vec![usize::MAX; n_vertices];
+    for (f, tri) in faces.iter().enumerate() {
+        for &v in tri {
+            if bone[v] == usize::MAX {
+                bone[v] = face_bone[f];
+            }
+        }
+    }
+    bone.iter().map(|&b| if b == usize::MAX { [0.5; 3] } else { hue((b as f32 * 0.618_034).fract()) }).collect()
+}
+
+/// A saturated linear-RGB colour of hue `h` in 0..1.
+fn hue(h: f32) -> [f32; 3] {
+    let c = |shift: f32| {
+        let x = ((h + shift).fract() * 6.0 - 3.0).abs() - 1.0;
+        let s = x.clamp(0.0, 1.0);
+        (0.15 + 0.7 * s).powf(2.2)
+    };
+    [c(0.0), c(2.0 / 3.0), c(1.0 / 3.0)]
+}
+
+/// The default look of the mesh: a warm light grey (linear RGB).
+pub const SKIN: [f32; 3] = [0.62, 0.55, 0.5];
