@@ -413,3 +413,35 @@ def test_usd_without_usd_core_is_a_clear_error(tmp_path, monkeypatch):
     assert not list(tmp_path.iterdir())
     with pytest.raises(FormatError, match="extension"):
         save_usd(tmp_path / "a.abc", np.zeros((1, 3, 3)), np.array([[0, 1, 2]]), 30.0)
+
+
+# ----------------------------------------------------------------------------- acceptance script
+
+SAMBA = Path(__file__).resolve().parents[2] / "shared" / "data" / "samba.npz"
+
+
+def test_drive_eval_ik_on_the_hand(hand_dir, model, tmp_path):
+    from sparsedeform.drive_eval import ik_eval, main
+
+    r = ik_eval(hand_dir, model=model)
+    assert r["frames"] == 12 and r["internal_controls"] == 14
+    assert r["end_effector_reach"]["frames_within_1e-3"] == 12 and r["end_effector_reach"]["max"] <= 1e-3
+    # Six points leave the hidden joints free: worse than 20 controls, but the same hand.
+    assert r["all_controls_vs_truth"]["mean_vertex"] < r["ik_vs_truth"]["mean_vertex"] < 0.1
+    out = tmp_path / "drive.json"
+    assert main(["--hand", str(hand_dir), "--bones", str(BONES), "-o", str(out)]) == 0
+    assert json.loads(out.read_text())["ik"]["end_effectors"] == [0, 3, 7, 11, 15, 19]
+
+
+@pytest.mark.skipif(not SAMBA.exists(), reason="../shared/data is not available")
+def test_drive_eval_capture_on_samba():
+    from sparsedeform.drive_eval import capture_eval
+
+    r = capture_eval(SAMBA)
+    for s in r["settings"].values():
+        c = s["vs_clean_same_settings"]["noise_and_drop"]
+        assert c["nan_frames"] == 0 and c["frames_out"] == r["frames"] == 175
+        assert c["filled_frames"] == r["frames_with_drops"] > 0
+        assert c["rms_mean"] < 0.02
+    filtered = r["settings"]["capture_beta0.3_filter8hz"]["vs_clean_same_settings"]["noise_only"]["rms_mean"]
+    assert filtered < r["settings"]["capture_beta0.3_nofilter"]["vs_clean_same_settings"]["noise_only"]["rms_mean"]
