@@ -385,6 +385,9 @@ def test_cli_animate_capture_and_bad_input(model_path, hand_dir, tmp_path, track
     with np.load(out) as z:
         assert np.isfinite(z["vertices"]).all() and z["vertices"].shape[0] == 12
         assert z["filled"][:, 7].sum() == 3
+    p = run("animate", model_path, capture, "-o", out, "--mode", "capture", "--markers", mapping,
+            "--fps", track.fps / 2)
+    assert p.returncode == 0 and "6 frames animated" in p.stdout, p.stderr
     # Bad input: one-line errors, exit code 1, nothing written.
     for args, message in [
         (("--markers", mapping), "--mode capture"),
@@ -445,3 +448,20 @@ def test_drive_eval_capture_on_samba():
         assert c["rms_mean"] < 0.02
     filtered = r["settings"]["capture_beta0.3_filter8hz"]["vs_clean_same_settings"]["noise_only"]["rms_mean"]
     assert filtered < r["settings"]["capture_beta0.3_nofilter"]["vs_clean_same_settings"]["noise_only"]["rms_mean"]
+
+
+def test_animate_wrong_counts_are_clear_errors(model, track, skeleton):
+    seven = sd.Track(track.positions[:, :7], track.visible[:, :7], track.fps)
+    with pytest.raises(InputError, match="7 points per frame.*20"):
+        model.animate(seven)
+    with pytest.raises(InputError, match="or the skeleton's 6 end effectors"):
+        model.animate(seven, ik=skeleton)
+    labels = [f"c{i}" for i in range(20)]
+    t = sd.Track(track.positions, track.visible, track.fps, labels)
+    with pytest.raises(InputError, match="names 19 control markers"):
+        model.animate(t, capture=CaptureSettings(mapping=MarkerMapping(labels[:19])))
+    with pytest.raises(InputError, match="no labels"):
+        model.animate(sd.Track(track.positions, track.visible, track.fps),
+                      capture=CaptureSettings(mapping=MarkerMapping(labels)))
+    with pytest.raises(InputError, match="beta"):
+        CaptureSettings(beta=0.0)

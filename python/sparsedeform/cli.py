@@ -96,6 +96,8 @@ def _parser() -> argparse.ArgumentParser:
     anim.add_argument("--beta", type=float, help="capture mode: the Poisson control weight (default: 0.3)")
     anim.add_argument("--filter-hz", type=float, default=8.0,
                       help="capture mode: zero-phase low-pass cut-off in Hz, 0 for none (default: %(default)s)")
+    anim.add_argument("--fps", type=float,
+                      help="resample the track to this rate first (cubic; e.g. a 120 Hz capture to 30; default: as it is)")
     anim.add_argument("--c3d-scale", type=float, default=1.0,
                       help="multiply C3D coordinates by this (0.001: millimetres to metres; default: %(default)s)")
     anim.set_defaults(run=_animate)
@@ -423,6 +425,10 @@ def _animate(args: argparse.Namespace) -> None:
                 raise InputError(f"{option} applies to captured input: add --mode capture")
     model = Model.load(args.model)
     track = load(args.track, scale=args.c3d_scale)
+    if args.fps is not None and args.fps != track.fps:
+        from .tracks import resample
+
+        track = resample(track, args.fps)
     ik = None if args.ik is None else Skeleton.load(args.ik, model)
     capture = None
     if args.mode == "capture":
