@@ -385,6 +385,10 @@ def test_cli_animate_capture_and_bad_input(model_path, hand_dir, tmp_path, track
     with np.load(out) as z:
         assert np.isfinite(z["vertices"]).all() and z["vertices"].shape[0] == 12
         assert z["filled"][:, 7].sum() == 3
+    p = run("info", capture)
+    assert p.returncode == 0 and "C3D capture: track: 12 frames of 20 points" in p.stdout and "3 missing" in p.stdout
+    p = run("info", mapping)
+    assert p.returncode == 0 and "marker mapping: 20 control markers, 4 alignment markers" in p.stdout
     p = run("animate", model_path, capture, "-o", out, "--mode", "capture", "--markers", mapping,
             "--fps", track.fps / 2)
     assert p.returncode == 0 and "6 frames animated" in p.stdout, p.stderr

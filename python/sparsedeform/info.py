@@ -48,12 +48,16 @@ def _describe_file(p: Path) -> str:
         from .formats import load_track
 
         return _track_line(load_track(p))
+    if suffix == ".c3d":
+        from .tracks import from_c3d
+
+        return "C3D capture: " + _track_line(from_c3d(p))
     if suffix == ".txt":
         lines = [ln.split("#", 1)[0].split() for ln in p.read_text().splitlines()]
         entries = [ln for ln in lines if ln]
         labelled = sum(len(ln) > 1 for ln in entries)
         return f"control points: {len(entries)} indices ({labelled} labelled)"
-    raise FormatError(f"{p}: unknown file type {suffix!r} (expected .model, .npz, .obj, .ply, .csv, .json or .txt)")
+    raise FormatError(f"{p}: unknown file type {suffix!r} (expected .model, .npz, .obj, .ply, .csv, .c3d, .json or .txt)")
 
 
 def _has_model_magic(p: Path) -> bool:
@@ -81,6 +85,12 @@ def _describe_json(p: Path) -> str:
         raise FormatError(f"{p}: not a readable JSON file ({e})") from None
     if isinstance(data, dict) and "joints" in data:
         return _describe_skeleton(p)
+    if isinstance(data, dict) and data.get("format") == "sparsedeform-markers":
+        from .tracks import load_mapping
+
+        m = load_mapping(p)
+        return (f"marker mapping: {len(m.controls)} control markers, "
+                f"{len(m.alignment)} alignment markers ({', '.join(m.alignment) or 'none'})")
     if isinstance(data, dict) and isinstance(data.get("rms"), dict) and "track_frames" in data:
         return (f"demo report: method {data.get('method')}, {data.get('bones')} bones, "
                 f"track of {data['track_frames']} frames, RMS mean {data['rms']['mean']:.4f}, "
