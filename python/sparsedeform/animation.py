@@ -125,7 +125,7 @@ class Animation:
 
 def animate(model, track: Track, *, ik: Optional[Skeleton] = None,
             capture: Union[CaptureSettings, bool, None] = None, progress: Optional[Progress] = None,
-            chunk: int = 16, source: str = "track") -> Animation:
+            chunk: int = 16, source: str = "track", ik_damping: float = 0.02) -> Animation:
     """Mesh frames of ``model`` driven by ``track``; see the module docstring for the steps.
 
     Parameters
@@ -142,6 +142,8 @@ def animate(model, track: Track, *, ik: Optional[Skeleton] = None,
         be visible and the model's own ``β`` is used.
     progress : callable (done, total), optional
         Called after each chunk of synthesised frames.
+    ik_damping : float
+        The DLS damping, a fraction of the skeleton's scale (see :meth:`Skeleton.solve_ik`).
     """
     if capture is True:
         capture = CaptureSettings()
@@ -217,7 +219,7 @@ def animate(model, track: Track, *, ik: Optional[Skeleton] = None,
     # 5. IK
     ik_error = None
     if ik is not None:
-        sol = ik.solve_ik(points[:, ik.end_effectors], start=rest_controls)
+        sol = ik.solve_ik(points[:, ik.end_effectors], start=rest_controls, damping=ik_damping)
         points, ik_error = sol.controls, np.asarray(sol.max_error)
     if not np.isfinite(points).all():
         raise NumericalError(f"{source}: non-finite control positions after preparation (a bug)")

@@ -88,6 +88,9 @@ def _parser() -> argparse.ArgumentParser:
     anim.add_argument("-o", "--output", required=True,
                       help="OUT.npz (vertices F x V x 3), OUT.obj/.ply (one file per frame) or OUT.usd/.usda/.usdc")
     anim.add_argument("--ik", metavar="SKELETON", help="skeleton file (skeleton.json): read only the end effectors, solve the rest")
+    anim.add_argument("--damping", type=float, default=0.02,
+                      help="with --ik: the damped-least-squares damping, a fraction of the skeleton's size "
+                           "(default: %(default)s)")
     anim.add_argument("--mode", choices=["keyframe", "capture"], default="keyframe",
                       help="keyframe: the model's beta, every point visible; capture: beta 0.3, filling, filtering "
                            "(default: %(default)s)")
@@ -439,7 +442,8 @@ def _animate(args: argparse.Namespace) -> None:
 
     t0 = time.perf_counter()
     with tqdm(total=track.n_frames, desc="animate", unit="frame", disable=None, file=sys.stderr, leave=False) as bar:
-        result = model.animate(track, ik=ik, capture=capture, progress=lambda done, total: bar.update(done - bar.n))
+        result = model.animate(track, ik=ik, capture=capture, progress=lambda done, total: bar.update(done - bar.n),
+                               ik_damping=args.damping)
     seconds = time.perf_counter() - t0
     written = save_animation(out, result, fmt)
     where = str(written[0]) if len(written) == 1 else f"{written[0]} .. {written[-1].name}"

@@ -232,7 +232,7 @@ class Model:
         when the model does not store them all (a control that is the input of no bone)."""
         return self._m.example_controls
 
-    def animate(self, track, *, ik=None, capture=None, progress=None):
+    def animate(self, track, *, ik=None, capture=None, progress=None, ik_damping: float = 0.02):
         """Mesh frames driven by a track: keyframes, motion capture or end-effector IK.
 
         Parameters
@@ -246,6 +246,8 @@ class Model:
             Capture treatment: lower ``β``, rigid alignment, filling of missing markers,
             zero-phase filtering (see :class:`sparsedeform.animation.CaptureSettings`).
         progress : callable (done, total), optional
+        ik_damping : float
+            The IK's damping, a fraction of the skeleton's bounding box (default 0.02).
 
         Returns
         -------
@@ -261,7 +263,7 @@ class Model:
             track = load(track)
         if isinstance(ik, (str, os.PathLike)):
             ik = Skeleton.load(ik, self)
-        return animate(self, track, ik=ik, capture=capture, progress=progress, source=source)
+        return animate(self, track, ik=ik, capture=capture, progress=progress, source=source, ik_damping=ik_damping)
 
     def __repr__(self) -> str:
         return (f"Model(method={self.method!r}, vertices={len(self.rest)}, bones={self.n_bones}, "
