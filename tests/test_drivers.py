@@ -385,6 +385,13 @@ def test_cli_animate_capture_and_bad_input(model_path, hand_dir, tmp_path, track
     with np.load(out) as z:
         assert np.isfinite(z["vertices"]).all() and z["vertices"].shape[0] == 12
         assert z["filled"][:, 7].sum() == 3
+    p = run("info", capture)
+    assert p.returncode == 0 and "C3D capture: track: 12 frames of 20 points" in p.stdout and "3 missing" in p.stdout
+    p = run("info", mapping)
+    assert p.returncode == 0 and "marker mapping: 20 control markers, 4 alignment markers" in p.stdout
+    p = run("animate", model_path, capture, "-o", out, "--mode", "capture", "--markers", mapping,
+            "--fps", track.fps / 2)
+    assert p.returncode == 0 and "6 frames animated" in p.stdout, p.stderr
     # Bad input: one-line errors, exit code 1, nothing written.
     for args, message in [
         (("--markers", mapping), "--mode capture"),
@@ -400,6 +407,8 @@ def test_cli_animate_capture_and_bad_input(model_path, hand_dir, tmp_path, track
     assert p.returncode == 1 and "'elsewhere'" in p.stderr
     p = run("animate", model_path, capture, "-o", out)
     assert p.returncode == 1 and "--mode capture" in p.stderr
+    p = run("animate", model_path, hand_dir / "track.npz", "-o", out, "--ik", hand_dir / "skeleton.json", "--damping", "0")
+    assert p.returncode == 1 and "damping" in p.stderr
     p = run("animate", model_path, hand_dir / "track.npz", "-o", out, "--ik", hand_dir / "examples.npz")
     assert p.returncode == 1 and "skeleton" in p.stderr
 
@@ -413,3 +422,52 @@ def test_usd_without_usd_core_is_a_clear_error(tmp_path, monkeypatch):
     assert not list(tmp_path.iterdir())
     with pytest.raises(FormatError, match="extension"):
         save_usd(tmp_path / "a.abc", np.zeros((1, 3, 3)), np.array([[0, 1, 2]]), 30.0)
+
+
+# ----------------------------------------------------------------------------- acceptance script
+
+SAMBA = Path(__file__).resolve().parents[2] / "shared" / "data" / "samba.npz"
+
+
+def test_drive_eval_ik_on_the_hand(hand_dir, model, tmp_path):
+    from sparsedeform.drive_eval import ik_eval, main
+
+    r = ik_eval(hand_dir, model=model)
+    assert r["frames"] == 12 and r["internal_controls"] == 14
+    assert r["end_effector_reach"]["frames_within_1e-3"] == 12 and r["end_effector_reach"]["max"] <= 1e-3
+    # Six points leave the hidden joints free: worse than 20 controls, but the same hand.
+    assert r["all_controls_vs_truth"]["mean_vertex"] < r["ik_vs_truth"]["mean_vertex"] < 0.1
+    out = tmp_path / "drive.json"
+    assert main(["--hand", str(hand_dir), "--bones", str(BONES), "-o", str(out)]) == 0
+    assert json.loads(out.read_text())["ik"]["end_effectors"] == [0, 3, 7, 11, 15, 19]
+
+
+@pytest.mark.skipif(not SAMBA.exists(), reason="../shared/data is not available")
+def test_drive_eval_capture_on_samba():
+    from sparsedeform.drive_eval import capture_eval
+
+    r = capture_eval(SAMBA)
+    for s in r["settings"].values():
+        c = s["vs_clean_same_settings"]["noise_and_drop"]
+        assert c["nan_frames"] == 0 and c["frames_out"] == r["frames"] == 175
+        assert c["filled_frames"] == r["frames_with_drops"] > 0
+        assert c["rms_mean"] < 0.02
+    filtered = r["settings"]["capture_beta0.3_filter8hz"]["vs_clean_same_settings"]["noise_only"]["rms_mean"]
+    assert filtered < r["settings"]["capture_beta0.3_nofilter"]["vs_clean_same_settings"]["noise_only"]["rms_mean"]
+
+
+def test_animate_wrong_counts_are_clear_errors(model, track, skeleton):
+    seven = sd.Track(track.positions[:, :7], track.visible[:, :7], track.fps)
+    with pytest.raises(InputError, match="7 points per frame.*20"):
+        model.animate(seven)
+    with pytest.raises(InputError, match="or the skeleton's 6 end effectors"):
+        model.animate(seven, ik=skeleton)
+    labels = [f"c{i}" for i in range(20)]
+    t = sd.Track(track.positions, track.visible, track.fps, labels)
+    with pytest.raises(InputError, match="names 19 control markers"):
+        model.animate(t, capture=CaptureSettings(mapping=MarkerMapping(labels[:19])))
+    with pytest.raises(InputError, match="no labels"):
+        model.animate(sd.Track(track.positions, track.visible, track.fps),
+                      capture=CaptureSettings(mapping=MarkerMapping(labels)))
+    with pytest.raises(InputError, match="beta"):
+        CaptureSettings(beta=0.0)

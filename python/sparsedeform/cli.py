@@ -88,6 +88,9 @@ def _parser() -> argparse.ArgumentParser:
     anim.add_argument("-o", "--output", required=True,
                       help="OUT.npz (vertices F x V x 3), OUT.obj/.ply (one file per frame) or OUT.usd/.usda/.usdc")
     anim.add_argument("--ik", metavar="SKELETON", help="skeleton file (skeleton.json): read only the end effectors, solve the rest")
+    anim.add_argument("--damping", type=float, default=0.02,
+                      help="with --ik: the damped-least-squares damping, a fraction of the skeleton's size "
+                           "(default: %(default)s)")
     anim.add_argument("--mode", choices=["keyframe", "capture"], default="keyframe",
                       help="keyframe: the model's beta, every point visible; capture: beta 0.3, filling, filtering "
                            "(default: %(default)s)")
@@ -96,6 +99,8 @@ def _parser() -> argparse.ArgumentParser:
     anim.add_argument("--beta", type=float, help="capture mode: the Poisson control weight (default: 0.3)")
     anim.add_argument("--filter-hz", type=float, default=8.0,
                       help="capture mode: zero-phase low-pass cut-off in Hz, 0 for none (default: %(default)s)")
+    anim.add_argument("--fps", type=float,
+                      help="resample the track to this rate first (cubic; e.g. a 120 Hz capture to 30; default: as it is)")
     anim.add_argument("--c3d-scale", type=float, default=1.0,
                       help="multiply C3D coordinates by this (0.001: millimetres to metres; default: %(default)s)")
     anim.set_defaults(run=_animate)
@@ -429,6 +434,10 @@ def _animate(args: argparse.Namespace) -> None:
                 raise InputError(f"{option} applies to captured input: add --mode capture")
     model = Model.load(args.model)
     track = load(args.track, scale=args.c3d_scale)
+    if args.fps is not None and args.fps != track.fps:
+        from .tracks import resample
+
+        track = resample(track, args.fps)
     ik = None if args.ik is None else Skeleton.load(args.ik, model)
     capture = None
     if args.mode == "capture":
@@ -439,7 +448,8 @@ def _animate(args: argparse.Namespace) -> None:
 
     t0 = time.perf_counter()
     with tqdm(total=track.n_frames, desc="animate", unit="frame", disable=None, file=sys.stderr, leave=False) as bar:
-        result = model.animate(track, ik=ik, capture=capture, progress=lambda done, total: bar.update(done - bar.n))
+        result = model.animate(track, ik=ik, capture=capture, progress=lambda done, total: bar.update(done - bar.n),
+                               ik_damping=args.damping)
     seconds = time.perf_counter() - t0
     written = save_animation(out, result, fmt)
     where = str(written[0]) if len(written) == 1 else f"{written[0]} .. {written[-1].name}"
