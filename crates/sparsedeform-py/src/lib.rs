@@ -15,6 +15,10 @@ use sparsedeform::rigid_alignment::{rigid_alignment, AlignOptions};
 use sparsedeform::kcca::KccaOptions;
 use sparsedeform::model::{Method, Model as CoreModel, ModelOptions};
 use sparsedeform::{Error, TriMesh, Vec3};
+use sparsedeform::closest_point::MeshDefects;
+use sparsedeform::laplacian_smoothing::laplacian_smoothing as core_laplacian_smoothing;
+use sparsedeform::registration::{register_scan as core_register_scan, RegisterOptions};
+use sparsedeform::template_fitting::{FitOptions, Marker};
 
 pyo3::import_exception!(sparsedeform.errors, InputError);
 pyo3::import_exception!(sparsedeform.errors, FormatError);
@@ -362,6 +366,94 @@ impl Model {
     }
 }
 
+/// Mesh defects: {"non_manifold_edges": (N, 2) int64, "degenerate_faces": (D,) int64, "boundary_edges": int}.
+#[pyfunction]
+fn mesh_defects<'py>(py: Python<'py>, vertices: PyReadonlyArray2<f64>, faces: PyReadonlyArray2<i64>) -> PyResult<Bound<'py, PyDict>> {
+    let m = mesh(&vertices, &faces)?;
+    let d = py.allow_threads(|| MeshDefects::of(&m));
+    let flat: Vec<i64> = d.non_manifold_edges.iter().flatten().map(|&i| i as i64).collect();
+    let out = PyDict::new(py);
+    out.set_item("non_manifold_edges", numpy::ndarray::Array2::from_shape_vec((flat.len() / 2, 2), flat).expect("N×2").into_pyarray(py))?;
+    out.set_item("degenerate_faces", d.degenerate_faces.iter().map(|&f| f as i64).collect::<Vec<_>>().into_pyarray(py))?;
+    out.set_item("boundary_edges", d.boundary_edges)?;
+    Ok(out)
+}
+
+/// Implicit cotangent-Laplacian smoothing: `steps` steps of `strength` (in squared mean edge lengths).
+#[pyfunction]
+fn laplacian_smoothing<'py>(py: Python<'py>, vertices: PyReadonlyArray2<f64>, faces: PyReadonlyArray2<i64>, strength: f64, steps: usize) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let m = mesh(&vertices, &faces)?;
+    let v = py.allow_threads(|| core_laplacian_smoothing(&m, strength, steps)).map_err(to_py)?;
+    Ok(points_out(py, &v))
+}
+
+/// Registers one scan to the template from markers (template vertex, point on the scan);
+/// returns a dict: rotation, translation, scale (template_from_scan), aligned_scan, vertices,
+/// distances, matched, rms_distance, marker_rms, iterations.
+#[pyfunction]
+#[pyo3(signature = (template_vertices, template_faces, scan_vertices, scan_faces, marker_vertices, marker_points, with_scale, stiffness, marker_weight, marker_rings, marker_iterations, iterations, tolerance, max_normal_angle, distance_rejection, reject_boundary))]
+#[allow(clippy::too_many_arguments)]
+fn register_scan<'py>(
+    py: Python<'py>,
+    template_vertices: PyReadonlyArray2<f64>,
+    template_faces: PyReadonlyArray2<i64>,
+    scan_vertices: PyReadonlyArray2<f64>,
+    scan_faces: PyReadonlyArray2<i64>,
+    marker_vertices: Vec<usize>,
+    marker_points: PyReadonlyArray2<f64>,
+    with_scale: bool,
+    stiffness: Vec<f64>,
+    marker_weight: f64,
+    marker_rings: usize,
+    marker_iterations: usize,
+    iterations: usize,
+    tolerance: f64,
+    max_normal_angle: f64,
+    distance_rejection: f64,
+    reject_boundary: bool,
+) -> PyResult<Bound<'py, PyDict>> {
+    let template = mesh(&template_vertices, &template_faces)?;
+    let scan = mesh(&scan_vertices, &scan_faces)?;
+    let pts = points(&marker_points, "marker points")?;
+    if pts.len() != marker_vertices.len() {
+        return Err(InputError::new_err(format!("{} marker vertices but {} marker points", marker_vertices.len(), pts.len())));
+    }
+    let markers: Vec<Marker> = marker_vertices.iter().zip(&pts).map(|(&vertex, &point)| Marker { vertex, point }).collect();
+    let fit = FitOptions { stiffness, marker_weight, marker_rings, marker_iterations, iterations, tolerance, max_normal_angle, distance_rejection, reject_boundary };
+    let options = RegisterOptions { with_scale, fit };
+    let r = py.allow_threads(|| core_register_scan(&template, &scan, &markers, &options)).map_err(to_py)?;
+    let d = PyDict::new(py);
+    let x = &r.template_from_scan;
+    d.set_item("rotation", numpy::ndarray::Array2::from_shape_fn((3, 3), |(i, j)| x.rotation[(i, j)]).into_pyarray(py))?;
+    d.set_item("translation", x.translation.as_slice().to_vec().into_pyarray(py))?;
+    d.set_item("scale", x.scale)?;
+    d.set_item("aligned_scan", points_out(py, &r.aligned_scan))?;
+    d.set_item("vertices", points_out(py, &r.fit.vertices))?;
+    d.set_item("distances", r.fit.distances.clone().into_pyarray(py))?;
+    d.set_item("matched", numpy::PyArray1::from_vec(py, r.fit.matched.clone()))?;
+    d.set_item("rms_distance", r.fit.rms_distance)?;
+    d.set_item("marker_rms", r.fit.marker_rms)?;
+    d.set_item("iterations", r.fit.iterations)?;
+    Ok(d)
+}
+
+/// The core's default fitting options, so that Python states them once.
+#[pyfunction]
+fn fit_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
+    let o = FitOptions::default();
+    let d = PyDict::new(py);
+    d.set_item("stiffness", o.stiffness)?;
+    d.set_item("marker_weight", o.marker_weight)?;
+    d.set_item("marker_rings", o.marker_rings)?;
+    d.set_item("marker_iterations", o.marker_iterations)?;
+    d.set_item("iterations", o.iterations)?;
+    d.set_item("tolerance", o.tolerance)?;
+    d.set_item("max_normal_angle", o.max_normal_angle)?;
+    d.set_item("distance_rejection", o.distance_rejection)?;
+    d.set_item("reject_boundary", o.reject_boundary)?;
+    Ok(d)
+}
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
@@ -372,6 +464,10 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(rigid_align, m)?)?;
     m.add_function(wrap_pyfunction!(rms_error, m)?)?;
     m.add_class::<Geodesic>()?;
+    m.add_function(wrap_pyfunction!(mesh_defects, m)?)?;
+    m.add_function(wrap_pyfunction!(laplacian_smoothing, m)?)?;
+    m.add_function(wrap_pyfunction!(register_scan, m)?)?;
+    m.add_function(wrap_pyfunction!(fit_defaults, m)?)?;
     m.add_class::<Model>()?;
     m.add("METHODS", Method::ALL.iter().map(|m| m.name()).collect::<Vec<_>>())?;
     Ok(())

@@ -7,6 +7,7 @@
 //! `E` edges, `K` control points, `F` frames.
 
 pub mod abstract_bones;
+pub mod closest_point;
 pub mod deformation_gradient;
 pub mod edge_stretch;
 pub mod error;
@@ -14,6 +15,7 @@ pub mod farthest_point;
 pub mod geodesic;
 pub mod kcca;
 pub mod laplacian;
+pub mod laplacian_smoothing;
 pub mod local_controls;
 pub mod loop_subdivision;
 pub mod mesh;
@@ -24,10 +26,12 @@ pub mod poisson_translation;
 pub mod quaternion;
 pub mod rbf;
 pub mod regressor;
+pub mod registration;
 pub mod ridge;
 pub mod rigid_alignment;
 pub mod rms_error;
 pub mod skinning_weights;
+pub mod template_fitting;
 
 pub use error::{Error, Result};
 pub use mesh::TriMesh;

@@ -1,0 +1,589 @@
+//! Non-rigid template fitting (§5): deform a template mesh onto a scan of another topology so
+//! that every template vertex lands on the corresponding surface point.
+//!
+//! # Method: as-rigid-as-possible non-rigid ICP with a stiffness schedule
+//! The unknowns are the template's new positions `x` (`#V × 3`). Each iteration minimises
+//!
+//! ```text
+//! E(x) = s Σ_i Σ_{j∈N(i)} w_ij |(x_i − x_j) − R_i (p_i − p_j)|²      (stiffness, ARAP)
+//!      + Σ_i d_i |x_i − y_i|²                                       (closest points)
+//!      + m s Σ_k Σ_{j∈H_k} |x_j − z_k − R_{v_k}(p_j − p_{v_k})|² / #H_k   (markers)
+//! ```
+//!
+//! over `x` with the per-vertex rotations `R_i` (polar parts of the local edge covariances,
+//! Sorkine & Alexa 2007) and the closest scan points `y_i` of the previous iterate fixed.
+//! `p` is the template, `w_ij` its cotangent weights (clamped positive, normalised to a mean
+//! vertex sum of 1), `d_i` the lumped vertex area over its mean for an accepted match and 0 for
+//! a rejected one, `z_k` the marker points. A marker holds the patch `H_k` of vertices within
+//! `marker_rings` edges of its vertex `v_k` as a small rigid handle turning with `R_{v_k}`: a
+//! single-vertex constraint on a membrane-like energy such as ARAP is ill-posed (the
+//! Laplacian's Green's function is logarithmic), and pulls a spike instead of the limb. The
+//! normal equations `(2sL + D + msK) x = s Σ_j w_ij (R_i + R_j)(p_i − p_j) + D y + ms Kz̃` have
+//! one matrix for x, y and z: a #V × #V sparse Cholesky (faer, symbolic step once), three
+//! right-hand sides.
+//!
+//! The stiffness `s` falls over a schedule (Amberg, Romdhani & Vetter 2007, "Optimal step
+//! nonrigid ICP"): first the template follows the markers alone (a marker-driven ARAP
+//! deformation, which bends articulated parts without shearing them), then closest points
+//! take over while `s`, and with it the marker pull, decreases so that the fit ends on the
+//! surface and imprecise or wrong markers lose their grip. A match is rejected when it lies
+//! on the scan's boundary (a hole: the true correspondence is missing), when the scan's
+//! normal there differs from the deformed template's by more than `max_normal_angle`, or when
+//! it is farther than `distance_rejection` times the median match distance; a rejected
+//! vertex is carried by its neighbours' stiffness, so a defect stays local.
+//!
+//! # Why this and not Amberg's affine stiffness or deformation transfer
+//! Amberg's per-vertex affine transforms (12 unknowns a vertex, a 4V × 4V system refactorised
+//! every iteration) penalise only *differences* of neighbouring affine maps: a smoothly
+//! varying stretch or shear along the surface costs almost nothing, so vertices slide
+//! tangentially and the correspondence (not the surface) is off; the correspondence term
+//! of Sumner & Popović 2004 has the same freedom through its deformation-gradient
+//! smoothness. Scans of one subject in different poses are close to isometric, and the ARAP
+//! term keeps every template edge its length unless the data insist, which is what pins
+//! the tangential position; its system is V × V with three right-hand sides, 16× fewer
+//! unknowns, so a 30K-vertex fit is seconds on 2 cores. Rotations are rigid per vertex, so
+//! large articulations (a horse's legs) are followed once the markers have bent the limb.
+
+use crate::closest_point::{MeshDefects, ScanSurface};
+use crate::laplacian::lumped_mass;
+use crate::mesh::p;
+use crate::normals::{vertex_normals_of, NormalWeighting};
+use crate::{Error, Result, TriMesh, Vec3};
+use faer::linalg::solvers::SolveCore;
+use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
+use faer::sparse::{SparseColMat, Triplet};
+use faer::{Conj, Mat, Side};
+use nalgebra::{Matrix3, Vector3};
+use rayon::prelude::*;
+
+/// A picked correspondence: template vertex `vertex` belongs at `point` (in the scan's frame
+/// as the fitting sees it, i.e. after rigid alignment).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Marker {
+    pub vertex: usize,
+    pub point: Vec3,
+}
+
+/// Options of [`fit_template`]; [`FitOptions::default`] gives the values below.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FitOptions {
+    /// The stiffness schedule `s`, decreasing: the ARAP weight relative to the closest-point
+    /// term. Default `[10, 3, 1, 0.3, 0.1, 0.03]`.
+    pub stiffness: Vec<f64>,
+    /// `m`: the weight of one marker relative to the stiffness (so markers fade with `s`).
+    /// Default 30.
+    pub marker_weight: f64,
+    /// A marker holds the vertices within this many edges of its vertex as a rigid patch
+    /// (0: the vertex alone). Default 0.
+    pub marker_rings: usize,
+    /// Iterations of the marker-only thin-plate stage (the first without rotations). Default 2.
+    pub marker_iterations: usize,
+    /// Iterations per stiffness level at most. Default 8.
+    pub iterations: usize,
+    /// A level ends early once no vertex moved by more than this many mean template edge
+    /// lengths. Default 0.01.
+    pub tolerance: f64,
+    /// Matches whose scan normal is farther than this from the deformed template's vertex
+    /// normal are rejected, in degrees. Default 60.
+    pub max_normal_angle: f64,
+    /// Matches farther than this times the median match distance (and farther than one mean
+    /// template edge length) are rejected. Default 4.
+    pub distance_rejection: f64,
+    /// Reject matches that land on a boundary edge or vertex of the scan. Default true.
+    pub reject_boundary: bool,
+}
+
+impl Default for FitOptions {
+    fn default() -> Self {
+        Self {
+            stiffness: vec![10.0, 3.0, 1.0, 0.3, 0.1, 0.03],
+            marker_weight: 30.0,
+            marker_rings: 0,
+            marker_iterations: 2,
+            iterations: 8,
+            tolerance: 0.01,
+            max_normal_angle: 60.0,
+            distance_rejection: 4.0,
+            reject_boundary: true,
+        }
+    }
+}
+
+/// The result of [`fit_template`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct TemplateFit {
+    /// The fitted template, #V, in the scan's frame.
+    pub vertices: Vec<Vec3>,
+    /// Distance of each fitted vertex to the scan surface, #V.
+    pub distances: Vec<f64>,
+    /// Whether each vertex's final match was accepted (not on a hole, normal-compatible,
+    /// not an outlier), #V.
+    pub matched: Vec<bool>,
+    /// RMS distance to the scan over the accepted matches, in units of the template's largest
+    /// bounding-box side (the fitting error).
+    pub rms_distance: f64,
+    /// RMS distance of the marker vertices from their marker points, same unit.
+    pub marker_rms: f64,
+    /// Total solver iterations (marker stage included).
+    pub iterations: usize,
+}
+
+/// Fits `template` (#V) onto `scan` guided by `markers` (≥ 3, distinct vertices); see the
+/// module docs. The template must be edge-manifold without zero-area triangles.
+pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], options: &FitOptions) -> Result<TemplateFit> {
+    validate(template, markers, options)?;
+    let n = template.n_vertices();
+    let rest = template.vertices();
+    let faces = template.faces();
+    let (nbr_offsets, nbr, weight) = arap_weights(template);
+    let mass = lumped_mass(template);
+    let mean_mass = mass.iter().sum::<f64>() / n as f64;
+    let mean_edge = template.mean_edge_length();
+    let side = template.largest_side();
+    let patches = marker_patches(template, markers, options.marker_rings);
+
+    // Two stiffness operators over one fixed pattern (that of L², which contains L's):
+    // L² for the marker stage, L for the ICP stages; the diagonal changes with the matches.
+    let mut trip = Vec::with_capacity(n * 64);
+    for j in 0..n {
+        let row = nbr_offsets[j]..nbr_offsets[j + 1];
+        let mut col: Vec<(usize, f64)> = row.clone().map(|k| (nbr[k], -weight[k])).collect();
+        col.push((j, row.map(|k| weight[k]).sum()));
+        for &(i, a) in &col {
+            for &(k, b) in &col {
+                trip.push(Triplet::new(i, k, a * b));
+            }
+        }
+    }
+    let lap2 = SparseColMat::try_new_from_triplets(n, n, &trip).map_err(|e| Error::Numerical(format!("fitting matrix assembly: {e:?}")))?;
+    // L on the same pattern: explicit zeros where L² has 2-ring entries.
+    trip.clear();
+    for j in 0..n {
+        for (i, _) in lap2.row_idx_of_col(j).zip(lap2.val_of_col(j)) {
+            trip.push(Triplet::new(i, j, 0.0));
+        }
+        let mut d = 0.0;
+        for k in nbr_offsets[j]..nbr_offsets[j + 1] {
+            trip.push(Triplet::new(nbr[k], j, -weight[k]));
+            d += weight[k];
+        }
+        trip.push(Triplet::new(j, j, d));
+    }
+    let lap1 = SparseColMat::try_new_from_triplets(n, n, &trip).map_err(|e| Error::Numerical(format!("fitting matrix assembly: {e:?}")))?;
+    drop(trip);
+    assert_eq!(lap1.compute_nnz(), lap2.compute_nnz(), "L and L² share one pattern");
+    let diag_pos: Vec<usize> = (0..n)
+        .map(|j| {
+            let start = lap2.col_ptr()[j];
+            start + lap2.row_idx_of_col_raw(j).iter().position(|&r| r == j).expect("the diagonal is in the pattern")
+        })
+        .collect();
+    let symbolic = SymbolicLlt::try_new(lap2.symbolic(), Side::Lower).map_err(|e| Error::Numerical(format!("symbolic Cholesky of the fitting matrix: {e:?}")))?;
+    // `scale · op + diag(diag)`, factorised.
+    let factor = |op: &SparseColMat<usize, f64>, scale: f64, diag: &[f64]| -> Result<Llt<usize, f64>> {
+        let mut a = op.clone();
+        for v in a.val_mut() {
+            *v *= scale;
+        }
+        let vals = a.val_mut();
+        for (j, &at) in diag_pos.iter().enumerate() {
+            vals[at] += diag[j];
+        }
+        Llt::try_new_with_symbolic(symbolic.clone(), a.as_ref(), Side::Lower)
+            .map_err(|e| Error::Numerical(format!("Cholesky of the fitting matrix: {e:?}")))
+    };
+    let add_markers = |rhs: &mut Mat<f64>, rot: Option<&[Matrix3<f64>]>, marker_w: f64| {
+        for &(k, j, w) in &patches {
+            let m = &markers[k];
+            let offset = p(rest, j) - p(rest, m.vertex);
+            let target = Vector3::from(m.point) + rot.map_or(offset, |r| r[m.vertex] * offset);
+            for c in 0..3 {
+                rhs[(j, c)] += marker_w * w * target[c];
+            }
+        }
+    };
+    let to_points = |rhs: &Mat<f64>| -> Vec<Vec3> { (0..n).map(|i| [rhs[(i, 0)], rhs[(i, 1)], rhs[(i, 2)]]).collect() };
+    let max_move = |a: &[Vec3], b: &[Vec3]| a.iter().zip(b).map(|(u, v)| (Vector3::from(*u) - Vector3::from(*v)).norm()).fold(0.0, f64::max);
+
+    // Stage 0: a thin-plate (L²) interpolation of the marker displacements, well-posed for
+    // point constraints, with the rest Laplacian coordinates δ = Lp turned by the per-vertex
+    // rotations of the previous iterate (none in the first).
+    let delta: Vec<Vector3<f64>> = (0..n)
+        .map(|i| (nbr_offsets[i]..nbr_offsets[i + 1]).map(|k| weight[k] * (p(rest, i) - p(rest, nbr[k]))).sum())
+        .collect();
+    let mut x: Vec<Vec3> = rest.to_vec();
+    let mut iterations = 0;
+    let mut diag = vec![0.0; n];
+    let mw0 = options.marker_weight;
+    for &(_, j, w) in &patches {
+        diag[j] += mw0 * w;
+    }
+    let llt = factor(&lap2, 1.0, &diag)?;
+    for it in 0..options.marker_iterations {
+        let rot = (it > 0).then(|| rotations(rest, &x, &nbr_offsets, &nbr, &weight));
+        let rd: Vec<Vector3<f64>> = (0..n).map(|i| rot.as_ref().map_or(delta[i], |r| r[i] * delta[i])).collect();
+        let mut rhs = Mat::<f64>::zeros(n, 3);
+        for i in 0..n {
+            let mut b = Vector3::zeros();
+            for k in nbr_offsets[i]..nbr_offsets[i + 1] {
+                b += weight[k] * (rd[i] - rd[nbr[k]]);
+            }
+            for c in 0..3 {
+                rhs[(i, c)] = b[c];
+            }
+        }
+        add_markers(&mut rhs, rot.as_deref(), mw0);
+        llt.solve_in_place_with_conj(Conj::No, rhs.as_mut());
+        let next = to_points(&rhs);
+        iterations += 1;
+        let moved = max_move(&next, &x);
+        x = next;
+        if moved < options.tolerance * mean_edge {
+            break;
+        }
+    }
+    check_finite(&x)?;
+
+    // The ICP stages: ARAP stiffness (2sL), closest points, markers fading with s.
+    let cos_max = options.max_normal_angle.to_radians().cos();
+    let mut matches = closest(scan, &x, faces, options, cos_max, mean_edge);
+    for &s in &options.stiffness {
+        let mw = options.marker_weight * s;
+        for _ in 0..options.iterations {
+            let data: Vec<f64> = (0..n).map(|i| if matches.accepted[i] { mass[i] / mean_mass } else { 0.0 }).collect();
+            let mut diag = data.clone();
+            for &(_, j, w) in &patches {
+                diag[j] += mw * w;
+            }
+            let llt = factor(&lap1, 2.0 * s, &diag)?;
+            let rot = rotations(rest, &x, &nbr_offsets, &nbr, &weight);
+            let mut rhs = Mat::<f64>::zeros(n, 3);
+            for i in 0..n {
+                let mut b = Vector3::zeros();
+                for k in nbr_offsets[i]..nbr_offsets[i + 1] {
+                    let j = nbr[k];
+                    b += weight[k] * ((rot[i] + rot[j]) * (p(rest, i) - p(rest, j)));
+                }
+                b = s * b + data[i] * Vector3::from(matches.points[i]);
+                for c in 0..3 {
+                    rhs[(i, c)] = b[c];
+                }
+            }
+            add_markers(&mut rhs, Some(&rot), mw);
+            llt.solve_in_place_with_conj(Conj::No, rhs.as_mut());
+            let next = to_points(&rhs);
+            iterations += 1;
+            let moved = max_move(&next, &x);
+            x = next;
+            check_finite(&x)?;
+            matches = closest(scan, &x, faces, options, cos_max, mean_edge);
+            if moved < options.tolerance * mean_edge {
+                break;
+            }
+        }
+    }
+
+    let (mut sum, mut count) = (0.0, 0usize);
+    for i in 0..n {
+        if matches.accepted[i] {
+            sum += matches.distances[i].powi(2);
+            count += 1;
+        }
+    }
+    let rms_distance = if count > 0 { (sum / count as f64).sqrt() / side } else { f64::INFINITY };
+    let marker_sq: f64 = markers.iter().map(|m| (p(&x, m.vertex) - Vector3::from(m.point)).norm_squared()).sum();
+    let marker_rms = (marker_sq / markers.len() as f64).sqrt() / side;
+    Ok(TemplateFit { vertices: x, distances: matches.distances, matched: matches.accepted, rms_distance, marker_rms, iterations })
+}
+
+fn validate(template: &TriMesh, markers: &[Marker], options: &FitOptions) -> Result<()> {
+    MeshDefects::of(template).check("the template", true)?;
+    let n = template.n_vertices();
+    if markers.len() < 3 {
+        return Err(Error::InvalidInput(format!("template fitting needs at least 3 markers, got {}", markers.len())));
+    }
+    let mut seen = vec![false; n];
+    for (k, m) in markers.iter().enumerate() {
+        if m.vertex >= n {
+            return Err(Error::IndexOutOfRange { what: "marker template vertex", index: m.vertex, len: n });
+        }
+        if m.point.iter().any(|c| !c.is_finite()) {
+            return Err(Error::NonFinite { what: "marker point", index: k });
+        }
+        if std::mem::replace(&mut seen[m.vertex], true) {
+            return Err(Error::InvalidInput(format!("template vertex {} has two markers", m.vertex)));
+        }
+    }
+    let positive = |x: f64| x.is_finite() && x > 0.0;
+    if options.stiffness.is_empty() || !options.stiffness.iter().all(|&s| positive(s)) {
+        return Err(Error::InvalidInput("the stiffness schedule must be a non-empty list of positive numbers".into()));
+    }
+    if !positive(options.marker_weight) || !positive(options.distance_rejection) || !(options.tolerance >= 0.0) {
+        return Err(Error::InvalidInput("marker weight and distance rejection must be positive, the tolerance non-negative".into()));
+    }
+    if !(options.max_normal_angle > 0.0 && options.max_normal_angle <= 180.0) {
+        return Err(Error::InvalidInput(format!("the normal angle must be in (0, 180] degrees, got {}", options.max_normal_angle)));
+    }
+    Ok(())
+}
+
+/// `(marker, vertex, weight)` for every vertex of every marker's patch (`rings` edges
+/// around its vertex, breadth first), the weights of one patch summing to 1.
+fn marker_patches(mesh: &TriMesh, markers: &[Marker], rings: usize) -> Vec<(usize, usize, f64)> {
+    let adj = mesh.vertex_neighbours();
+    let mut out = Vec::new();
+    let mut mark = vec![usize::MAX; mesh.n_vertices()];
+    for (k, m) in markers.iter().enumerate() {
+        let mut patch = vec![m.vertex];
+        mark[m.vertex] = k;
+        let mut front = vec![m.vertex];
+        for _ in 0..rings {
+            let mut next = Vec::new();
+            for &i in &front {
+                for &j in &adj[i] {
+                    if mark[j] != k {
+                        mark[j] = k;
+                        next.push(j);
+                    }
+                }
+            }
+            patch.extend_from_slice(&next);
+            front = next;
+        }
+        let w = 1.0 / patch.len() as f64;
+        out.extend(patch.into_iter().map(|j| (k, j, w)));
+    }
+    out
+}
+
+fn check_finite(x: &[Vec3]) -> Result<()> {
+    match x.iter().position(|q| q.iter().any(|c| !c.is_finite())) {
+        Some(i) => Err(Error::Numerical(format!("template fitting diverged: vertex {i} is not finite"))),
+        None => Ok(()),
+    }
+}
+
+/// Symmetric neighbour lists with the clamped, normalised cotangent weights: vertex `i`'s
+/// neighbours are `nbr[offsets[i]..offsets[i + 1]]`, weights `weight[..]`.
+fn arap_weights(mesh: &TriMesh) -> (Vec<usize>, Vec<usize>, Vec<f64>) {
+    let v = mesh.vertices();
+    let edges = mesh.edges();
+    let mut w = vec![0.0; edges.len()];
+    for t in mesh.faces() {
+        for k in 0..3 {
+            let (i, j, o) = (t[(k + 1) % 3], t[(k + 2) % 3], t[k]);
+            let (a, b) = (p(v, i) - p(v, o), p(v, j) - p(v, o));
+            let cross = a.cross(&b).norm();
+            if cross > 0.0 {
+                let e = edges.binary_search(&crate::mesh::sorted_edge(i, j)).expect("a face edge is an edge");
+                w[e] += 0.5 * a.dot(&b) / cross;
+            }
+        }
+    }
+    // Obtuse triangles give negative cotangent weights, which would make the ARAP energy
+    // indefinite; a small positive floor keeps every edge in play.
+    let mean_abs = w.iter().map(|x: &f64| x.abs()).sum::<f64>() / w.len().max(1) as f64;
+    for x in &mut w {
+        *x = x.max(0.05 * mean_abs);
+    }
+    let n = mesh.n_vertices();
+    let mut count = vec![0usize; n + 1];
+    for &[a, b] in &edges {
+        count[a + 1] += 1;
+        count[b + 1] += 1;
+    }
+    for i in 0..n {
+        count[i + 1] += count[i];
+    }
+    let mut next = count.clone();
+    let mut nbr = vec![0; 2 * edges.len()];
+    let mut weight = vec![0.0; 2 * edges.len()];
+    for (e, &[a, b]) in edges.iter().enumerate() {
+        nbr[next[a]] = b;
+        weight[next[a]] = w[e];
+        next[a] += 1;
+        nbr[next[b]] = a;
+        weight[next[b]] = w[e];
+        next[b] += 1;
+    }
+    let mean_sum = weight.iter().sum::<f64>() / n as f64;
+    for x in &mut weight {
+        *x /= mean_sum;
+    }
+    (count, nbr, weight)
+}
+
+/// The ARAP rotation of every vertex: the polar rotation of `Σ_j w_ij (x_i − x_j)(p_i − p_j)ᵀ`.
+fn rotations(rest: &[Vec3], x: &[Vec3], offsets: &[usize], nbr: &[usize], weight: &[f64]) -> Vec<Matrix3<f64>> {
+    (0..rest.len())
+        .into_par_iter()
+        .with_min_len(1024)
+        .map(|i| {
+            let mut cov = Matrix3::zeros();
+            for k in offsets[i]..offsets[i + 1] {
+                let j = nbr[k];
+                cov += weight[k] * (p(x, i) - p(x, j)) * (p(rest, i) - p(rest, j)).transpose();
+            }
+            let svd = cov.svd(true, true);
+            let (u, v_t) = (svd.u.expect("requested U"), svd.v_t.expect("requested Vᵀ"));
+            let d = (u * v_t).determinant().signum();
+            u * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * v_t
+        })
+        .collect()
+}
+
+struct Matches {
+    points: Vec<Vec3>,
+    distances: Vec<f64>,
+    accepted: Vec<bool>,
+}
+
+/// Closest scan points of every vertex of `x`, with the boundary, normal and distance tests.
+fn closest(scan: &ScanSurface, x: &[Vec3], faces: &[[usize; 3]], options: &FitOptions, cos_max: f64, mean_edge: f64) -> Matches {
+    let normals = vertex_normals_of(x, faces, NormalWeighting::Angle);
+    let hits: Vec<_> = x.par_iter().with_min_len(256).map(|&q| scan.closest_point(q)).collect();
+    let mut d: Vec<f64> = hits.iter().map(|h| h.distance).collect();
+    d.sort_unstable_by(f64::total_cmp);
+    let median = d[d.len() / 2];
+    let max_distance = (options.distance_rejection * median).max(mean_edge);
+    let accepted = hits
+        .iter()
+        .zip(&normals)
+        .map(|(h, n)| {
+            let cos = Vector3::from(h.normal).dot(&Vector3::from(*n));
+            !(options.reject_boundary && h.on_boundary) && cos >= cos_max && h.distance <= max_distance
+        })
+        .collect();
+    Matches { points: hits.iter().map(|h| h.point).collect(), distances: hits.iter().map(|h| h.distance).collect(), accepted }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    /// A UV sphere-like closed tube: a cylinder of radius `r` along x from 0 to `len`, `nu`
+    /// rings of `nv` vertices, capped by two apex vertices; watertight and manifold.
+    pub(crate) fn capsule(nu: usize, nv: usize, len: f64, r: f64) -> TriMesh {
+        let mut v = Vec::new();
+        for i in 0..nu {
+            let xx = len * i as f64 / (nu - 1) as f64;
+            for j in 0..nv {
+                let a = std::f64::consts::TAU * j as f64 / nv as f64;
+                v.push([xx, r * a.cos(), r * a.sin()]);
+            }
+        }
+        let (s, e) = (v.len(), v.len() + 1);
+        v.push([-r, 0.0, 0.0]);
+        v.push([len + r, 0.0, 0.0]);
+        let id = |i: usize, j: usize| i * nv + (j % nv);
+        let mut f = Vec::new();
+        for i in 0..nu - 1 {
+            for j in 0..nv {
+                f.push([id(i, j), id(i, j + 1), id(i + 1, j + 1)]);
+                f.push([id(i, j), id(i + 1, j + 1), id(i + 1, j)]);
+            }
+        }
+        for j in 0..nv {
+            f.push([s, id(0, j + 1), id(0, j)]);
+            f.push([e, id(nu - 1, j), id(nu - 1, j + 1)]);
+        }
+        TriMesh::new(v, f).unwrap()
+    }
+
+    /// Bends the x axis into an arc of the given total angle (about z), keeping arc length.
+    pub(crate) fn bend(q: Vec3, len: f64, angle: f64) -> Vec3 {
+        let radius = len / angle;
+        let t = q[0] / len * angle;
+        let rr = radius - q[1];
+        [rr * t.sin(), radius - rr * t.cos(), q[2]]
+    }
+
+    fn markers_of(truth: &[Vec3], idx: &[usize]) -> Vec<Marker> {
+        idx.iter().map(|&i| Marker { vertex: i, point: truth[i] }).collect()
+    }
+
+    fn rms(a: &[Vec3], b: &[Vec3]) -> f64 {
+        (a.iter().zip(b).map(|(u, v)| (Vector3::from(*u) - Vector3::from(*v)).norm_squared()).sum::<f64>() / a.len() as f64).sqrt()
+    }
+
+    fn spread(n: usize, k: usize) -> Vec<usize> {
+        (0..k).map(|i| i * n / k).collect()
+    }
+
+    #[test]
+    fn fitting_a_mesh_to_itself_is_the_identity() {
+        let m = capsule(20, 16, 4.0, 0.5);
+        let scan = ScanSurface::new(&m).unwrap();
+        let fit = fit_template(&m, &scan, &markers_of(m.vertices(), &spread(m.n_vertices(), 12)), &FitOptions::default()).unwrap();
+        assert!(rms(&fit.vertices, m.vertices()) < 1e-9, "{}", rms(&fit.vertices, m.vertices()));
+        assert!(fit.matched.iter().all(|&b| b));
+        assert!(fit.rms_distance < 1e-9 && fit.marker_rms < 1e-9);
+    }
+
+    #[test]
+    fn recovers_a_smooth_bend_on_another_tessellation() {
+        // The template: a coarse tube; the scan: a finer tube of the same shape, bent by 90°.
+        let (len, angle) = (4.0, std::f64::consts::FRAC_PI_2);
+        let template = capsule(25, 16, len, 0.5);
+        let fine = capsule(49, 28, len, 0.5);
+        let scan_mesh = fine.with_vertices(fine.vertices().iter().map(|&q| if (0.0..=len).contains(&q[0]) { bend(q, len, angle) } else { q }).collect()).unwrap();
+        // The caps' apexes are outside the bent range; bend the whole cap too.
+        let truth: Vec<Vec3> = template.vertices().iter().map(|&q| bend_capped(q, len, angle)).collect();
+        let scan_mesh = scan_mesh.with_vertices(fine.vertices().iter().map(|&q| bend_capped(q, len, angle)).collect()).unwrap();
+        let scan = ScanSurface::new(&scan_mesh).unwrap();
+        let fit = fit_template(&template, &scan, &markers_of(&truth, &spread(template.n_vertices(), 20)), &FitOptions::default()).unwrap();
+        let err = rms(&fit.vertices, &truth) / template.largest_side();
+        // 20 markers on 402 vertices, a 28-gon scan against a 16-gon template: what is left is
+        // tangential sliding along the tube, under 1% of its length.
+        assert!(err < 1e-2, "bend error {err}");
+        // The unbent start is far off: the fit did the work.
+        assert!(rms(template.vertices(), &truth) / template.largest_side() > 0.1);
+    }
+
+    /// [`bend`] extended to the caps: beyond either end the tube continues rigidly.
+    pub(crate) fn bend_capped(q: Vec3, len: f64, angle: f64) -> Vec3 {
+        if q[0] <= 0.0 {
+            return bend([0.0, q[1], q[2]], len, angle).map2(q[0], [1.0, 0.0, 0.0]);
+        }
+        if q[0] >= len {
+            let dir = [angle.cos(), angle.sin(), 0.0];
+            return bend([len, q[1], q[2]], len, angle).map2(q[0] - len, dir);
+        }
+        bend(q, len, angle)
+    }
+
+    trait Offset {
+        fn map2(self, t: f64, dir: Vec3) -> Vec3;
+    }
+    impl Offset for Vec3 {
+        fn map2(self, t: f64, dir: Vec3) -> Vec3 {
+            [self[0] + t * dir[0], self[1] + t * dir[1], self[2] + t * dir[2]]
+        }
+    }
+
+    #[test]
+    fn rejects_bad_input() {
+        let m = capsule(6, 8, 2.0, 0.5);
+        let scan = ScanSurface::new(&m).unwrap();
+        let ok = markers_of(m.vertices(), &[0, 10, 20]);
+        let o = FitOptions::default();
+        let mut bad = ok.clone();
+        bad[1].vertex = 999;
+        assert!(matches!(fit_template(&m, &scan, &bad, &o), Err(Error::IndexOutOfRange { index: 999, .. })));
+        let mut bad = ok.clone();
+        bad[2].point[1] = f64::NAN;
+        assert!(matches!(fit_template(&m, &scan, &bad, &o), Err(Error::NonFinite { what: "marker point", index: 2 })));
+        let mut bad = ok.clone();
+        bad[2].vertex = 0;
+        assert!(fit_template(&m, &scan, &bad, &o).unwrap_err().to_string().contains("two markers"));
+        assert!(fit_template(&m, &scan, &ok[..2], &o).unwrap_err().to_string().contains("at least 3"));
+        let o2 = FitOptions { stiffness: vec![1.0, -1.0], ..FitOptions::default() };
+        assert!(fit_template(&m, &scan, &ok, &o2).unwrap_err().to_string().contains("stiffness"));
+        // A template with a zero-area triangle.
+        let mut v = m.vertices().to_vec();
+        let t = m.faces()[3];
+        v[t[0]] = v[t[1]];
+        let degenerate = m.with_vertices(v).unwrap();
+        assert!(fit_template(&degenerate, &scan, &ok, &o).unwrap_err().to_string().contains("zero-area"));
+    }
+}

@@ -1,0 +1,196 @@
+"""Acceptance measurement of scan registration on simulated scans (issue 7).
+
+``python -m sparsedeform.registration_eval --data ../shared/data --json registration.json``
+
+For each example set (default ``horse-poses`` and ``face-poses``): every pose but frame 0 is
+re-meshed independently (quadric simplification to ``--keep`` of its vertices, then seeded
+Gaussian jitter of ``--jitter`` mean scan edge lengths per coordinate), ``--markers``
+template vertices are picked by Euclidean farthest-point sampling on frame 0 and placed at
+their true positions in the pose, frame 0 is registered to every re-meshed pose, and the
+Table 2 RMS between each registered mesh (moved back into the scan's frame) and the true pose
+is reported in units of frame 0's largest bounding-box side. Then:
+
+- the leave-one-out error (default method) of a model trained on the registered examples
+  against one trained on the originals;
+- robustness: one pose registered again with a wrong marker (moved to the opposite side of
+  the bounding box) and with a hole cut in the scan; the error is reported near the defect
+  (geodesic distance on frame 0 below ``--radius`` of the bbox side) and far from it, next to
+  the clean registration's error on the same vertices.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+
+from .errors import InputError
+from .formats import ExampleSet, load_examples
+from .geometry import Geodesic, rms_error
+
+__all__ = ["simulate_scan", "spread_vertices", "evaluate_set", "main"]
+
+
+def simulate_scan(vertices, faces, *, keep: float, jitter: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """A re-meshed, jittered copy of one pose: (vertices (V', 3), faces (T', 3)).
+
+    Quadric simplification to ``keep`` of the vertices (``fast-simplification``), then
+    Gaussian noise of ``jitter`` mean edge lengths (of the re-meshed scan) per coordinate,
+    from ``numpy.random.default_rng(seed)``.
+    """
+    import fast_simplification
+
+    from .registration import _compact, _drop_degenerate
+
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    sv, sf = fast_simplification.simplify(v, f.astype(np.int32), target_reduction=1.0 - keep)
+    sv, sf = _compact(np.asarray(sv, dtype=np.float64), np.asarray(sf, dtype=np.int64))
+    sf = _drop_degenerate(sv, sf)
+    sv, sf = _compact(sv, sf)
+    e = np.concatenate([sf[:, [0, 1]], sf[:, [1, 2]], sf[:, [2, 0]]])
+    h = float(np.mean(np.linalg.norm(sv[e[:, 0]] - sv[e[:, 1]], axis=1)))
+    rng = np.random.default_rng(seed)
+    return sv + rng.normal(scale=jitter * h, size=sv.shape), sf
+
+
+def spread_vertices(vertices, n: int) -> np.ndarray:
+    """``n`` vertex indices by Euclidean farthest-point sampling, starting at the vertex
+    farthest from the centroid; deterministic. (n,) int64."""
+    v = np.asarray(vertices, dtype=np.float64)
+    first = int(np.argmax(np.linalg.norm(v - v.mean(0), axis=1)))
+    idx = [first]
+    d = np.linalg.norm(v - v[first], axis=1)
+    for _ in range(n - 1):
+        k = int(np.argmax(d))
+        idx.append(k)
+        d = np.minimum(d, np.linalg.norm(v - v[k], axis=1))
+    return np.asarray(idx, dtype=np.int64)
+
+
+def _cut_hole(v: np.ndarray, f: np.ndarray, centre: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    from .registration import _compact
+
+    c = v[f].mean(axis=1)
+    keep = np.linalg.norm(c - centre, axis=1) > radius
+    return _compact(v, f[keep])
+
+
+def evaluate_set(ex: ExampleSet, *, n_markers: int = 40, keep: float = 0.6, jitter: float = 0.1, seed: int = 0,
+                 radius: float = 0.1, frames: Optional[Sequence[int]] = None, crossval: bool = True,
+                 robustness: bool = True, log=print) -> dict:
+    """The measurements above on one example set; returns a JSON-ready dict."""
+    from .evaluation import crossval as run_crossval
+    from .registration import register
+
+    v0, faces = ex.vertices[0], ex.faces
+    side = float(np.max(v0.max(0) - v0.min(0)))
+    idx = spread_vertices(v0, n_markers)
+    poses = list(range(1, ex.n_frames)) if frames is None else [int(f) for f in frames]
+    scans, marker_sets = [], []
+    for f in poses:
+        scans.append(simulate_scan(ex.vertices[f], faces, keep=keep, jitter=jitter, seed=seed + f))
+        marker_sets.append((idx, ex.vertices[f][idx]))
+    t0 = time.perf_counter()
+    reg = register((v0, faces), scans, marker_sets, names=[ex.names[f] for f in poses])
+    seconds = time.perf_counter() - t0
+    per_pose = []
+    back = [v0.copy()]
+    for k, f in enumerate(poses):
+        p = reg.transforms[k + 1].inverse().apply(reg.examples.vertices[k + 1])
+        back.append(p)
+        err = rms_error(p, ex.vertices[f], v0)
+        per_pose.append({"frame": f, "rms": err, "scan_vertices": int(len(scans[k][0])),
+                         "fit": reg.errors[k + 1]})
+        log(f"  frame {f}: RMS {err:.5f} ({len(scans[k][0])} scan vertices, {reg.errors[k + 1]['seconds']:.1f} s)")
+    rms = [p["rms"] for p in per_pose]
+    out = {"vertices": ex.n_vertices, "markers": int(n_markers), "keep": keep, "jitter": jitter, "seed": seed,
+           "register_seconds": seconds, "poses": per_pose, "mean_rms": float(np.mean(rms)),
+           "max_rms": float(np.max(rms)), "bbox_side": side}
+    log(f"  registration RMS mean {out['mean_rms']:.5f}, max {out['max_rms']:.5f} ({seconds:.1f} s)")
+    if crossval and frames is None:
+        ctl = ex.controls
+        original = run_crossval(ex, ctl)
+        registered = run_crossval(ExampleSet(np.stack(back), faces, controls=ctl), ctl)
+        out["crossval"] = {"method": original.method, "original_mean_rms": original.mean_rms,
+                           "registered_mean_rms": registered.mean_rms,
+                           "ratio": registered.mean_rms / original.mean_rms}
+        log(f"  leave-one-out ({original.method}): originals {original.mean_rms:.5f}, "
+            f"registered {registered.mean_rms:.5f} (ratio {out['crossval']['ratio']:.3f})")
+    if robustness:
+        out["robustness"] = _robustness(ex, idx, poses[0], scans[0], back[1], radius, side, log)
+    return out
+
+
+def _robustness(ex: ExampleSet, idx: np.ndarray, f: int, scan, clean: np.ndarray, radius: float, side: float,
+                log) -> dict:
+    from .registration import register
+
+    v0, faces, truth = ex.vertices[0], ex.faces, ex.vertices[f]
+    geo = Geodesic(v0, faces)
+    result = {"frame": f, "radius": radius}
+
+    def split(pred: np.ndarray, near: np.ndarray) -> dict:
+        far = ~near
+        return {"near": rms_error(pred[near], truth[near], v0), "far": rms_error(pred[far], truth[far], v0),
+                "clean_near": rms_error(clean[near], truth[near], v0), "clean_far": rms_error(clean[far], truth[far], v0),
+                "near_vertices": int(near.sum())}
+
+    # A wrong marker: the median-index marker moved across the bounding box.
+    k = len(idx) // 2
+    pts = truth[idx].copy()
+    lo, hi = truth.min(0), truth.max(0)
+    pts[k] = lo + hi - pts[k]
+    reg = register((v0, faces), [scan], [(idx, pts)], include_template=False)
+    pred = reg.transforms[0].inverse().apply(reg.examples.vertices[0])
+    near = geo.distance([int(idx[k])]) < radius * side
+    result["wrong_marker"] = {"vertex": int(idx[k]), **split(pred, near)}
+    # A hole: scan triangles within radius·side/2 of a vertex far from every marker.
+    dist = geo.distance([int(i) for i in idx])
+    centre_vertex = int(np.argmax(dist))
+    sv, sf = _cut_hole(scan[0], scan[1], truth[centre_vertex], 0.5 * radius * side)
+    reg = register((v0, faces), [(sv, sf)], [(idx, truth[idx])], include_template=False)
+    pred = reg.transforms[0].inverse().apply(reg.examples.vertices[0])
+    near = geo.distance([centre_vertex]) < radius * side
+    result["hole"] = {"vertex": centre_vertex, "removed_faces": int(len(scan[1]) - len(sf)), **split(pred, near)}
+    for what in ("wrong_marker", "hole"):
+        r = result[what]
+        log(f"  {what}: near {r['near']:.5f} (clean {r['clean_near']:.5f}), far {r['far']:.5f} "
+            f"(clean {r['clean_far']:.5f})")
+    return result
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sparsedeform.registration_eval", description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", default="../shared/data", help="folder of the example sets (default: %(default)s)")
+    p.add_argument("--sets", default="horse-poses,face-poses", help="comma-separated set names (default: %(default)s)")
+    p.add_argument("--markers", type=int, default=40, help="markers per scan (default: %(default)s)")
+    p.add_argument("--keep", type=float, default=0.6, help="fraction of vertices the re-mesh keeps (default: %(default)s)")
+    p.add_argument("--jitter", type=float, default=0.1, help="jitter in mean scan edge lengths (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-crossval", action="store_true", help="skip the leave-one-out comparison")
+    p.add_argument("--no-robustness", action="store_true", help="skip the wrong-marker and hole runs")
+    p.add_argument("--json", required=True, help="report to write")
+    args = p.parse_args(argv)
+    from .report import write_json
+
+    report = {"sets": {}}
+    for name in [s.strip() for s in args.sets.split(",") if s.strip()]:
+        path = Path(args.data) / f"{name}.npz"
+        if not path.exists():
+            raise InputError(f"{path}: not found")
+        print(f"{name}:")
+        report["sets"][name] = evaluate_set(load_examples(path), n_markers=args.markers, keep=args.keep,
+                                            jitter=args.jitter, seed=args.seed, crossval=not args.no_crossval,
+                                            robustness=not args.no_robustness)
+    write_json(args.json, report)
+    print(f"written to {args.json}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
