@@ -39,6 +39,7 @@ from .evaluation import CrossvalResult, crossval
 from .synthesis import save_frames, synthesize_track
 from .bench import run_bench
 from .demo import run_demo
+from .registration import Registration, load_markers, register, retile, save_markers
 
 __all__ = [
     "__version__",
@@ -50,6 +51,7 @@ __all__ = [
     "Model", "METHODS", "DEFAULT_METHOD", "crossval", "CrossvalResult",
     "synthesize_track", "save_frames", "run_bench", "run_demo",
     "generate_hand",
+    "register", "Registration", "retile", "load_markers", "save_markers",
 ]
 
 

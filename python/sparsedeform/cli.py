@@ -128,6 +128,24 @@ def _parser() -> argparse.ArgumentParser:
     al.add_argument("--points", help="control-point file of corresponding vertices to align on (default: all)")
     al.add_argument("-o", "--output", required=True, help="aligned example set (.npz)")
     al.set_defaults(run=_align)
+
+    rg = sub.add_parser("register", help="register raw scans of any topology to a template (§5)",
+                        description="Rigidly align every scan to the template from its markers, fit the template "
+                                    "onto it, and write the registered same-topology example set.")
+    rg.add_argument("template", help="template mesh (.obj/.ply); marker files index its vertices")
+    rg.add_argument("scans", nargs="+", help="scan meshes (.obj/.ply), any topology")
+    rg.add_argument("--markers", required=True, metavar="DIR",
+                    help="folder of marker files SCAN_STEM.csv, lines template_vertex,x,y,z")
+    rg.add_argument("-o", "--output", required=True, help="registered example set to write (.npz)")
+    rg.add_argument("--json", help="fitting errors report (default: OUTPUT with .json)")
+    rg.add_argument("--details", metavar="DIR", help="also write the scans, moved into the template's frame, "
+                                                     "as DIR/NAME.ply (the detail meshes)")
+    rg.add_argument("--retile", type=int, metavar="N", help="retile the template to about N vertices and smooth it")
+    rg.add_argument("--no-template", action="store_true", help="do not make the template pose the first example")
+    rg.add_argument("--scale", action="store_true", help="estimate a uniform scale in the rigid alignment")
+    rg.add_argument("--stiffness", help="comma-separated stiffness schedule, decreasing (default: "
+                                        "the core's, 10,3,1,0.3,0.1,0.03)")
+    rg.set_defaults(run=_register)
     return p
 
 
@@ -375,6 +393,68 @@ def _align(args: argparse.Namespace) -> None:
     aligned, _ = align_frames(ex.vertices, args.reference, points)
     save_examples(args.output, dataclasses.replace(ex, vertices=aligned))
     print(f"{ex.n_frames} frames aligned to frame {args.reference}, written to {args.output}")
+
+
+def _register(args: argparse.Namespace) -> None:
+    from .formats import save_examples, save_mesh
+    from .registration import register
+    from .report import write_json
+
+    out = _check_output(args.output, "-o", (".npz",))
+    json_path = _check_output(args.json or str(out.with_suffix(".json")), "--json", (".json",))
+    if args.details is not None and not Path(args.details).parent.is_dir():
+        raise InputError(f"--details {args.details}: folder {Path(args.details).parent} does not exist")
+    fit = {}
+    if args.stiffness:
+        try:
+            fit["stiffness"] = [float(x) for x in args.stiffness.split(",")]
+        except ValueError:
+            raise InputError(f"--stiffness {args.stiffness!r}: expected comma-separated numbers") from None
+    bar = _register_progress(len(args.scans) + (0 if args.no_template else 1))
+    t0 = time.perf_counter()
+    try:
+        reg = register(args.template, args.scans, args.markers, retile_vertices=args.retile,
+                       include_template=not args.no_template, with_scale=args.scale,
+                       progress=bar.update if bar else None, **fit)
+    finally:
+        if bar:
+            bar.close()
+    seconds = time.perf_counter() - t0
+    save_examples(out, reg.examples)
+    report = {"template": str(args.template), "scans": [str(s) for s in args.scans], "output": str(out),
+              "seconds": seconds, **reg.report()}
+    write_json(json_path, report)
+    if args.details is not None:
+        folder = Path(args.details)
+        folder.mkdir(exist_ok=True)
+        for name, (v, f) in zip(reg.examples.names, reg.details):
+            save_mesh(folder / f"{name}.ply", v, f)
+    print(f"{'example':<24} {'fit RMS':>9} {'markers':>9} {'matched':>8}")
+    for e in reg.errors:
+        print(f"{e['name']:<24} {e['rms_distance']:9.5f} {e['marker_rms']:9.5f} {e['matched']:8.3f}")
+    print(f"{reg.examples.n_frames} examples of {reg.examples.n_vertices} vertices registered in {seconds:.1f} s, "
+          f"written to {out}; fitting errors (units of the template's largest side) to {json_path}"
+          + (f"; detail meshes to {args.details}" if args.details is not None else ""))
+
+
+class _Bar:
+    """A tqdm bar driven by ``update(done, total)``."""
+
+    def __init__(self, total: int) -> None:
+        from tqdm import tqdm
+
+        self._bar = tqdm(total=total, desc="register", unit="scan", file=sys.stderr,
+                         disable=not sys.stderr.isatty())
+
+    def update(self, done: int, total: int) -> None:
+        self._bar.update(done - self._bar.n)
+
+    def close(self) -> None:
+        self._bar.close()
+
+
+def _register_progress(total: int) -> Optional[_Bar]:
+    return _Bar(total)
 
 
 if __name__ == "__main__":  # pragma: no cover

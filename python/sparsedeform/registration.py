@@ -142,13 +142,15 @@ def check_mesh(vertices, faces, what: str, *, allow_degenerate: bool = False) ->
     return d
 
 
-def retile(vertices, faces, target_vertices: int, *, smoothing_steps: int = 2,
-           smoothing_strength: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+def retile(vertices, faces, target_vertices: int, *, smoothing_steps: int = 1,
+           smoothing_strength: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     """A smooth low-res template from a (high-res) reference scan (§5 "retiling").
 
     Quadric edge-collapse simplification (``fast-simplification``) to about
     ``target_vertices`` vertices, then ``smoothing_steps`` implicit cotangent-Laplacian steps
-    of ``smoothing_strength`` (squared mean edge lengths; the Rust core). Returns
+    of ``smoothing_strength`` (squared mean edge lengths; the Rust core). Smoothing is a
+    mean-curvature flow and shrinks thin parts (a cylinder of radius r by about
+    ``strength·steps·h²/r`` for edge length h), hence the mild default. Returns
     (vertices (V', 3) float64, faces (T', 3) int64); unreferenced vertices are dropped.
     Raises InputError when the result is not a usable (manifold, non-degenerate) mesh.
     """
@@ -287,7 +289,7 @@ def _resolve_markers(markers, scans: Sequence[Any], names: list[str], n_vertices
 
 
 def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: Optional[Sequence[str]] = None,
-             retile_vertices: Optional[int] = None, smoothing_steps: int = 2, include_template: bool = True,
+             retile_vertices: Optional[int] = None, smoothing_steps: int = 1, include_template: bool = True,
              with_scale: bool = False, progress: Optional[Callable[[int, int], None]] = None,
              **fit_options) -> Registration:
     """Register raw scans to a template (§5).

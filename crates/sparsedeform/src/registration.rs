@@ -1,5 +1,5 @@
 //! Registering one raw scan to the template (§5): rigid alignment from the picked markers
-//! (Kabsch, scale optional), then non-rigid template fitting ([`crate::template_fitting`]).
+//! (Kabsch, scale optional, outlying markers trimmed), then non-rigid template fitting ([`crate::template_fitting`]).
 //!
 //! The result lives in the template's frame: the scan is moved by `template_from_scan`, so
 //! registered examples of every scan share the template's position, and the moved scan is
@@ -39,12 +39,37 @@ pub fn register_scan(template: &TriMesh, scan: &TriMesh, markers: &[Marker], opt
     }
     let on_scan: Vec<_> = markers.iter().map(|m| m.point).collect();
     let on_template: Vec<_> = markers.iter().map(|m| template.vertices()[m.vertex]).collect();
-    let template_from_scan = rigid_alignment(&on_scan, &on_template, &AlignOptions { with_scale: options.with_scale, ..Default::default() })?;
+    let template_from_scan = trimmed_alignment(&on_scan, &on_template, options.with_scale)?;
     let aligned_scan = template_from_scan.apply_all(scan.vertices());
     let surface = ScanSurface::new(&scan.with_vertices(aligned_scan.clone())?)?;
     let moved: Vec<Marker> = markers.iter().map(|m| Marker { vertex: m.vertex, point: template_from_scan.apply(m.point) }).collect();
     let fit = fit_template(template, &surface, &moved, &options.fit)?;
     Ok(ScanRegistration { template_from_scan, aligned_scan, fit })
+}
+
+/// Kabsch over the markers, then again over those whose residual is at most 3× the median
+/// (when at least 3 are left): one wrong marker must not tilt the whole scan, least of all a
+/// scan whose surface cannot correct the tilt (a limb, a tube, a cylinder-like torso).
+fn trimmed_alignment(on_scan: &[crate::Vec3], on_template: &[crate::Vec3], with_scale: bool) -> Result<RigidTransform> {
+    let options = AlignOptions { with_scale, ..Default::default() };
+    let first = rigid_alignment(on_scan, on_template, &options)?;
+    let residual: Vec<f64> = on_scan
+        .iter()
+        .zip(on_template)
+        .map(|(&q, &t)| {
+            let a = first.apply(q);
+            ((a[0] - t[0]).powi(2) + (a[1] - t[1]).powi(2) + (a[2] - t[2]).powi(2)).sqrt()
+        })
+        .collect();
+    let mut sorted = residual.clone();
+    sorted.sort_unstable_by(f64::total_cmp);
+    let limit = 3.0 * sorted[sorted.len() / 2];
+    let weights: Vec<f64> = residual.iter().map(|&r| if r <= limit { 1.0 } else { 0.0 }).collect();
+    if weights.iter().sum::<f64>() < 3.0 || weights.iter().all(|&w| w == 1.0) {
+        return Ok(first);
+    }
+    // Kept points may be collinear even if all were not: then the first fit stands.
+    Ok(rigid_alignment(on_scan, on_template, &AlignOptions { weights: Some(&weights), ..options }).unwrap_or(first))
 }
 
 #[cfg(test)]

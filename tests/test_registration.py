@@ -1,0 +1,266 @@
+"""Scan registration (§5): marker files, retiling, rigid + non-rigid fitting, the CLI, and the
+acceptance on simulated scans of the shared data (skipped when it is absent)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import sparsedeform as sd
+from sparsedeform.registration import check_mesh, mesh_defects
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def tube(rings: int, around: int, length: float = 4.0, radius: float = 0.5):
+    """A closed tube along x (two apex caps): (vertices, faces), manifold and watertight."""
+    x = np.linspace(0.0, length, rings)
+    a = 2 * np.pi * np.arange(around) / around
+    v = np.stack([np.repeat(x, around), np.tile(radius * np.cos(a), rings), np.tile(radius * np.sin(a), rings)], 1)
+    v = np.concatenate([v, [[-radius, 0, 0], [length + radius, 0, 0]]])
+    idx = lambda i, j: i * around + j % around  # noqa: E731
+    f = []
+    for i in range(rings - 1):
+        for j in range(around):
+            f += [[idx(i, j), idx(i, j + 1), idx(i + 1, j + 1)], [idx(i, j), idx(i + 1, j + 1), idx(i + 1, j)]]
+    s, e = len(v) - 2, len(v) - 1
+    for j in range(around):
+        f += [[s, idx(0, j + 1), idx(0, j)], [e, idx(rings - 1, j), idx(rings - 1, j + 1)]]
+    return v, np.asarray(f)
+
+
+def bend(v, length=4.0, angle=np.pi / 2):
+    """Bend the x axis into an arc (about z), the caps carried rigidly."""
+    r = length / angle
+    x = np.clip(v[:, 0], 0, length)
+    t = x / length * angle
+    rr = r - v[:, 1]
+    out = np.stack([rr * np.sin(t), r - rr * np.cos(t), v[:, 2]], 1)
+    extra = v[:, 0] - x
+    direction = np.where((v[:, 0] > length)[:, None], [np.cos(angle), np.sin(angle), 0.0], [1.0, 0.0, 0.0])
+    return out + extra[:, None] * direction
+
+
+def rotation(seed=0):
+    q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(3, 3)))
+    return q * np.sign(np.linalg.det(q))
+
+
+def markers_of(truth, n=20):
+    idx = np.linspace(0, len(truth) - 3, n).astype(np.int64)
+    return idx, truth[idx]
+
+
+def rms(a, b, side):
+    return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=1)))) / side
+
+
+# --------------------------------------------------------------------------------------------
+# Marker files
+
+
+def test_marker_files_round_trip_and_bad_files(tmp_path):
+    idx = np.array([3, 0, 17])
+    pts = np.array([[0.1, 0.2, 0.3], [1.0 / 3.0, -2.0, 5e-12], [7.0, 8.0, 9.0]])
+    sd.save_markers(tmp_path / "a.csv", idx, pts)
+    got_idx, got_pts = sd.load_markers(tmp_path / "a.csv", 20)
+    assert got_idx.tolist() == [3, 0, 17] and np.array_equal(got_pts, pts)
+
+    def bad(text, match, n=20, error=sd.FormatError):
+        p = tmp_path / "bad.csv"
+        p.write_text(text)
+        with pytest.raises(error, match=match):
+            sd.load_markers(p, n)
+
+    ok = "0,0,0,0\n1,1,0,0\n"
+    bad(ok + "2,1,0\n", r"bad.csv:3: expected 4 fields")
+    bad(ok + "x,1,0,0\n", r"not an integer")
+    bad(ok + "2,1,a,0\n", r"not numbers")
+    bad(ok + "2,1,nan,0\n", r"non-finite", error=sd.InputError)
+    bad(ok + "20,1,0,0\n", r"vertex 20 is out of range \(the template has 20", error=sd.InputError)
+    bad(ok + "-1,1,0,0\n", r"out of range", error=sd.InputError)
+    bad(ok + "1,2,0,0\n", r"vertex 1 already has a marker on line 2", error=sd.InputError)
+    bad("# comment\ntemplate_vertex,x,y,z\n" + ok, r"at least 3 markers", error=sd.InputError)
+    with pytest.raises(sd.FormatError, match="not found"):
+        sd.load_markers(tmp_path / "missing.csv")
+
+
+# --------------------------------------------------------------------------------------------
+# Registration
+
+
+def test_registering_a_mesh_to_itself_is_the_identity():
+    v, f = tube(16, 12)
+    reg = sd.register((v, f), [(v, f)], [markers_of(v)], names=["same"])
+    assert reg.examples.n_frames == 2 and reg.examples.names == ["template", "same"]
+    assert np.array_equal(reg.examples.vertices[0], v)
+    assert np.abs(reg.examples.vertices[1] - v).max() < 1e-9
+    assert reg.errors[1]["rms_distance"] < 1e-9 and reg.errors[1]["matched"] == 1.0
+    assert np.allclose(reg.transforms[1].rotation, np.eye(3))
+
+
+def test_a_known_rigid_motion_is_recovered_across_tessellations():
+    v, f = tube(16, 12)
+    fine_v, fine_f = tube(31, 22)
+    r, t = rotation(3), np.array([2.0, -1.0, 0.5])
+    scan = (fine_v @ r.T + t, fine_f)
+    reg = sd.register((v, f), [scan], [markers_of(v @ r.T + t)], include_template=False)
+    assert np.allclose(reg.transforms[0].rotation, r.T, atol=1e-9)
+    side = float(np.ptp(v, axis=0).max())
+    # Only the tessellation differs: a 22-gon against a 12-gon is 1% of the radius.
+    assert rms(reg.examples.vertices[0], v, side) < 2e-3
+    # The detail mesh is the scan moved into the template's frame.
+    assert np.allclose(reg.details[0][0], fine_v, atol=1e-9) and np.array_equal(reg.details[0][1], fine_f)
+
+
+def test_a_smooth_bend_is_recovered():
+    v, f = tube(25, 16)
+    fine_v, fine_f = tube(49, 28)
+    truth = bend(v)
+    reg = sd.register((v, f), [(bend(fine_v), fine_f)], [markers_of(truth, 20)], include_template=False)
+    side = float(np.ptp(v, axis=0).max())
+    start = rms(reg.transforms[0].apply(v), reg.transforms[0].apply(truth), side)
+    err = rms(reg.examples.vertices[0], reg.transforms[0].apply(truth), side)
+    assert start > 0.1 and err < 1e-2, (start, err)
+    assert reg.errors[0]["rms_distance"] < 1e-3
+
+
+def test_bad_input_is_reported():
+    v, f = tube(8, 8)
+    m = markers_of(v, 5)
+    with pytest.raises(sd.InputError, match="2 scans but 1 marker sets"):
+        sd.register((v, f), [(v, f), (v, f)], [m])
+    with pytest.raises(sd.InputError, match="vertex 999 is out of range"):
+        sd.register((v, f), [(v, f)], [(np.array([0, 1, 999]), v[:3])])
+    with pytest.raises(sd.InputError, match="two markers"):
+        sd.register((v, f), [(v, f)], [(np.array([0, 1, 1]), v[:3])])
+    with pytest.raises(sd.InputError, match="non-finite"):
+        sd.register((v, f), [(v, f)], [(np.array([0, 1, 2]), np.array([[0, 0, 0], [1, 1, np.nan], [2, 0, 0.0]]))])
+    with pytest.raises(sd.InputError, match="unknown fitting option"):
+        sd.register((v, f), [(v, f)], [m], stifness=[1.0])
+    with pytest.raises(sd.InputError, match="stiffness"):
+        sd.register((v, f), [(v, f)], [m], stiffness=[1.0, -1.0])
+    # Collinear markers leave the rotation undetermined.
+    line = (np.array([0, 1, 2]), np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0.0]]))
+    with pytest.raises(sd.InputError, match="scan scan0: .*collinear"):
+        sd.register((v, f), [(v, f)], [line])
+
+
+def test_non_manifold_and_degenerate_meshes():
+    v, f = tube(8, 8)
+    # A fin on edge (0, 1): a third triangle there.
+    nv = np.concatenate([v, [[0.0, 2.0, 2.0]]])
+    nf = np.concatenate([f, [[0, 1, len(v)]]])
+    d = mesh_defects(nv, nf)
+    assert d["non_manifold_edges"].tolist() == [[0, 1]]
+    with pytest.raises(sd.InputError, match=r"template \(template\) is not edge-manifold: 1 edge.*vertices 0 and 1"):
+        sd.register((nv, nf), [(v, f)], [markers_of(v, 5)])
+    # A non-manifold scan still registers: hits there are rejected, and it is reported.
+    reg = sd.register((v, f), [(nv, nf)], [markers_of(v, 5)], include_template=False)
+    assert reg.errors[0]["scan_defects"]["non_manifold_edges"] == 1
+    assert np.abs(reg.examples.vertices[0] - v).max() < 1e-6
+    flat = v.copy()
+    flat[f[3, 0]] = flat[f[3, 1]]
+    with pytest.raises(sd.InputError, match="zero-area"):
+        check_mesh(flat, f, "the template")
+
+
+def test_a_hole_and_a_wrong_marker_stay_local():
+    v, f = tube(41, 24, length=8.0)
+    fine_v, fine_f = tube(61, 30, length=8.0)
+    side = float(np.ptp(v, axis=0).max())
+    idx = np.linspace(0, len(v) - 3, 30).astype(np.int64)
+    clean = sd.register((v, f), [(fine_v, fine_f)], [(idx, v[idx])], include_template=False).examples.vertices[0]
+    # A hole near x = 6 (no marker closer than it is wide) and a wrong marker near x = 2.
+    centre = fine_v[fine_f].mean(1)
+    keep = np.linalg.norm(centre - [6.0, 0.5, 0.0], axis=1) > 0.4
+    holed = (fine_v, fine_f[keep])
+    pts = v[idx].copy()
+    k = int(np.argmin(np.abs(v[idx, 0] - 2.0)))
+    pts[k] += [0.0, 0.0, 1.5]
+    for scan, markers, where in [(holed, (idx, v[idx]), np.array([6.0, 0.5, 0.0])), ((fine_v, fine_f), (idx, pts), v[idx[k]])]:
+        got = sd.register((v, f), [scan], [markers], include_template=False).examples.vertices[0]
+        far = np.linalg.norm(v - where, axis=1) > 2.0
+        # Far from the defect the fit is as good as the clean one; near it, it is worse.
+        assert rms(got[far], v[far], side) < 1.1 * rms(clean[far], v[far], side) + 1e-4
+        assert rms(got[~far], v[~far], side) < 0.05
+
+
+def test_retiling_gives_a_smooth_manifold_low_res_template():
+    v, f = tube(41, 32)
+    rv, rf = sd.retile(v, f, 400)
+    assert 300 <= len(rv) <= 450
+    check_mesh(rv, rf, "the retiled tube")
+    assert mesh_defects(rv, rf)["boundary_edges"] == 0
+    # Still the tube: every retiled vertex near radius 0.5 along the body.
+    body = (rv[:, 0] > 0.3) & (rv[:, 0] < 3.7)
+    assert np.abs(np.linalg.norm(rv[body, 1:], axis=1) - 0.5).max() < 0.05
+    with pytest.raises(sd.InputError, match="at least 4"):
+        sd.retile(v, f, 2)
+    # Registration with retiling: markers move to the nearest retiled vertex.
+    reg = sd.register((v, f), [(bend(v), f)], [markers_of(bend(v), 20)], retile_vertices=400)
+    assert reg.examples.n_vertices == reg.template.n_vertices == reg.examples.vertices.shape[1]
+    assert reg.template.n_vertices < len(v)
+    assert len(reg.details) == 2 and reg.details[0][0].shape == v.shape
+    assert all(e["rms_distance"] < 2e-3 for e in reg.errors)
+
+
+# --------------------------------------------------------------------------------------------
+# The command line
+
+
+def run(*args):
+    p = subprocess.run([sys.executable, "-m", "sparsedeform.cli", *map(str, args)], capture_output=True, text=True)
+    assert "Traceback" not in p.stderr, p.stderr
+    return p
+
+
+def test_cli_register_writes_examples_errors_and_details(tmp_path):
+    v, f = tube(16, 12)
+    fine_v, fine_f = tube(31, 22)
+    sd.save_mesh(tmp_path / "template.obj", v, f)
+    (tmp_path / "markers").mkdir()
+    for name, scan in [("bent", bend(fine_v)), ("moved", fine_v @ rotation(1).T + 1.0)]:
+        sd.save_mesh(tmp_path / f"{name}.ply", scan, fine_f)
+        truth = bend(v) if name == "bent" else v @ rotation(1).T + 1.0
+        sd.save_markers(tmp_path / "markers" / f"{name}.csv", *markers_of(truth))
+    out = tmp_path / "examples.npz"
+    p = run("register", tmp_path / "template.obj", tmp_path / "bent.ply", tmp_path / "moved.ply",
+            "--markers", tmp_path / "markers", "-o", out, "--details", tmp_path / "details")
+    assert p.returncode == 0, p.stderr
+    ex = sd.load_examples(out)
+    assert ex.n_frames == 3 and ex.names == ["template", "bent", "moved"] and np.array_equal(ex.faces, f)
+    import json
+
+    report = json.loads(out.with_suffix(".json").read_text())
+    assert [e["name"] for e in report["fit"]] == ["template", "bent", "moved"]
+    assert report["max_rms_distance"] < 2e-3
+    assert sorted(x.name for x in (tmp_path / "details").iterdir()) == ["bent.ply", "moved.ply", "template.ply"]
+    # A scan without its marker file: a one-line error, nothing written.
+    (tmp_path / "markers" / "moved.csv").unlink()
+    out2 = tmp_path / "other.npz"
+    p = run("register", tmp_path / "template.obj", tmp_path / "moved.ply", "--markers", tmp_path / "markers", "-o", out2)
+    assert p.returncode == 1 and "no marker file for scan 'moved'" in p.stderr and not out2.exists()
+
+
+# --------------------------------------------------------------------------------------------
+# Acceptance on the shared data (simulated scans)
+
+
+@pytest.mark.skipif(not (SHARED / "horse-poses.npz").exists(), reason="shared data absent")
+def test_simulated_horse_scans_register_close_to_the_truth():
+    from sparsedeform.registration_eval import evaluate_set
+
+    ex = sd.load_examples(SHARED / "horse-poses.npz")
+    r = evaluate_set(ex, n_markers=60, frames=[1, 6], crossval=False, robustness=False, log=lambda *_: None)
+    v0 = ex.vertices[0]
+    for pose in r["poses"]:
+        truth = ex.vertices[pose["frame"]]
+        rigid = sd.rigid_align(v0, truth).apply(v0)
+        # Far below the best rigid fit of frame 0 and within 1% of the bbox (measured ~0.6%).
+        assert pose["rms"] < 0.1 * sd.rms_error(rigid, truth, v0)
+        assert pose["rms"] < 0.01
