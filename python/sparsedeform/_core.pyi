@@ -1,6 +1,6 @@
 """Type stubs of the Rust extension ``sparsedeform._core`` (thin bindings of the core crate)."""
 
-from typing import Optional, Sequence
+from typing import Any, Optional, Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -86,3 +86,14 @@ class Model:
     def weights(self) -> Optional[tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]]: ...
     @property
     def bone_inputs(self) -> Optional[list[list[int]]]: ...
+
+# Scan registration (issue 7)
+def mesh_defects(vertices: npt.NDArray[np.float64], faces: npt.NDArray[np.int64]) -> dict[str, Any]: ...
+def laplacian_smoothing(vertices: npt.NDArray[np.float64], faces: npt.NDArray[np.int64], strength: float, steps: int) -> npt.NDArray[np.float64]: ...
+def fit_defaults() -> dict[str, Any]: ...
+def register_scan(template_vertices: npt.NDArray[np.float64], template_faces: npt.NDArray[np.int64],
+                  scan_vertices: npt.NDArray[np.float64], scan_faces: npt.NDArray[np.int64],
+                  marker_vertices: list[int], marker_points: npt.NDArray[np.float64], with_scale: bool,
+                  stiffness: list[float], marker_weight: float, marker_rings: int, marker_iterations: int,
+                  iterations: int, tolerance: float, max_normal_angle: float, distance_rejection: float,
+                  reject_boundary: bool, point_to_plane: float) -> dict[str, Any]: ...

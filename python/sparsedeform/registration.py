@@ -320,7 +320,7 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
     fit_options
         Overrides of :data:`FIT_DEFAULTS` (``stiffness``, ``marker_weight``,
         ``marker_rings``, ``marker_iterations``, ``iterations``, ``tolerance``, ``max_normal_angle`` in degrees,
-        ``distance_rejection``, ``reject_boundary``).
+        ``distance_rejection``, ``reject_boundary``, ``point_to_plane``).
     """
     unknown = sorted(set(fit_options) - set(FIT_DEFAULTS))
     if unknown:
@@ -396,7 +396,7 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
                 template_mesh.vertices, template_mesh.faces, sv, sf, [int(i) for i in idx], pts, bool(with_scale),
                 opts["stiffness"], float(opts["marker_weight"]), int(opts["marker_rings"]), int(opts["marker_iterations"]),
                 int(opts["iterations"]), float(opts["tolerance"]), float(opts["max_normal_angle"]),
-                float(opts["distance_rejection"]), bool(opts["reject_boundary"]))
+                float(opts["distance_rejection"]), bool(opts["reject_boundary"]), float(opts["point_to_plane"]))
         except SparseDeformError as e:
             raise type(e)(f"scan {name}: {e}") from None
         frames.append(r["vertices"])

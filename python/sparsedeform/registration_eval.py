@@ -5,7 +5,7 @@
 For each example set (default ``horse-poses`` and ``face-poses``): every pose but frame 0 is
 re-meshed independently (quadric simplification to ``--keep`` of its vertices, then seeded
 Gaussian jitter of ``--jitter`` mean scan edge lengths per coordinate), ``--markers``
-template vertices are picked by Euclidean farthest-point sampling on frame 0 and placed at
+template vertices are spread evenly over frame 0 (nearest vertices to k-means centres) and placed at
 their true positions in the pose, frame 0 is registered to every re-meshed pose, and the
 Table 2 RMS between each registered mesh (moved back into the scan's frame) and the true pose
 is reported in units of frame 0's largest bounding-box side. Then:
@@ -58,17 +58,22 @@ def simulate_scan(vertices, faces, *, keep: float, jitter: float, seed: int) -> 
     return sv + rng.normal(scale=jitter * h, size=sv.shape), sf
 
 
-def spread_vertices(vertices, n: int) -> np.ndarray:
-    """``n`` vertex indices by Euclidean farthest-point sampling, starting at the vertex
-    farthest from the centroid; deterministic. (n,) int64."""
+def spread_vertices(vertices, n: int, seed: int = 0) -> np.ndarray:
+    """``n`` distinct vertex indices spread evenly over the surface, as a person placing
+    markers would (interior and rim alike): the vertices nearest to the ``n`` k-means centres
+    of the vertex positions (k-means++ start from ``seed``; deterministic). (n,) int64."""
+    from scipy.cluster.vq import kmeans2
+    from scipy.spatial import cKDTree
+
     v = np.asarray(vertices, dtype=np.float64)
-    first = int(np.argmax(np.linalg.norm(v - v.mean(0), axis=1)))
-    idx = [first]
-    d = np.linalg.norm(v - v[first], axis=1)
-    for _ in range(n - 1):
-        k = int(np.argmax(d))
-        idx.append(k)
-        d = np.minimum(d, np.linalg.norm(v - v[k], axis=1))
+    centres, _ = kmeans2(v, n, minit="++", seed=seed, iter=20)
+    tree = cKDTree(v)
+    idx: list[int] = []
+    for c in centres:
+        for k in tree.query(c, k=8)[1]:
+            if int(k) not in idx:
+                idx.append(int(k))
+                break
     return np.asarray(idx, dtype=np.int64)
 
 

@@ -391,7 +391,7 @@ fn laplacian_smoothing<'py>(py: Python<'py>, vertices: PyReadonlyArray2<f64>, fa
 /// returns a dict: rotation, translation, scale (template_from_scan), aligned_scan, vertices,
 /// distances, matched, rms_distance, marker_rms, iterations.
 #[pyfunction]
-#[pyo3(signature = (template_vertices, template_faces, scan_vertices, scan_faces, marker_vertices, marker_points, with_scale, stiffness, marker_weight, marker_rings, marker_iterations, iterations, tolerance, max_normal_angle, distance_rejection, reject_boundary))]
+#[pyo3(signature = (template_vertices, template_faces, scan_vertices, scan_faces, marker_vertices, marker_points, with_scale, stiffness, marker_weight, marker_rings, marker_iterations, iterations, tolerance, max_normal_angle, distance_rejection, reject_boundary, point_to_plane))]
 #[allow(clippy::too_many_arguments)]
 fn register_scan<'py>(
     py: Python<'py>,
@@ -411,6 +411,7 @@ fn register_scan<'py>(
     max_normal_angle: f64,
     distance_rejection: f64,
     reject_boundary: bool,
+    point_to_plane: f64,
 ) -> PyResult<Bound<'py, PyDict>> {
     let template = mesh(&template_vertices, &template_faces)?;
     let scan = mesh(&scan_vertices, &scan_faces)?;
@@ -419,7 +420,7 @@ fn register_scan<'py>(
         return Err(InputError::new_err(format!("{} marker vertices but {} marker points", marker_vertices.len(), pts.len())));
     }
     let markers: Vec<Marker> = marker_vertices.iter().zip(&pts).map(|(&vertex, &point)| Marker { vertex, point }).collect();
-    let fit = FitOptions { stiffness, marker_weight, marker_rings, marker_iterations, iterations, tolerance, max_normal_angle, distance_rejection, reject_boundary };
+    let fit = FitOptions { stiffness, marker_weight, marker_rings, marker_iterations, iterations, tolerance, max_normal_angle, distance_rejection, reject_boundary, point_to_plane };
     let options = RegisterOptions { with_scale, fit };
     let r = py.allow_threads(|| core_register_scan(&template, &scan, &markers, &options)).map_err(to_py)?;
     let d = PyDict::new(py);
@@ -451,6 +452,7 @@ fn fit_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     d.set_item("max_normal_angle", o.max_normal_angle)?;
     d.set_item("distance_rejection", o.distance_rejection)?;
     d.set_item("reject_boundary", o.reject_boundary)?;
+    d.set_item("point_to_plane", o.point_to_plane)?;
     Ok(d)
 }
 

@@ -1,48 +1,53 @@
 //! Non-rigid template fitting (§5): deform a template mesh onto a scan of another topology so
 //! that every template vertex lands on the corresponding surface point.
 //!
-//! # Method: as-rigid-as-possible non-rigid ICP with a stiffness schedule
-//! The unknowns are the template's new positions `x` (`#V × 3`). Each iteration minimises
+//! # Method: a thin-plate marker stage, then ARAP non-rigid ICP with a falling stiffness
+//! The unknowns are the template's new positions `x` (`#V × 3`); `p` is the template, `L`
+//! its Laplacian with cotangent weights `w_ij` (clamped positive, normalised to a mean vertex
+//! sum of 1), `z_k` the marker points of the template vertices `v_k`.
 //!
-//! ```text
-//! E(x) = s Σ_i Σ_{j∈N(i)} w_ij |(x_i − x_j) − R_i (p_i − p_j)|²      (stiffness, ARAP)
-//!      + Σ_i d_i |x_i − y_i|²                                       (closest points)
-//!      + m s Σ_k Σ_{j∈H_k} |x_j − z_k − R_{v_k}(p_j − p_{v_k})|² / #H_k   (markers)
-//! ```
+//! 1. **Markers** (`marker_iterations` solves of one factorisation): the thin-plate energy
+//!    `|Lx − Rδ|² + m Σ_k |x_{v_k} − z_k|²`, `δ = Lp` the rest Laplacian coordinates turned by
+//!    the per-vertex rotations `R_i` of the previous solve (none in the first), `m` the
+//!    marker weight. Second order, so point markers pull whole limbs: with a membrane
+//!    energy (ARAP, or Amberg's first-order stiffness) a point constraint is ill-posed — the
+//!    Laplacian's Green's function is logarithmic — and pulls a spike while the rest follows
+//!    the markers' mean (we measured exactly that: the horse stayed at its rigid error).
+//! 2. **Closest points** (per stiffness `s` of the schedule, up to `iterations` solves):
 //!
-//! over `x` with the per-vertex rotations `R_i` (polar parts of the local edge covariances,
-//! Sorkine & Alexa 2007) and the closest scan points `y_i` of the previous iterate fixed.
-//! `p` is the template, `w_ij` its cotangent weights (clamped positive, normalised to a mean
-//! vertex sum of 1), `d_i` the lumped vertex area over its mean for an accepted match and 0 for
-//! a rejected one, `z_k` the marker points. A marker holds the patch `H_k` of vertices within
-//! `marker_rings` edges of its vertex `v_k` as a small rigid handle turning with `R_{v_k}`: a
-//! single-vertex constraint on a membrane-like energy such as ARAP is ill-posed (the
-//! Laplacian's Green's function is logarithmic), and pulls a spike instead of the limb. The
-//! normal equations `(2sL + D + msK) x = s Σ_j w_ij (R_i + R_j)(p_i − p_j) + D y + ms Kz̃` have
-//! one matrix for x, y and z: a #V × #V sparse Cholesky (faer, symbolic step once), three
-//! right-hand sides.
+//!    ```text
+//!    E(x) = s Σ_i Σ_{j∈N(i)} w_ij |(x_i − x_j) − R_i (p_i − p_j)|²      (ARAP stiffness)
+//!         + Σ_i d_i |x_i − y_i|²_π                                     (closest points)
+//!         + m s Σ_k |x_{v_k} − z_k|²                                   (markers)
+//!    ```
 //!
-//! The stiffness `s` falls over a schedule (Amberg, Romdhani & Vetter 2007, "Optimal step
-//! nonrigid ICP"): first the template follows the markers alone (a marker-driven ARAP
-//! deformation, which bends articulated parts without shearing them), then closest points
-//! take over while `s`, and with it the marker pull, decreases so that the fit ends on the
-//! surface and imprecise or wrong markers lose their grip. A match is rejected when it lies
-//! on the scan's boundary (a hole: the true correspondence is missing), when the scan's
+//!    with `R_i` the polar rotations of the local edge covariances of the previous iterate
+//!    (Sorkine & Alexa 2007), `y_i` the closest scan point (a BVH, [`ScanSurface`]), `d_i` the
+//!    vertex's lumped area over its mean for an accepted match and 0 for a rejected one, and
+//!    `|·|²_π` a blend of point-to-point and point-to-plane (`point_to_plane`). The normal
+//!    equations `(2sL + D + msK) x = s Σ_j w_ij (R_i + R_j)(p_i − p_j) + D y + ms z` are one
+//!    #V × #V sparse Cholesky (faer, symbolic step once) with three right-hand sides, or
+//!    one 3V × 3V system with a point-to-plane share.
+//!
+//! The stiffness falls over the schedule (Amberg, Romdhani & Vetter 2007, "Optimal step
+//! nonrigid ICP"), and the marker pull with it, so the fit ends on the surface and imprecise
+//! or wrong markers lose their grip. A match is rejected when it lies on the scan's boundary
+//! or a non-manifold edge (a hole: the true correspondence is missing), when the scan's
 //! normal there differs from the deformed template's by more than `max_normal_angle`, or when
-//! it is farther than `distance_rejection` times the median match distance; a rejected
-//! vertex is carried by its neighbours' stiffness, so a defect stays local.
+//! it is farther than `distance_rejection` times the median match distance; a rejected vertex
+//! is carried by its neighbours' stiffness, so a defect stays local.
 //!
 //! # Why this and not Amberg's affine stiffness or deformation transfer
 //! Amberg's per-vertex affine transforms (12 unknowns a vertex, a 4V × 4V system refactorised
 //! every iteration) penalise only *differences* of neighbouring affine maps: a smoothly
 //! varying stretch or shear along the surface costs almost nothing, so vertices slide
-//! tangentially and the correspondence (not the surface) is off; the correspondence term
+//! tangentially and the correspondence (not the surface) is off; the correspondence step
 //! of Sumner & Popović 2004 has the same freedom through its deformation-gradient
 //! smoothness. Scans of one subject in different poses are close to isometric, and the ARAP
-//! term keeps every template edge its length unless the data insist, which is what pins
-//! the tangential position; its system is V × V with three right-hand sides, 16× fewer
-//! unknowns, so a 30K-vertex fit is seconds on 2 cores. Rotations are rigid per vertex, so
-//! large articulations (a horse's legs) are followed once the markers have bent the limb.
+//! term keeps every template edge its rest length and orientation up to a rotation unless
+//! the data insist, which is what pins the tangential position; rotations are per vertex, so
+//! large articulations are followed. Its system is V × V with three right-hand sides, 16×
+//! fewer unknowns than Amberg's: an 8K-vertex fit takes seconds on 2 cores.
 
 use crate::closest_point::{MeshDefects, ScanSurface};
 use crate::laplacian::lumped_mass;
@@ -91,6 +96,12 @@ pub struct FitOptions {
     pub distance_rejection: f64,
     /// Reject matches that land on a boundary edge or vertex of the scan. Default true.
     pub reject_boundary: bool,
+    /// `π ∈ [0, 1]`: the share of the closest-point term measured along the scan's normal
+    /// (point-to-plane), the rest point-to-point. A point-to-point pull resists sliding along
+    /// the surface, so layout errors of the marker stage stay; point-to-plane leaves the
+    /// tangential layout to the stiffness. Above 0 the solve is 3V × 3V: on the simulated
+    /// horse scans 0.9 lowered the error by 5–10% at twice the time. Default 0.
+    pub point_to_plane: f64,
 }
 
 impl Default for FitOptions {
@@ -105,6 +116,7 @@ impl Default for FitOptions {
             max_normal_angle: 60.0,
             distance_rejection: 4.0,
             reject_boundary: true,
+            point_to_plane: 0.0,
         }
     }
 }
@@ -244,19 +256,26 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
     }
     check_finite(&x)?;
 
-    // The ICP stages: ARAP stiffness (2sL), closest points, markers fading with s.
+    // The ICP stages: ARAP stiffness (2sL), closest points, markers fading with s. With a
+    // point-to-plane share the coordinates couple: a 3V × 3V system, (3i + c) ordering.
     let cos_max = options.max_normal_angle.to_radians().cos();
     let mut matches = closest(scan, &x, faces, options, cos_max, mean_edge);
+    let plane = options.point_to_plane;
+    let mut symbolic3: Option<SymbolicLlt<usize>> = None;
     for &s in &options.stiffness {
         let mw = options.marker_weight * s;
         for _ in 0..options.iterations {
             let data: Vec<f64> = (0..n).map(|i| if matches.accepted[i] { mass[i] / mean_mass } else { 0.0 }).collect();
-            let mut diag = data.clone();
+            let mut marker_diag = vec![0.0; n];
             for &(_, j, w) in &patches {
-                diag[j] += mw * w;
+                marker_diag[j] += mw * w;
             }
-            let llt = factor(&lap1, 2.0 * s, &diag)?;
             let rot = rotations(rest, &x, &nbr_offsets, &nbr, &weight);
+            // Per vertex the 3 × 3 data block D_i = d_i ((1 − π) I + π n nᵀ) and its target D_i y_i.
+            let block = |i: usize| -> Matrix3<f64> {
+                let nn = Vector3::from(matches.normals[i]);
+                data[i] * ((1.0 - plane) * Matrix3::identity() + plane * nn * nn.transpose())
+            };
             let mut rhs = Mat::<f64>::zeros(n, 3);
             for i in 0..n {
                 let mut b = Vector3::zeros();
@@ -264,14 +283,44 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
                     let j = nbr[k];
                     b += weight[k] * ((rot[i] + rot[j]) * (p(rest, i) - p(rest, j)));
                 }
-                b = s * b + data[i] * Vector3::from(matches.points[i]);
+                b = s * b + block(i) * Vector3::from(matches.points[i]);
                 for c in 0..3 {
                     rhs[(i, c)] = b[c];
                 }
             }
             add_markers(&mut rhs, Some(&rot), mw);
-            llt.solve_in_place_with_conj(Conj::No, rhs.as_mut());
-            let next = to_points(&rhs);
+            let next = if plane == 0.0 {
+                let diag: Vec<f64> = (0..n).map(|i| data[i] + marker_diag[i]).collect();
+                let llt = factor(&lap1, 2.0 * s, &diag)?;
+                llt.solve_in_place_with_conj(Conj::No, rhs.as_mut());
+                to_points(&rhs)
+            } else {
+                let mut trip = Vec::with_capacity(3 * nbr.len() + 9 * n);
+                for i in 0..n {
+                    let mut d = 0.0;
+                    for k in nbr_offsets[i]..nbr_offsets[i + 1] {
+                        for c in 0..3 {
+                            trip.push(Triplet::new(3 * nbr[k] + c, 3 * i + c, -2.0 * s * weight[k]));
+                        }
+                        d += weight[k];
+                    }
+                    let blk = block(i) + Matrix3::identity() * (2.0 * s * d + marker_diag[i]);
+                    for r in 0..3 {
+                        for c in 0..3 {
+                            trip.push(Triplet::new(3 * i + r, 3 * i + c, blk[(r, c)]));
+                        }
+                    }
+                }
+                let a = SparseColMat::try_new_from_triplets(3 * n, 3 * n, &trip).map_err(|e| Error::Numerical(format!("fitting matrix assembly: {e:?}")))?;
+                if symbolic3.is_none() {
+                    symbolic3 = Some(SymbolicLlt::try_new(a.symbolic(), Side::Lower).map_err(|e| Error::Numerical(format!("symbolic Cholesky of the fitting matrix: {e:?}")))?);
+                }
+                let llt = Llt::try_new_with_symbolic(symbolic3.clone().expect("set above"), a.as_ref(), Side::Lower)
+                    .map_err(|e| Error::Numerical(format!("Cholesky of the fitting matrix: {e:?}")))?;
+                let mut flat = Mat::<f64>::from_fn(3 * n, 1, |r, _| rhs[(r / 3, r % 3)]);
+                llt.solve_in_place_with_conj(Conj::No, flat.as_mut());
+                (0..n).map(|i| [flat[(3 * i, 0)], flat[(3 * i + 1, 0)], flat[(3 * i + 2, 0)]]).collect()
+            };
             iterations += 1;
             let moved = max_move(&next, &x);
             x = next;
@@ -320,6 +369,9 @@ fn validate(template: &TriMesh, markers: &[Marker], options: &FitOptions) -> Res
     }
     if !positive(options.marker_weight) || !positive(options.distance_rejection) || !(options.tolerance >= 0.0) {
         return Err(Error::InvalidInput("marker weight and distance rejection must be positive, the tolerance non-negative".into()));
+    }
+    if !(0.0..=1.0).contains(&options.point_to_plane) {
+        return Err(Error::InvalidInput(format!("the point-to-plane share must be in [0, 1], got {}", options.point_to_plane)));
     }
     if !(options.max_normal_angle > 0.0 && options.max_normal_angle <= 180.0) {
         return Err(Error::InvalidInput(format!("the normal angle must be in (0, 180] degrees, got {}", options.max_normal_angle)));
@@ -434,6 +486,7 @@ fn rotations(rest: &[Vec3], x: &[Vec3], offsets: &[usize], nbr: &[usize], weight
 
 struct Matches {
     points: Vec<Vec3>,
+    normals: Vec<Vec3>,
     distances: Vec<f64>,
     accepted: Vec<bool>,
 }
@@ -454,7 +507,7 @@ fn closest(scan: &ScanSurface, x: &[Vec3], faces: &[[usize; 3]], options: &FitOp
             !(options.reject_boundary && h.on_boundary) && cos >= cos_max && h.distance <= max_distance
         })
         .collect();
-    Matches { points: hits.iter().map(|h| h.point).collect(), distances: hits.iter().map(|h| h.distance).collect(), accepted }
+    Matches { points: hits.iter().map(|h| h.point).collect(), normals: hits.iter().map(|h| h.normal).collect(), distances: hits.iter().map(|h| h.distance).collect(), accepted }
 }
 
 #[cfg(test)]
