@@ -200,7 +200,9 @@ class Registration:
     errors     : per example a dict: ``name``, ``rms_distance`` (RMS distance of the fitted
                  vertices to the scan over accepted matches, in units of the template's
                  largest bounding-box side), ``marker_rms`` (same unit), ``matched`` (fraction
-                 of vertices with an accepted closest point), ``iterations``, ``seconds``
+                 of vertices with an accepted closest point), ``iterations``,
+                 ``rejected_markers`` (template vertices of markers dropped as wrong),
+                 ``seconds``, ``scan_defects``
     details    : the scans as detail meshes for the fine-scale layer: (vertices (V_s, 3),
                  faces (T_s, 3)) each, moved into the template's frame
     transforms : per example ``template_from_scan`` (apply ``.inverse()`` to go back)
@@ -320,7 +322,7 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
     fit_options
         Overrides of :data:`FIT_DEFAULTS` (``stiffness``, ``marker_weight``,
         ``marker_rings``, ``marker_iterations``, ``iterations``, ``tolerance``, ``max_normal_angle`` in degrees,
-        ``distance_rejection``, ``reject_boundary``, ``point_to_plane``).
+        ``distance_rejection``, ``reject_boundary``, ``point_to_plane``, ``marker_outlier``).
     """
     unknown = sorted(set(fit_options) - set(FIT_DEFAULTS))
     if unknown:
@@ -382,7 +384,7 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
     if include_template and retile_vertices is None:
         frames.append(np.array(mv, dtype=np.float64))
         errors.append({"name": tname, "rms_distance": 0.0, "marker_rms": 0.0, "matched": 1.0, "iterations": 0,
-                       "seconds": 0.0})
+                       "rejected_markers": [], "seconds": 0.0})
         details.append((np.array(tv), np.array(tf)))
         transforms.append(RigidTransform(np.eye(3), np.zeros(3), 1.0))
         frame_names.append(tname)
@@ -396,12 +398,14 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
                 template_mesh.vertices, template_mesh.faces, sv, sf, [int(i) for i in idx], pts, bool(with_scale),
                 opts["stiffness"], float(opts["marker_weight"]), int(opts["marker_rings"]), int(opts["marker_iterations"]),
                 int(opts["iterations"]), float(opts["tolerance"]), float(opts["max_normal_angle"]),
-                float(opts["distance_rejection"]), bool(opts["reject_boundary"]), float(opts["point_to_plane"]))
+                float(opts["distance_rejection"]), bool(opts["reject_boundary"]), float(opts["point_to_plane"]),
+                float(opts["marker_outlier"]))
         except SparseDeformError as e:
             raise type(e)(f"scan {name}: {e}") from None
         frames.append(r["vertices"])
         errors.append({"name": name, "rms_distance": float(r["rms_distance"]), "marker_rms": float(r["marker_rms"]),
                        "matched": float(np.mean(r["matched"])), "iterations": int(r["iterations"]),
+                       "rejected_markers": [int(i) for i in r["rejected_markers"]],
                        "seconds": time.perf_counter() - t0})
         d = defects.get(name) or mesh_defects(sv, sf)
         errors[-1]["scan_defects"] = {"non_manifold_edges": int(len(d["non_manifold_edges"])),

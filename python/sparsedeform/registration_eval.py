@@ -11,9 +11,11 @@ Table 2 RMS between each registered mesh (moved back into the scan's frame) and 
 is reported in units of frame 0's largest bounding-box side. Then:
 
 - the leave-one-out error (default method) of a model trained on the registered examples
-  against one trained on the originals;
+  against one trained on the originals, and the registered model's predictions measured
+  against the true poses;
 - robustness: one pose registered again with a wrong marker (moved to the opposite side of
-  the bounding box) and with a hole cut in the scan; the error is reported near the defect
+  the bounding box) and with a hole cut in the scan (radius ``--radius``/2 of the bbox side
+  around the vertex nearest the centroid); the error is reported near the defect
   (geodesic distance on frame 0 below ``--radius`` of the bbox side) and far from it, next to
   the clean registration's error on the same vertices.
 """
@@ -85,7 +87,7 @@ def _cut_hole(v: np.ndarray, f: np.ndarray, centre: np.ndarray, radius: float) -
     return _compact(v, f[keep])
 
 
-def evaluate_set(ex: ExampleSet, *, n_markers: int = 40, keep: float = 0.6, jitter: float = 0.1, seed: int = 0,
+def evaluate_set(ex: ExampleSet, *, n_markers: int = 60, keep: float = 0.6, jitter: float = 0.1, seed: int = 0,
                  radius: float = 0.1, frames: Optional[Sequence[int]] = None, crossval: bool = True,
                  robustness: bool = True, log=print) -> dict:
     """The measurements above on one example set; returns a JSON-ready dict."""
@@ -121,11 +123,17 @@ def evaluate_set(ex: ExampleSet, *, n_markers: int = 40, keep: float = 0.6, jitt
         ctl = ex.controls
         original = run_crossval(ex, ctl)
         registered = run_crossval(ExampleSet(np.stack(back), faces, controls=ctl), ctl)
+        # The registered model's predictions against the true poses (not against the
+        # registered ones): what a user of the registered examples gets.
+        vs_truth = float(np.mean([rms_error(p, ex.vertices[h], v0) for h, p in zip(registered.frames, registered.vertices)]))
         out["crossval"] = {"method": original.method, "original_mean_rms": original.mean_rms,
                            "registered_mean_rms": registered.mean_rms,
-                           "ratio": registered.mean_rms / original.mean_rms}
+                           "ratio": registered.mean_rms / original.mean_rms,
+                           "registered_vs_truth_mean_rms": vs_truth,
+                           "ratio_vs_truth": vs_truth / original.mean_rms}
         log(f"  leave-one-out ({original.method}): originals {original.mean_rms:.5f}, "
-            f"registered {registered.mean_rms:.5f} (ratio {out['crossval']['ratio']:.3f})")
+            f"registered {registered.mean_rms:.5f} (ratio {out['crossval']['ratio']:.3f}); registered model "
+            f"against the true poses {vs_truth:.5f} (ratio {out['crossval']['ratio_vs_truth']:.3f})")
     if robustness:
         out["robustness"] = _robustness(ex, idx, poses[0], scans[0], back[1], radius, side, log)
     return out
@@ -154,9 +162,9 @@ def _robustness(ex: ExampleSet, idx: np.ndarray, f: int, scan, clean: np.ndarray
     pred = reg.transforms[0].inverse().apply(reg.examples.vertices[0])
     near = geo.distance([int(idx[k])]) < radius * side
     result["wrong_marker"] = {"vertex": int(idx[k]), **split(pred, near)}
-    # A hole: scan triangles within radius·side/2 of a vertex far from every marker.
-    dist = geo.distance([int(i) for i in idx])
-    centre_vertex = int(np.argmax(dist))
+    # A hole: scan triangles within radius·side/2 of the template vertex nearest the centroid
+    # (the nose of the face, the horse's flank), markers there or not.
+    centre_vertex = int(np.argmin(np.linalg.norm(v0 - v0.mean(0), axis=1)))
     sv, sf = _cut_hole(scan[0], scan[1], truth[centre_vertex], 0.5 * radius * side)
     reg = register((v0, faces), [(sv, sf)], [(idx, truth[idx])], include_template=False)
     pred = reg.transforms[0].inverse().apply(reg.examples.vertices[0])
@@ -173,7 +181,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sparsedeform.registration_eval", description=__doc__.split("\n\n")[0])
     p.add_argument("--data", default="../shared/data", help="folder of the example sets (default: %(default)s)")
     p.add_argument("--sets", default="horse-poses,face-poses", help="comma-separated set names (default: %(default)s)")
-    p.add_argument("--markers", type=int, default=40, help="markers per scan (default: %(default)s)")
+    p.add_argument("--markers", type=int, default=60, help="markers per scan (default: %(default)s)")
     p.add_argument("--keep", type=float, default=0.6, help="fraction of vertices the re-mesh keeps (default: %(default)s)")
     p.add_argument("--jitter", type=float, default=0.1, help="jitter in mean scan edge lengths (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0)

@@ -391,7 +391,7 @@ fn laplacian_smoothing<'py>(py: Python<'py>, vertices: PyReadonlyArray2<f64>, fa
 /// returns a dict: rotation, translation, scale (template_from_scan), aligned_scan, vertices,
 /// distances, matched, rms_distance, marker_rms, iterations.
 #[pyfunction]
-#[pyo3(signature = (template_vertices, template_faces, scan_vertices, scan_faces, marker_vertices, marker_points, with_scale, stiffness, marker_weight, marker_rings, marker_iterations, iterations, tolerance, max_normal_angle, distance_rejection, reject_boundary, point_to_plane))]
+#[pyo3(signature = (template_vertices, template_faces, scan_vertices, scan_faces, marker_vertices, marker_points, with_scale, stiffness, marker_weight, marker_rings, marker_iterations, iterations, tolerance, max_normal_angle, distance_rejection, reject_boundary, point_to_plane, marker_outlier))]
 #[allow(clippy::too_many_arguments)]
 fn register_scan<'py>(
     py: Python<'py>,
@@ -412,6 +412,7 @@ fn register_scan<'py>(
     distance_rejection: f64,
     reject_boundary: bool,
     point_to_plane: f64,
+    marker_outlier: f64,
 ) -> PyResult<Bound<'py, PyDict>> {
     let template = mesh(&template_vertices, &template_faces)?;
     let scan = mesh(&scan_vertices, &scan_faces)?;
@@ -420,7 +421,7 @@ fn register_scan<'py>(
         return Err(InputError::new_err(format!("{} marker vertices but {} marker points", marker_vertices.len(), pts.len())));
     }
     let markers: Vec<Marker> = marker_vertices.iter().zip(&pts).map(|(&vertex, &point)| Marker { vertex, point }).collect();
-    let fit = FitOptions { stiffness, marker_weight, marker_rings, marker_iterations, iterations, tolerance, max_normal_angle, distance_rejection, reject_boundary, point_to_plane };
+    let fit = FitOptions { stiffness, marker_weight, marker_rings, marker_iterations, iterations, tolerance, max_normal_angle, distance_rejection, reject_boundary, point_to_plane, marker_outlier };
     let options = RegisterOptions { with_scale, fit };
     let r = py.allow_threads(|| core_register_scan(&template, &scan, &markers, &options)).map_err(to_py)?;
     let d = PyDict::new(py);
@@ -435,6 +436,7 @@ fn register_scan<'py>(
     d.set_item("rms_distance", r.fit.rms_distance)?;
     d.set_item("marker_rms", r.fit.marker_rms)?;
     d.set_item("iterations", r.fit.iterations)?;
+    d.set_item("rejected_markers", r.fit.rejected_markers.clone())?;
     Ok(d)
 }
 
@@ -453,6 +455,7 @@ fn fit_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     d.set_item("distance_rejection", o.distance_rejection)?;
     d.set_item("reject_boundary", o.reject_boundary)?;
     d.set_item("point_to_plane", o.point_to_plane)?;
+    d.set_item("marker_outlier", o.marker_outlier)?;
     Ok(d)
 }
 

@@ -96,6 +96,14 @@ pub struct FitOptions {
     pub distance_rejection: f64,
     /// Reject matches that land on a boundary edge or vertex of the scan. Default true.
     pub reject_boundary: bool,
+    /// Drop a marker whose leave-one-out thin-plate prediction from the other markers misses
+    /// it by more than this many times the median miss and two mean edge lengths, worst
+    /// first, at most a quarter of them, never below 6 (0: keep every marker). Needs
+    /// `marker_rings == 0`. Default 0 (off): with sparse markers on strongly articulated
+    /// poses the *correct* markers' misses reach 17–30× the median (simulated horse and face
+    /// scans), so only a grossly wrong marker on a mildly deformed scan is told apart; 5
+    /// suits scans close to the template.
+    pub marker_outlier: f64,
     /// `π ∈ [0, 1]`: the share of the closest-point term measured along the scan's normal
     /// (point-to-plane), the rest point-to-point. A point-to-point pull resists sliding along
     /// the surface, so layout errors of the marker stage stay; point-to-plane leaves the
@@ -117,6 +125,7 @@ impl Default for FitOptions {
             distance_rejection: 4.0,
             reject_boundary: true,
             point_to_plane: 0.0,
+            marker_outlier: 0.0,
         }
     }
 }
@@ -138,6 +147,9 @@ pub struct TemplateFit {
     pub marker_rms: f64,
     /// Total solver iterations (marker stage included).
     pub iterations: usize,
+    /// Template vertices of the markers dropped as wrong (see `marker_outlier`), in the
+    /// order they were dropped; `marker_rms` is over the kept ones.
+    pub rejected_markers: Vec<usize>,
 }
 
 /// Fits `template` (#V) onto `scan` guided by `markers` (≥ 3, distinct vertices); see the
@@ -152,7 +164,6 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
     let mean_mass = mass.iter().sum::<f64>() / n as f64;
     let mean_edge = template.mean_edge_length();
     let side = template.largest_side();
-    let patches = marker_patches(template, markers, options.marker_rings);
 
     // Two stiffness operators over one fixed pattern (that of L², which contains L's):
     // L² for the marker stage, L for the ICP stages; the diagonal changes with the matches.
@@ -204,6 +215,62 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
         Llt::try_new_with_symbolic(symbolic.clone(), a.as_ref(), Side::Lower)
             .map_err(|e| Error::Numerical(format!("Cholesky of the fitting matrix: {e:?}")))
     };
+    let delta: Vec<Vector3<f64>> = (0..n)
+        .map(|i| (nbr_offsets[i]..nbr_offsets[i + 1]).map(|k| weight[k] * (p(rest, i) - p(rest, nbr[k]))).sum())
+        .collect();
+    // Wrong markers: each marker's leave-one-out thin-plate prediction from the others,
+    // `(x_k − w g_k z_k) / (1 − w g_k)` with `g_k = (A⁻¹)_kk` (Sherman–Morrison on the one
+    // factorisation); a marker whose prediction misses it by more than `marker_outlier`
+    // times the median miss is dropped, so it cannot drag a large region.
+    let mut rejected_markers = Vec::new();
+    let mut kept: Vec<Marker> = markers.to_vec();
+    if options.marker_outlier > 0.0 && options.marker_rings == 0 {
+        let w = options.marker_weight;
+        let mut lap_delta = Mat::<f64>::zeros(n, 3);
+        for i in 0..n {
+            let b: Vector3<f64> = (nbr_offsets[i]..nbr_offsets[i + 1]).map(|k| weight[k] * (delta[i] - delta[nbr[k]])).sum();
+            for c in 0..3 {
+                lap_delta[(i, c)] = b[c];
+            }
+        }
+        // Worst first, one at a time: a wrong marker also spoils its neighbours' predictions.
+        while kept.len() > 6 && rejected_markers.len() < markers.len() / 4 {
+            let mut diag = vec![0.0; n];
+            for m in &kept {
+                diag[m.vertex] += w;
+            }
+            let llt = factor(&lap2, 1.0, &diag)?;
+            let mut rhs = lap_delta.clone();
+            for m in &kept {
+                for c in 0..3 {
+                    rhs[(m.vertex, c)] += w * m.point[c];
+                }
+            }
+            llt.solve_in_place_with_conj(Conj::No, rhs.as_mut());
+            let miss: Vec<f64> = kept
+                .iter()
+                .map(|m| {
+                    let mut e = Mat::<f64>::zeros(n, 1);
+                    e[(m.vertex, 0)] = 1.0;
+                    llt.solve_in_place_with_conj(Conj::No, e.as_mut());
+                    let g = e[(m.vertex, 0)];
+                    let denom = 1.0 - w * g;
+                    (0..3).map(|c| ((rhs[(m.vertex, c)] - w * g * m.point[c]) / denom - m.point[c]).powi(2)).sum::<f64>().sqrt()
+                })
+                .collect();
+            let mut sorted = miss.clone();
+            sorted.sort_unstable_by(f64::total_cmp);
+            let limit = (options.marker_outlier * sorted[sorted.len() / 2]).max(2.0 * mean_edge);
+            let (worst, &d) = miss.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).expect("markers");
+            if d <= limit {
+                break;
+            }
+            rejected_markers.push(kept.remove(worst).vertex);
+        }
+    }
+    let markers = kept;
+    let markers = &markers[..];
+    let patches = marker_patches(template, markers, options.marker_rings);
     let add_markers = |rhs: &mut Mat<f64>, rot: Option<&[Matrix3<f64>]>, marker_w: f64| {
         for &(k, j, w) in &patches {
             let m = &markers[k];
@@ -220,9 +287,6 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
     // Stage 0: a thin-plate (L²) interpolation of the marker displacements, well-posed for
     // point constraints, with the rest Laplacian coordinates δ = Lp turned by the per-vertex
     // rotations of the previous iterate (none in the first).
-    let delta: Vec<Vector3<f64>> = (0..n)
-        .map(|i| (nbr_offsets[i]..nbr_offsets[i + 1]).map(|k| weight[k] * (p(rest, i) - p(rest, nbr[k]))).sum())
-        .collect();
     let mut x: Vec<Vec3> = rest.to_vec();
     let mut iterations = 0;
     let mut diag = vec![0.0; n];
@@ -342,7 +406,7 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
     let rms_distance = if count > 0 { (sum / count as f64).sqrt() / side } else { f64::INFINITY };
     let marker_sq: f64 = markers.iter().map(|m| (p(&x, m.vertex) - Vector3::from(m.point)).norm_squared()).sum();
     let marker_rms = (marker_sq / markers.len() as f64).sqrt() / side;
-    Ok(TemplateFit { vertices: x, distances: matches.distances, matched: matches.accepted, rms_distance, marker_rms, iterations })
+    Ok(TemplateFit { vertices: x, distances: matches.distances, matched: matches.accepted, rms_distance, marker_rms, iterations, rejected_markers })
 }
 
 fn validate(template: &TriMesh, markers: &[Marker], options: &FitOptions) -> Result<()> {
@@ -369,6 +433,9 @@ fn validate(template: &TriMesh, markers: &[Marker], options: &FitOptions) -> Res
     }
     if !positive(options.marker_weight) || !positive(options.distance_rejection) || !(options.tolerance >= 0.0) {
         return Err(Error::InvalidInput("marker weight and distance rejection must be positive, the tolerance non-negative".into()));
+    }
+    if !(options.marker_outlier >= 0.0 && options.marker_outlier.is_finite()) {
+        return Err(Error::InvalidInput(format!("the marker outlier factor must be finite and non-negative, got {}", options.marker_outlier)));
     }
     if !(0.0..=1.0).contains(&options.point_to_plane) {
         return Err(Error::InvalidInput(format!("the point-to-plane share must be in [0, 1], got {}", options.point_to_plane)));
@@ -612,6 +679,24 @@ pub(crate) mod tests {
         fn map2(self, t: f64, dir: Vec3) -> Vec3 {
             [self[0] + t * dir[0], self[1] + t * dir[1], self[2] + t * dir[2]]
         }
+    }
+
+    #[test]
+    fn a_wrong_marker_is_dropped() {
+        let m = capsule(20, 16, 4.0, 0.5);
+        let scan = ScanSurface::new(&m).unwrap();
+        let mut markers = markers_of(m.vertices(), &spread(m.n_vertices(), 16));
+        let on = FitOptions { marker_outlier: 5.0, ..FitOptions::default() };
+        let clean = fit_template(&m, &scan, &markers, &on).unwrap();
+        assert!(clean.rejected_markers.is_empty());
+        // One marker thrown 2 units off the tube.
+        markers[5].point[2] += 2.0;
+        let fit = fit_template(&m, &scan, &markers, &on).unwrap();
+        assert_eq!(fit.rejected_markers, vec![markers[5].vertex]);
+        assert!(rms(&fit.vertices, m.vertices()) < 1e-6, "{}", rms(&fit.vertices, m.vertices()));
+        // Kept, it drags the fit.
+        let kept = fit_template(&m, &scan, &markers, &FitOptions { marker_outlier: 0.0, ..FitOptions::default() }).unwrap();
+        assert!(kept.rejected_markers.is_empty() && rms(&kept.vertices, m.vertices()) > 1e-3);
     }
 
     #[test]
