@@ -42,6 +42,7 @@ from .skeleton import IkResult, Skeleton
 from .animation import Animation, CaptureSettings, save_animation
 from . import tracks
 from .demo import run_demo
+from .registration import Registration, load_markers, register, retile, save_markers
 
 __all__ = [
     "__version__",
@@ -54,6 +55,7 @@ __all__ = [
     "synthesize_track", "save_frames", "run_bench", "run_demo",
     "generate_hand",
     "Skeleton", "IkResult", "Animation", "CaptureSettings", "save_animation", "tracks",
+    "register", "Registration", "retile", "load_markers", "save_markers",
 ]
 
 
