@@ -20,13 +20,15 @@ use crate::render::{bounds, Dot, Scene, SceneRenderer};
 pub struct Gfx {
     pub device: wgpu::Device,
     pub queue: wgpu::Queue,
+    /// MSAA samples of the 3D view (see [`crate::render::default_samples`]).
+    pub samples: u32,
     pub egui: Option<Arc<egui::mutex::RwLock<egui_wgpu::Renderer>>>,
 }
 
 impl Gfx {
     /// The window's device and egui renderer, from eframe.
     pub fn from_render_state(rs: &egui_wgpu::RenderState) -> Gfx {
-        Gfx { device: rs.device.clone(), queue: rs.queue.clone(), egui: Some(rs.renderer.clone()) }
+        Gfx { device: rs.device.clone(), queue: rs.queue.clone(), samples: crate::render::default_samples(&rs.adapter.get_info()), egui: Some(rs.renderer.clone()) }
     }
 }
 
@@ -105,7 +107,7 @@ pub struct ViewerApp {
 impl ViewerApp {
     /// The viewer over an open document; `ik` (from a skeleton) enables IK mode.
     pub fn new(doc: Document, gfx: Gfx, ik: Option<IkRig>) -> ViewerApp {
-        let mut scene = SceneRenderer::new(&gfx.device);
+        let mut scene = SceneRenderer::new(&gfx.device, gfx.samples);
         let colors = vec![SKIN; doc.model.rest().len()];
         scene.set_mesh(&gfx.device, doc.model.rest(), doc.model.faces(), &colors);
         let (lo, hi) = bounds(doc.model.rest());
@@ -329,6 +331,11 @@ impl ViewerApp {
     pub fn render_and_wait(&mut self, size: [u32; 2]) {
         self.render_scene(size);
         let _ = self.gfx.device.poll(wgpu::PollType::Wait);
+    }
+
+    /// MSAA samples of the 3D view.
+    pub fn samples(&self) -> u32 {
+        self.gfx.samples
     }
 
     /// Marks the mesh colours for re-upload (after toggling bone colours).

@@ -8,8 +8,9 @@ use crate::document::Document;
 use crate::{headless, ik_mode, track};
 
 
+/// The one-line usage.
 pub const USAGE: &str = "usage: sparsedeform-viewer MODEL [TRACK] [--ik SKELETON] [--frame N] [--details on|off] \
-[--screenshot OUT.png] [--size WxH] [--bench-frames N [--json OUT]]";
+[--wireframe] [--bones] [--msaa 1|4] [--move CONTROL=dx,dy,dz] [--screenshot OUT.png] [--size WxH] [--bench-frames N [--json OUT]]";
 
 /// Parsed command line.
 #[derive(Debug, Default, PartialEq)]
@@ -23,6 +24,12 @@ pub struct Args {
     pub size: [u32; 2],
     pub bench_frames: Option<usize>,
     pub json: Option<PathBuf>,
+    pub wireframe: bool,
+    /// `--msaa 1|4`: MSAA samples (default: 4 on a GPU, 1 on a software rasteriser).
+    pub msaa: Option<u32>,
+    pub bones: bool,
+    /// `--move C=dx,dy,dz`: drag control C by an offset before rendering (IK in IK mode).
+    pub moves: Vec<(usize, [f64; 3])>,
 }
 
 pub fn parse_args(args: &[String]) -> Result<Args, String> {
@@ -49,6 +56,17 @@ pub fn parse_args(args: &[String]) -> Result<Args, String> {
             }
             "--bench-frames" => out.bench_frames = Some(value(a)?.parse().ok().filter(|&n| n > 0).ok_or_else(|| "--bench-frames needs a positive count".to_string())?),
             "--json" => out.json = Some(value(a)?.into()),
+            "--wireframe" => out.wireframe = true,
+            "--msaa" => out.msaa = Some(value(a)?.parse().ok().filter(|n| [1, 4].contains(n)).ok_or_else(|| "--msaa must be 1 or 4".to_string())?),
+            "--bones" => out.bones = true,
+            "--move" => {
+                let v = value(a)?;
+                let parsed = v.split_once('=').and_then(|(c, d)| {
+                    let d: Vec<f64> = d.split(',').map(|x| x.trim().parse().ok()).collect::<Option<_>>()?;
+                    Some((c.trim().parse().ok()?, <[f64; 3]>::try_from(d).ok()?))
+                });
+                out.moves.push(parsed.filter(|(_, d)| d.iter().all(|x| x.is_finite())).ok_or_else(|| format!("--move must be CONTROL=dx,dy,dz, got {v:?}"))?);
+            }
             s if s.starts_with("--") => return Err(format!("unknown option {s}")),
             _ => positional.push(PathBuf::from(a)),
         }
@@ -76,8 +94,24 @@ pub fn build_app(args: &Args, doc: Document, gfx: Gfx) -> Result<ViewerApp, Stri
     let mut app = ViewerApp::new(doc, gfx, ik);
     app.set_frame(args.frame);
     app.details = args.details;
-    if app.ik.is_some() {
-        app.mode = Mode::Ik;
+    app.wireframe = args.wireframe;
+    app.bone_colors = args.bones && app.doc.bone_colors.is_some();
+    app.refresh_colors();
+    app.mode = if app.ik.is_some() { Mode::Ik } else { Mode::Edit };
+    for &(c, d) in &args.moves {
+        if c >= app.pose.len() {
+            return Err(format!("--move: control {c} is out of range (the model has {})", app.pose.len()));
+        }
+        if app.mode == Mode::Ik && !app.ik.as_ref().is_some_and(|r| r.end_effectors().contains(&c)) {
+            return Err(format!("--move: control {c} is not an end effector of the skeleton (IK mode moves only those)"));
+        }
+        app.update_mesh();
+        let p = app.pose[c];
+        app.move_control(c, [p[0] + d[0], p[1] + d[1], p[2] + d[2]]);
+        app.update_mesh();
+    }
+    if app.ik.is_none() {
+        app.mode = Mode::View;
     }
     Ok(app)
 }
@@ -85,7 +119,8 @@ pub fn build_app(args: &Args, doc: Document, gfx: Gfx) -> Result<ViewerApp, Stri
 pub fn run(args: &Args) -> Result<(), String> {
     let doc = Document::open(&args.model, args.track.as_deref(), args.skeleton.as_deref())?;
     if args.screenshot.is_some() || args.bench_frames.is_some() {
-        let (gfx, adapter) = headless::device()?;
+        let (mut gfx, adapter) = headless::device()?;
+        gfx.samples = args.msaa.unwrap_or(gfx.samples);
         let mut app = build_app(args, doc, gfx)?;
         if let Some(path) = &args.screenshot {
             let pixels = app.snapshot(args.size)?;

@@ -25,7 +25,7 @@ pub fn device() -> Result<(Gfx, String), String> {
         trace: wgpu::Trace::Off,
     }))
     .map_err(|e| format!("cannot open the graphics device {} ({e})", info.name))?;
-    Ok((Gfx { device, queue, egui: None }, format!("{} ({:?})", info.name, info.backend)))
+    Ok((Gfx { device, queue, samples: crate::render::default_samples(&info), egui: None }, format!("{} ({:?})", info.name, info.backend)))
 }
 
 /// Encodes RGBA8 rows as a PNG file, atomically.
@@ -46,6 +46,8 @@ pub fn write_png(path: &Path, size: [u32; 2], rgba: &[u8]) -> Result<(), String>
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct BenchReport {
     pub adapter: String,
+    /// MSAA samples.
+    pub samples: u32,
     pub vertices: usize,
     pub triangles: usize,
     pub width: u32,
@@ -92,6 +94,7 @@ pub fn bench(app: &mut ViewerApp, adapter: String, size: [u32; 2], frames: usize
     let (s, r, t) = (median(synth), median(render), median(total));
     BenchReport {
         adapter,
+        samples: app.samples(),
         vertices: app.vertices.len(),
         triangles: app.doc.model.faces().len(),
         width: size[0],

@@ -11,8 +11,13 @@ use crate::camera::Camera;
 /// The offscreen colour format: sRGB, what egui samples and what a PNG stores.
 pub const COLOR_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8UnormSrgb;
 const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
-const SAMPLES: u32 = 4;
 const BACKGROUND: wgpu::Color = wgpu::Color { r: 0.045, g: 0.05, b: 0.06, a: 1.0 };
+
+/// The MSAA samples for an adapter: 4 on a GPU, 1 on a software rasteriser (lavapipe), where
+/// multisampling costs more than the rest of the frame.
+pub fn default_samples(info: &wgpu::AdapterInfo) -> u32 {
+    if info.device_type == wgpu::DeviceType::Cpu { 1 } else { 4 }
+}
 
 /// A dot drawn over the mesh: a control point, end effector or joint.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -31,7 +36,7 @@ pub struct Scene<'a> {
     pub vertices: &'a [Vec3],
     pub wireframe: bool,
     pub grid: bool,
-    /// Line segments (skeleton bones), each with a linear RGB colour.
+    /// Line segments (skeleton bones), each with a linear RGB colour, drawn over the mesh.
     pub segments: &'a [(Vec3, Vec3, [f32; 3])],
     pub dots: &'a [Dot],
 }
@@ -63,7 +68,8 @@ struct DotInstance {
 /// The render targets at one size: multisampled colour and depth, resolved into `output`.
 struct Targets {
     size: [u32; 2],
-    msaa: wgpu::TextureView,
+    /// The multisampled colour target; `None` at one sample (drawn into `output` directly).
+    msaa: Option<wgpu::TextureView>,
     depth: wgpu::TextureView,
     output: wgpu::Texture,
     output_view: wgpu::TextureView,
@@ -85,11 +91,13 @@ struct MeshBuffers {
 
 /// Pipelines, uniforms and buffers of the 3D view.
 pub struct SceneRenderer {
+    samples: u32,
     globals: wgpu::Buffer,
     bind_group: wgpu::BindGroup,
     mesh_pipeline: wgpu::RenderPipeline,
     wire_pipeline: wgpu::RenderPipeline,
     line_pipeline: wgpu::RenderPipeline,
+    overlay_pipeline: wgpu::RenderPipeline,
     dot_pipeline: wgpu::RenderPipeline,
     mesh: Option<MeshBuffers>,
     targets: Option<Targets>,
@@ -102,8 +110,9 @@ fn vertex_layout(stride: usize, attributes: &[wgpu::VertexAttribute], step: wgpu
 }
 
 impl SceneRenderer {
-    /// Compiles the shaders and builds the pipelines.
-    pub fn new(device: &wgpu::Device) -> SceneRenderer {
+    /// Compiles the shaders and builds the pipelines for `samples` MSAA samples (1 or 4).
+    pub fn new(device: &wgpu::Device, samples: u32) -> SceneRenderer {
+        assert!(samples == 1 || samples == 4, "1 or 4 samples (all adapters support both)");
         let shader = device.create_shader_module(wgpu::include_wgsl!("scene.wgsl"));
         let globals = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("globals"),
@@ -147,7 +156,7 @@ impl SceneRenderer {
                     stencil: Default::default(),
                     bias: Default::default(),
                 }),
-                multisample: wgpu::MultisampleState { count: SAMPLES, ..Default::default() },
+                multisample: wgpu::MultisampleState { count: samples, ..Default::default() },
                 fragment: Some(wgpu::FragmentState {
                     module: &shader,
                     entry_point: Some(fs),
@@ -169,6 +178,9 @@ impl SceneRenderer {
         );
         let wire_pipeline = pipeline("wire", "vs_wire", "fs_line", &[vertex_layout(24, &pos_only, vertex)], wgpu::PrimitiveTopology::LineList, less);
         let line_pipeline = pipeline("lines", "vs_line", "fs_line", &[vertex_layout(24, &pos_color, vertex)], wgpu::PrimitiveTopology::LineList, less);
+        // Skeleton lines run inside the mesh: drawn over it.
+        let overlay_pipeline =
+            pipeline("overlay lines", "vs_line", "fs_line", &[vertex_layout(24, &pos_color, vertex)], wgpu::PrimitiveTopology::LineList, (false, wgpu::CompareFunction::Always));
         let dot_pipeline = pipeline(
             "dots",
             "vs_dot",
@@ -177,7 +189,7 @@ impl SceneRenderer {
             wgpu::PrimitiveTopology::TriangleList,
             (false, wgpu::CompareFunction::Always),
         );
-        SceneRenderer { globals, bind_group, mesh_pipeline, wire_pipeline, line_pipeline, dot_pipeline, mesh: None, targets: None, staging: Vec::new() }
+        SceneRenderer { samples, globals, bind_group, mesh_pipeline, wire_pipeline, line_pipeline, overlay_pipeline, dot_pipeline, mesh: None, targets: None, staging: Vec::new() }
     }
 
     /// Uploads a new mesh topology: `faces` (#T) over #V = `rest.len()` vertices; `rest`
@@ -245,8 +257,8 @@ impl SceneRenderer {
         let output = texture("scene", COLOR_FORMAT, 1, attachment | wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_SRC);
         self.targets = Some(Targets {
             size,
-            msaa: texture("scene msaa", COLOR_FORMAT, SAMPLES, attachment).create_view(&Default::default()),
-            depth: texture("scene depth", DEPTH_FORMAT, SAMPLES, attachment).create_view(&Default::default()),
+            msaa: (self.samples > 1).then(|| texture("scene msaa", COLOR_FORMAT, self.samples, attachment).create_view(&Default::default())),
+            depth: texture("scene depth", DEPTH_FORMAT, self.samples, attachment).create_view(&Default::default()),
             output_view: output.create_view(&Default::default()),
             output,
         });
@@ -290,9 +302,12 @@ impl SceneRenderer {
             let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
                 label: Some("scene"),
                 color_attachments: &[Some(wgpu::RenderPassColorAttachment {
-                    view: &targets.msaa,
-                    resolve_target: Some(&targets.output_view),
-                    ops: wgpu::Operations { load: wgpu::LoadOp::Clear(BACKGROUND), store: wgpu::StoreOp::Discard },
+                    view: targets.msaa.as_ref().unwrap_or(&targets.output_view),
+                    resolve_target: targets.msaa.as_ref().map(|_| &targets.output_view),
+                    ops: wgpu::Operations {
+                        load: wgpu::LoadOp::Clear(BACKGROUND),
+                        store: if targets.msaa.is_some() { wgpu::StoreOp::Discard } else { wgpu::StoreOp::Store },
+                    },
                 })],
                 depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
                     view: &targets.depth,
@@ -322,7 +337,7 @@ impl SceneRenderer {
                 }
             }
             if let Some(buffer) = &line_buffer {
-                pass.set_pipeline(&self.line_pipeline);
+                pass.set_pipeline(&self.overlay_pipeline);
                 pass.set_vertex_buffer(0, buffer.slice(..));
                 pass.draw(0..lines.len() as u32, 0..1);
             }
