@@ -374,7 +374,12 @@ impl ViewerApp {
                 self.mode = Mode::Ik;
             }
             ui.separator();
-            let details = ui.add_enabled(self.doc.has_details(), egui::Checkbox::new(&mut self.details, "details"));
+            let has_details = self.doc.has_details();
+            let mut shown = self.details && has_details;
+            let details = ui.add_enabled(has_details, egui::Checkbox::new(&mut shown, "details"));
+            if has_details {
+                self.details = shown;
+            }
             if details.on_disabled_hover_text("this model has no detail layer: it shows the large-scale (bone) deformation").changed() {
                 self.needs_synth = true;
             }
@@ -492,7 +497,7 @@ impl ViewerApp {
         let px = [(size[0] * ppp).round() as u32, (size[1] * ppp).round() as u32];
         let resized = self.scene.needs_resize(px);
         self.render_scene(px);
-        if let (Some(egui_renderer), Some((_, view))) = (&self.gfx.egui, self.scene.output()) {
+        if let (Some(egui_renderer), Some(view)) = (&self.gfx.egui, self.scene.egui_view()) {
             let mut r = egui_renderer.write();
             match self.texture {
                 Some(id) if resized => r.update_egui_texture_from_wgpu_texture(&self.gfx.device, view, wgpu::FilterMode::Linear, id),

@@ -73,6 +73,8 @@ struct Targets {
     depth: wgpu::TextureView,
     output: wgpu::Texture,
     output_view: wgpu::TextureView,
+    /// `output` seen as Rgba8Unorm (the encoded bytes), the view egui shows.
+    egui_view: wgpu::TextureView,
 }
 
 /// The mesh on the GPU: positions and normals rewritten every frame, colours on demand.
@@ -226,9 +228,10 @@ impl SceneRenderer {
         }
     }
 
-    /// The texture the last [`Self::render`] drew into (sRGB, `size` pixels).
-    pub fn output(&self) -> Option<(&wgpu::Texture, &wgpu::TextureView)> {
-        self.targets.as_ref().map(|t| (&t.output, &t.output_view))
+    /// The texture the last [`Self::render`] drew into (sRGB), as the Rgba8Unorm view egui
+    /// expects (it blends sRGB-encoded values).
+    pub fn egui_view(&self) -> Option<&wgpu::TextureView> {
+        self.targets.as_ref().map(|t| &t.egui_view)
     }
 
     /// Whether the next render at `size` makes new targets (so a new texture to register).
@@ -250,7 +253,8 @@ impl SceneRenderer {
                 dimension: wgpu::TextureDimension::D2,
                 format,
                 usage,
-                view_formats: &[],
+                // egui samples its textures as Rgba8Unorm holding sRGB-encoded bytes
+                view_formats: if format == COLOR_FORMAT { &[wgpu::TextureFormat::Rgba8Unorm] } else { &[] },
             })
         };
         let attachment = wgpu::TextureUsages::RENDER_ATTACHMENT;
@@ -260,6 +264,7 @@ impl SceneRenderer {
             msaa: (self.samples > 1).then(|| texture("scene msaa", COLOR_FORMAT, self.samples, attachment).create_view(&Default::default())),
             depth: texture("scene depth", DEPTH_FORMAT, self.samples, attachment).create_view(&Default::default()),
             output_view: output.create_view(&Default::default()),
+            egui_view: output.create_view(&wgpu::TextureViewDescriptor { format: Some(wgpu::TextureFormat::Rgba8Unorm), ..Default::default() }),
             output,
         });
     }
