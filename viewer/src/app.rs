@@ -327,9 +327,8 @@ impl ViewerApp {
         self.scene.read_output(&self.gfx.device, &self.gfx.queue).map(|(_, px)| px).ok_or_else(|| "could not read the rendered frame back".to_string())
     }
 
-    /// Renders and waits for the GPU to finish (for timing).
-    pub fn render_and_wait(&mut self, size: [u32; 2]) {
-        self.render_scene(size);
+    /// Waits until the GPU has finished the submitted work (for timing).
+    pub fn wait_gpu(&self) {
         let _ = self.gfx.device.poll(wgpu::PollType::Wait);
     }
 

@@ -57,6 +57,8 @@ pub struct BenchReport {
     pub synth_ms_median: f64,
     /// Upload, draw and wait for the GPU per frame.
     pub render_ms_median: f64,
+    /// The CPU part of the render: normals, upload, encoding and submission.
+    pub render_cpu_ms_median: f64,
     /// Synthesis plus render per frame.
     pub frame_ms_median: f64,
     pub frame_ms_mean: f64,
@@ -76,16 +78,19 @@ fn median(mut v: Vec<f64>) -> f64 {
 /// each stage; two warm-up frames are not counted.
 pub fn bench(app: &mut ViewerApp, adapter: String, size: [u32; 2], frames: usize) -> BenchReport {
     let n = app.doc.n_frames();
-    let (mut synth, mut render, mut total) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut synth, mut cpu, mut render, mut total) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for i in 0..frames + 2 {
         app.set_frame((i + 1) % n);
         let t0 = Instant::now();
         app.update_mesh();
         let t1 = Instant::now();
-        app.render_and_wait(size);
+        app.render_scene(size);
+        let t1b = Instant::now();
+        app.wait_gpu();
         let t2 = Instant::now();
         if i >= 2 {
             synth.push((t1 - t0).as_secs_f64() * 1e3);
+            cpu.push((t1b - t1).as_secs_f64() * 1e3);
             render.push((t2 - t1).as_secs_f64() * 1e3);
             total.push((t2 - t0).as_secs_f64() * 1e3);
         }
@@ -102,6 +107,7 @@ pub fn bench(app: &mut ViewerApp, adapter: String, size: [u32; 2], frames: usize
         frames,
         synth_ms_median: s,
         render_ms_median: r,
+        render_cpu_ms_median: median(cpu),
         frame_ms_median: t,
         frame_ms_mean: mean,
         fps_median: 1e3 / t,
