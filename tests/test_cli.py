@@ -410,7 +410,8 @@ def test_demo_runs_end_to_end(tmp_path):
     out = tmp_path / "demo"
     p = run("demo", "--out", out, "--resolution", "small")
     assert p.returncode == 0, p.stderr
-    assert _only(out) == ["hand", "hand.model", "report.json", "synth.npz"]
+    # preview.png only where the viewer is installed (sparsedeform.viewer.render_preview)
+    assert [f for f in _only(out) if f != "preview.png"] == ["hand", "hand.model", "report.json", "synth.npz"]
     r = json.loads((out / "report.json").read_text())
     for key in ("method", "bones", "train_seconds", "synth_ms_per_frame", "rms", "lbs_fit_error"):
         assert key in r

@@ -63,3 +63,19 @@ def test_view_passes_the_files_and_the_exit_code_through(model_file, tmp_path):
     p = run("view", model_file, track, "--ik", "skeleton.json", env=environment(SPARSEDEFORM_VIEWER=str(fake)))
     assert p.returncode == 3
     assert log.read_text().split("\n")[:4] == [str(model_file), str(track), "--ik", "skeleton.json"]
+
+
+def test_render_preview_never_raises(model_file, tmp_path, monkeypatch):
+    from sparsedeform.viewer import render_preview
+
+    monkeypatch.setenv("PATH", str(tmp_path))
+    monkeypatch.delenv("SPARSEDEFORM_VIEWER", raising=False)
+    note = render_preview(model_file, model_file, tmp_path / "p.png")
+    assert note.startswith("preview skipped:") and "cargo install" in note
+    if sys.platform != "win32":
+        fake = tmp_path / "fails"
+        fake.write_text('#!/bin/sh\necho "sparsedeform-viewer: error: broken model" >&2\nexit 1\n')
+        fake.chmod(0o755)
+        monkeypatch.setenv("SPARSEDEFORM_VIEWER", str(fake))
+        assert render_preview(model_file, model_file, tmp_path / "p.png") == "preview failed: sparsedeform-viewer: error: broken model"
+    assert not (tmp_path / "p.png").exists()

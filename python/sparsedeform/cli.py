@@ -182,6 +182,10 @@ def _demo(args: argparse.Namespace) -> None:
     report = run_demo(out, seed=args.seed, resolution=args.resolution, log=print)
     print(summary(report))
     print(f"written to {out}: hand/, hand.model, synth.npz, report.json")
+    from .viewer import render_preview
+
+    print(render_preview(out / "hand.model", out / "hand" / "track.npz", out / "preview.png",
+                         frame=report["track_frames"] // 2))
 
 
 def _train(args: argparse.Namespace) -> None:

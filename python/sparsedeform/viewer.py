@@ -15,7 +15,7 @@ from typing import Optional, Sequence, Union
 
 from .errors import InputError
 
-__all__ = ["VIEWER_ENV", "INSTALL_HINT", "find_viewer", "launch_viewer"]
+__all__ = ["VIEWER_ENV", "INSTALL_HINT", "find_viewer", "launch_viewer", "render_preview"]
 
 #: Environment variable naming the viewer binary (overrides ``PATH``).
 VIEWER_ENV = "SPARSEDEFORM_VIEWER"
@@ -57,3 +57,26 @@ def launch_viewer(model: PathLike, track: Optional[PathLike] = None, extra: Sequ
             raise InputError(f"{path}: no such file")
     args = [str(find_viewer()), str(model)] + ([str(track)] if track is not None else []) + list(extra)
     return subprocess.run(args, check=False).returncode
+
+
+def render_preview(model: PathLike, track: PathLike, out_png: PathLike, frame: int = 0,
+                   size: str = "640x480", timeout: float = 120.0) -> str:
+    """Render one track frame with the viewer's headless mode into ``out_png``; never raises.
+
+    Returns a one-line note for the log: where the image went, or why there is none (the
+    viewer is not installed, or it failed), so a missing viewer never fails the caller.
+    """
+    try:
+        viewer = find_viewer()
+    except InputError as e:
+        return f"preview skipped: {e}"
+    args = [str(viewer), str(model), str(track), "--screenshot", str(out_png), "--frame", str(int(frame)),
+            "--size", size]
+    try:
+        p = subprocess.run(args, capture_output=True, text=True, timeout=timeout, check=False)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        return f"preview failed: {e}"
+    if p.returncode != 0:
+        last = (p.stderr.strip().splitlines() or [f"exit code {p.returncode}"])[-1]
+        return f"preview failed: {last}"
+    return f"preview image: {out_png}"

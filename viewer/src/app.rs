@@ -481,14 +481,15 @@ impl ViewerApp {
             if response.hovered() && scroll != 0.0 {
                 self.camera.zoom((scroll * 0.002).exp());
             }
-            if response.double_clicked() || ui.input(|i| i.key_pressed(egui::Key::F)) {
+            let typing = ui.ctx().wants_keyboard_input(); // keys go to the save-path field
+            if response.double_clicked() || (!typing && ui.input(|i| i.key_pressed(egui::Key::F))) {
                 let (lo, hi) = bounds(&self.vertices);
                 let keep = (self.camera.yaw, self.camera.pitch);
                 self.camera = Camera::framing(lo, hi);
                 (self.camera.yaw, self.camera.pitch) = keep;
             }
         }
-        if ui.input(|i| i.key_pressed(egui::Key::Space)) {
+        if !ui.ctx().wants_keyboard_input() && ui.input(|i| i.key_pressed(egui::Key::Space)) {
             self.playing = !self.playing;
         }
 
