@@ -387,7 +387,6 @@ def _align(args: argparse.Namespace) -> None:
     print(f"{ex.n_frames} frames aligned to frame {args.reference}, written to {args.output}")
 
 
-
 def _view(args: argparse.Namespace) -> None:
     from .viewer import launch_viewer
 
