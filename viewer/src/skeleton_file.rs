@@ -13,7 +13,7 @@ pub struct JointSpec {
     pub parent: Option<usize>,
 }
 
-/// The skeleton file: joints in parent-before-child order and the end-effector controls.
+/// The skeleton file: joints (parents by index) and the end-effector controls.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 pub struct SkeletonFile {
     pub joints: Vec<JointSpec>,
@@ -30,8 +30,9 @@ impl SkeletonFile {
             if j.control >= n_controls {
                 return Err(format!("{source}: joint {:?} is on control {}, but the model has {n_controls}", j.name, j.control));
             }
-            if j.parent.is_some_and(|p| p >= i) {
-                return Err(format!("{source}: joint {:?} has parent {:?}, not an earlier joint", j.name, j.parent));
+            // (cycles and the rest are the core's `ik::Skeleton::new` to check)
+            if j.parent.is_some_and(|p| p >= s.joints.len() || p == i) {
+                return Err(format!("{source}: joint {:?} has parent {:?}, not another joint of the {}", j.name, j.parent, s.joints.len()));
             }
         }
         if let Some(&e) = s.end_effectors.iter().find(|&&e| e >= n_controls) {
@@ -43,5 +44,32 @@ impl SkeletonFile {
     /// Bone segments between control points (joint control → parent control), for drawing.
     pub fn segments(&self) -> Vec<(usize, usize)> {
         self.joints.iter().filter_map(|j| j.parent.map(|p| (self.joints[p].control, j.control))).filter(|(a, b)| a != b).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reads_the_hand_layout_and_rejects_bad_indices() {
+        let dir = std::env::temp_dir().join(format!("sdv-skel-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("skeleton.json");
+        let good = r#"{"format": "sparsedeform-skeleton", "version": 1, "labels": ["a", "b", "c"],
+            "joints": [{"name": "root", "control": 0, "parent": null, "type": "ball"},
+                       {"name": "b", "control": 1, "parent": 0, "type": "ball"},
+                       {"name": "c", "control": 2, "parent": 1, "type": "ball"}],
+            "end_effectors": [0, 2]}"#;
+        std::fs::write(&path, good).unwrap();
+        let s = SkeletonFile::load(&path, 3).unwrap();
+        assert_eq!(s.end_effectors, vec![0, 2]);
+        assert_eq!(s.segments(), vec![(0, 1), (1, 2)]);
+        assert!(SkeletonFile::load(&path, 2).unwrap_err().contains("the model has 2"));
+        std::fs::write(&path, good.replace(r#""parent": 1"#, r#""parent": 7"#)).unwrap();
+        assert!(SkeletonFile::load(&path, 3).unwrap_err().contains("not another joint"));
+        std::fs::write(&path, "{").unwrap();
+        assert!(SkeletonFile::load(&path, 3).unwrap_err().contains("not a skeleton file"));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
