@@ -20,13 +20,15 @@ use crate::render::{bounds, Dot, Scene, SceneRenderer};
 pub struct Gfx {
     pub device: wgpu::Device,
     pub queue: wgpu::Queue,
+    /// MSAA samples of the 3D view (see [`crate::render::default_samples`]).
+    pub samples: u32,
     pub egui: Option<Arc<egui::mutex::RwLock<egui_wgpu::Renderer>>>,
 }
 
 impl Gfx {
     /// The window's device and egui renderer, from eframe.
     pub fn from_render_state(rs: &egui_wgpu::RenderState) -> Gfx {
-        Gfx { device: rs.device.clone(), queue: rs.queue.clone(), egui: Some(rs.renderer.clone()) }
+        Gfx { device: rs.device.clone(), queue: rs.queue.clone(), samples: crate::render::default_samples(&rs.adapter.get_info()), egui: Some(rs.renderer.clone()) }
     }
 }
 
@@ -105,7 +107,7 @@ pub struct ViewerApp {
 impl ViewerApp {
     /// The viewer over an open document; `ik` (from a skeleton) enables IK mode.
     pub fn new(doc: Document, gfx: Gfx, ik: Option<IkRig>) -> ViewerApp {
-        let mut scene = SceneRenderer::new(&gfx.device);
+        let mut scene = SceneRenderer::new(&gfx.device, gfx.samples);
         let colors = vec![SKIN; doc.model.rest().len()];
         scene.set_mesh(&gfx.device, doc.model.rest(), doc.model.faces(), &colors);
         let (lo, hi) = bounds(doc.model.rest());
@@ -325,10 +327,14 @@ impl ViewerApp {
         self.scene.read_output(&self.gfx.device, &self.gfx.queue).map(|(_, px)| px).ok_or_else(|| "could not read the rendered frame back".to_string())
     }
 
-    /// Renders and waits for the GPU to finish (for timing).
-    pub fn render_and_wait(&mut self, size: [u32; 2]) {
-        self.render_scene(size);
+    /// Waits until the GPU has finished the submitted work (for timing).
+    pub fn wait_gpu(&self) {
         let _ = self.gfx.device.poll(wgpu::PollType::Wait);
+    }
+
+    /// MSAA samples of the 3D view.
+    pub fn samples(&self) -> u32 {
+        self.gfx.samples
     }
 
     /// Marks the mesh colours for re-upload (after toggling bone colours).
@@ -367,7 +373,12 @@ impl ViewerApp {
                 self.mode = Mode::Ik;
             }
             ui.separator();
-            let details = ui.add_enabled(self.doc.has_details(), egui::Checkbox::new(&mut self.details, "details"));
+            let has_details = self.doc.has_details();
+            let mut shown = self.details && has_details;
+            let details = ui.add_enabled(has_details, egui::Checkbox::new(&mut shown, "details"));
+            if has_details {
+                self.details = shown;
+            }
             if details.on_disabled_hover_text("this model has no detail layer: it shows the large-scale (bone) deformation").changed() {
                 self.needs_synth = true;
             }
@@ -470,14 +481,15 @@ impl ViewerApp {
             if response.hovered() && scroll != 0.0 {
                 self.camera.zoom((scroll * 0.002).exp());
             }
-            if response.double_clicked() || ui.input(|i| i.key_pressed(egui::Key::F)) {
+            let typing = ui.ctx().wants_keyboard_input(); // keys go to the save-path field
+            if response.double_clicked() || (!typing && ui.input(|i| i.key_pressed(egui::Key::F))) {
                 let (lo, hi) = bounds(&self.vertices);
                 let keep = (self.camera.yaw, self.camera.pitch);
                 self.camera = Camera::framing(lo, hi);
                 (self.camera.yaw, self.camera.pitch) = keep;
             }
         }
-        if ui.input(|i| i.key_pressed(egui::Key::Space)) {
+        if !ui.ctx().wants_keyboard_input() && ui.input(|i| i.key_pressed(egui::Key::Space)) {
             self.playing = !self.playing;
         }
 
@@ -485,7 +497,7 @@ impl ViewerApp {
         let px = [(size[0] * ppp).round() as u32, (size[1] * ppp).round() as u32];
         let resized = self.scene.needs_resize(px);
         self.render_scene(px);
-        if let (Some(egui_renderer), Some((_, view))) = (&self.gfx.egui, self.scene.output()) {
+        if let (Some(egui_renderer), Some(view)) = (&self.gfx.egui, self.scene.egui_view()) {
             let mut r = egui_renderer.write();
             match self.texture {
                 Some(id) if resized => r.update_egui_texture_from_wgpu_texture(&self.gfx.device, view, wgpu::FilterMode::Linear, id),
