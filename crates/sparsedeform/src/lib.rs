@@ -8,6 +8,7 @@
 
 pub mod abstract_bones;
 pub mod deformation_gradient;
+pub mod detail_layer;
 pub mod edge_stretch;
 pub mod error;
 pub mod farthest_point;
@@ -19,6 +20,7 @@ pub mod loop_subdivision;
 pub mod mesh;
 pub mod model;
 pub mod model_format;
+pub mod normal_displacement;
 pub mod normals;
 pub mod poisson_translation;
 pub mod quaternion;
@@ -27,7 +29,9 @@ pub mod regressor;
 pub mod ridge;
 pub mod rigid_alignment;
 pub mod rms_error;
+pub mod scalar_kcca;
 pub mod skinning_weights;
+pub mod taubin_smoothing;
 
 pub use error::{Error, Result};
 pub use mesh::TriMesh;

@@ -8,6 +8,8 @@
 //! The ablations of Fig. 6 and two plain baselines share the same interface.
 
 use crate::abstract_bones::{abstract_bones, AbstractBones, BoneOptions};
+use crate::detail_layer::{DetailLayer, DetailMesh, DetailMode, DetailOptions, DetailSource, DetailTimes};
+use crate::taubin_smoothing::taubin_smoothing;
 use crate::edge_stretch::EdgeStretch;
 use crate::geodesic::{HeatGeodesic, HeatOptions};
 use crate::kcca::{KccaOptions, KccaRegressor};
@@ -190,6 +192,8 @@ pub struct Model {
     translation_prior: f64,
     n_examples: usize,
     predictor: Predictor,
+    /// The fine-scale layer (§6.2), if trained with details.
+    details: Option<DetailLayer>,
 }
 
 enum Predictor {
@@ -303,6 +307,7 @@ impl Model {
             translation_prior: options.translation_prior,
             n_examples: n,
             predictor,
+            details: None,
         })
     }
 
@@ -389,6 +394,12 @@ impl Model {
 
     /// [`Self::synthesize`] with the time of each stage.
     pub fn synthesize_timed(&self, c: &[Vec3]) -> Result<(Vec<Vec3>, StageTimes)> {
+        self.synthesize_base(c, false).map(|(v, t, _)| (v, t))
+    }
+
+    /// The large-scale synthesis; with `want_transforms`, also every bone's predicted
+    /// `pose_from_rest` transform (bone methods; the cascaded detail mode's input).
+    fn synthesize_base(&self, c: &[Vec3], want_transforms: bool) -> Result<(Vec<Vec3>, StageTimes, Option<Vec<RigidTransform>>)> {
         if c.len() != self.controls.len() {
             return Err(Error::ShapeMismatch { what: "control point count", expected: self.controls.len(), got: c.len() });
         }
@@ -415,7 +426,7 @@ impl Model {
                 times.rotations = (t1 - t0).as_secs_f64();
                 times.translations = (t2 - t1).as_secs_f64();
                 times.skinning = t2.elapsed().as_secs_f64();
-                Ok((v, times))
+                Ok((v, times, want_transforms.then_some(transforms)))
             }
             Predictor::Vertex { regressor, examples } => {
                 let t0 = Instant::now();
@@ -439,7 +450,7 @@ impl Model {
                     })
                     .collect();
                 times.skinning = t1.elapsed().as_secs_f64();
-                Ok((v, times))
+                Ok((v, times, None))
             }
         }
     }
@@ -493,6 +504,9 @@ impl Model {
                 }
                 w.f64s(b"VEXM", &examples.concat());
             }
+        }
+        if let Some(d) = &self.details {
+            d.write(&mut w);
         }
         w.finish()
     }
@@ -639,9 +653,165 @@ impl Model {
             }
             Predictor::Vertex { regressor, examples }
         };
+        // The fine-scale layer is an optional trailing section: files without it still load.
+        let details = if r.next_is(b"DLVL") {
+            let bone_dim = match &predictor {
+                Predictor::Bones(rig) => Some(BONE_FEATURES * rig.bones.len()),
+                Predictor::Vertex { .. } => None,
+            };
+            Some(DetailLayer::read(&mut r, &faces, nv, n_examples, 3 * controls.len(), bone_dim)?)
+        } else {
+            None
+        };
         r.finish()?;
-        Ok(Model { method, rest, faces, controls, kc, kp, beta, max_influences, sigma_scale, translation_prior, n_examples, predictor })
+        Ok(Model { method, rest, faces, controls, kc, kp, beta, max_influences, sigma_scale, translation_prior, n_examples, predictor, details })
     }
+}
+
+/// Values per bone in the cascaded detail mode's input: the rotation (9, row-major) and the
+/// translation over the rest pose's largest bounding-box side (3).
+const BONE_FEATURES: usize = 12;
+
+/// Per-frame times of a detailed synthesis, in seconds.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct DetailedStageTimes {
+    /// The large-scale stages.
+    pub base: StageTimes,
+    /// Subdivision, normals and displacement (Eq. 4).
+    pub detail: DetailTimes,
+}
+
+/// The fine-scale layer of a model (§5, §6.2, Eq. 4); see [`crate::detail_layer`].
+impl Model {
+    /// Trains a model with a detail layer.
+    ///
+    /// `examples`, `faces`, `controls`, `reference` and `options` are those of [`Model::fit`].
+    /// With [`DetailSource::Meshes`] (#F detailed meshes, in the examples' order and frame)
+    /// the large-scale model is trained on `examples` as they are; with
+    /// [`DetailSource::Smooth`] it is trained on the smoothed examples (control points
+    /// pinned, so the control vectors keep their meaning), the paper's low-res smooth bases,
+    /// and the detail is what smoothing removed.
+    pub fn fit_detailed(
+        examples: &[Vec<Vec3>],
+        faces: &[[usize; 3]],
+        controls: &[usize],
+        reference: usize,
+        options: &ModelOptions,
+        source: &DetailSource,
+        detail_options: &DetailOptions,
+    ) -> Result<Model> {
+        detail_options.validate()?;
+        options.validate()?;
+        if examples.is_empty() {
+            return Err(Error::InvalidInput("training needs at least one example".into()));
+        }
+        if reference >= examples.len() {
+            return Err(Error::IndexOutOfRange { what: "reference example", index: reference, len: examples.len() });
+        }
+        let nv = examples[reference].len();
+        crate::mesh::validate_faces(faces, nv)?;
+        validate_controls(controls, nv)?;
+        let (bases, targets, smoothing): (Vec<Vec<Vec3>>, Vec<DetailMesh>, _) = match source {
+            DetailSource::Smooth(t) => {
+                t.validate()?;
+                for (f, ex) in examples.iter().enumerate() {
+                    if ex.len() != nv {
+                        return Err(Error::InvalidInput(format!("example {f} has {} vertices, the reference has {nv}", ex.len())));
+                    }
+                }
+                let bases = examples
+                    .par_iter()
+                    .enumerate()
+                    .map(|(f, ex)| taubin_smoothing(ex, faces, controls, t).map_err(|e| Error::InvalidInput(format!("example {f}: {e}"))))
+                    .collect::<Result<Vec<_>>>()?;
+                (bases, examples.iter().map(|ex| DetailMesh { vertices: ex, faces }).collect(), Some(*t))
+            }
+            DetailSource::Meshes(m) => {
+                if m.len() != examples.len() {
+                    return Err(Error::ShapeMismatch { what: "detail meshes (one per example)", expected: examples.len(), got: m.len() });
+                }
+                (examples.to_vec(), m.clone(), None)
+            }
+        };
+        let mut model = Model::fit(&bases, faces, controls, reference, options)?;
+        let order: Vec<usize> = std::iter::once(reference).chain((0..examples.len()).filter(|&i| i != reference)).collect();
+        let ordered: Vec<Vec<Vec3>> = order.iter().map(|&i| bases[i].clone()).collect();
+        let ordered_targets: Vec<DetailMesh> = order.iter().map(|&i| targets[i]).collect();
+        let control_x: Vec<f64> = ordered.iter().flat_map(|ex| controls.iter().flat_map(move |&c| ex[c])).collect();
+        let length = model.rest_length();
+        let bone_x: Option<Vec<f64>> = match &model.predictor {
+            Predictor::Bones(rig) => Some(
+                (0..ordered.len())
+                    .flat_map(|f| {
+                        rig.bones.iter().flat_map(move |b| bone_feature(&b.example_q[f].to_rotation_matrix().into_inner(), &b.example_t[f], length))
+                    })
+                    .collect(),
+            ),
+            Predictor::Vertex { .. } => None,
+        };
+        model.details = Some(DetailLayer::fit(&ordered, faces, &ordered_targets, &control_x, bone_x.as_deref(), smoothing, detail_options)?);
+        Ok(model)
+    }
+
+    /// Whether the model has a fine-scale layer.
+    pub fn has_details(&self) -> bool {
+        self.details.is_some()
+    }
+
+    /// The fine-scale layer, if any.
+    pub fn details(&self) -> Option<&DetailLayer> {
+        self.details.as_ref()
+    }
+
+    /// Loop levels of the detailed mesh, if the model has details.
+    pub fn detail_levels(&self) -> Option<usize> {
+        self.details.as_ref().map(|d| d.levels())
+    }
+
+    /// The detailed mesh's triangles (4^levels × #T), if the model has details.
+    pub fn detailed_faces(&self) -> Option<&[[usize; 3]]> {
+        self.details.as_ref().map(|d| d.faces())
+    }
+
+    /// Synthesises the base (#V) and the detailed mesh (#V_fine) for control positions `c`
+    /// (#K) with the displacements of `mode` (Eq. 4).
+    pub fn synthesize_detailed(&self, c: &[Vec3], mode: DetailMode) -> Result<(Vec<Vec3>, Vec<Vec3>)> {
+        self.synthesize_detailed_timed(c, mode).map(|(b, d, _)| (b, d))
+    }
+
+    /// [`Self::synthesize_detailed`] with the time of every stage.
+    pub fn synthesize_detailed_timed(&self, c: &[Vec3], mode: DetailMode) -> Result<(Vec<Vec3>, Vec<Vec3>, DetailedStageTimes)> {
+        let layer = self.details.as_ref().ok_or_else(|| Error::InvalidInput("this model has no detail layer (train it with details)".into()))?;
+        let cascaded = mode == DetailMode::Cascaded;
+        if cascaded && !layer.has_cascaded() {
+            return Err(Error::InvalidInput(format!("the cascaded detail mode needs a bone method; this model's method is {}", self.method.name())));
+        }
+        let (base, times, transforms) = self.synthesize_base(c, cascaded)?;
+        let x: Vec<f64> = c.iter().flatten().copied().collect();
+        let length = self.rest_length();
+        let bone_x: Option<Vec<f64>> = transforms.map(|ts| ts.iter().flat_map(|t| bone_feature(&t.rotation, &t.translation, length)).collect());
+        let (detailed, detail) = layer.synthesize(&base, mode, &x, bone_x.as_deref())?;
+        Ok((base, detailed, DetailedStageTimes { base: times, detail }))
+    }
+
+    /// The rest pose's largest bounding-box side (1 for a degenerate rest).
+    fn rest_length(&self) -> f64 {
+        let (lo, hi) = crate::mesh::bounding_box(&self.rest);
+        let s = (0..3).map(|k| hi[k] - lo[k]).fold(0.0, f64::max);
+        if s > 0.0 { s } else { 1.0 }
+    }
+}
+
+/// One bone's [`BONE_FEATURES`] values.
+fn bone_feature(r: &Matrix3<f64>, t: &Vector3<f64>, length: f64) -> [f64; BONE_FEATURES] {
+    let mut out = [0.0; BONE_FEATURES];
+    for i in 0..3 {
+        for j in 0..3 {
+            out[3 * i + j] = r[(i, j)];
+        }
+        out[9 + i] = t[i] / length;
+    }
+    out
 }
 
 impl BoneRig {
@@ -1089,5 +1259,71 @@ mod tests {
         ] {
             assert!(matches!(Model::fit(&ex, &f, &c, 0, &bad), Err(Error::InvalidInput(_))), "{bad:?}");
         }
+    }
+    #[test]
+    fn one_example_with_details_reproduces_its_detail() {
+        let (ex, f, c) = training_set();
+        let levels = 1;
+        let sub = crate::loop_subdivision::LoopSubdivision::new(&f, ex[0].len(), levels).unwrap();
+        let fine = sub.apply(&ex[0]);
+        let n = crate::normals::VertexNormalsOperator::new(sub.fine_faces(), fine.len()).unwrap().compute(&fine);
+        let detail: Vec<Vec3> = fine.iter().zip(&n).map(|(p, nn)| {
+            let h = 0.004 * (9.0 * p[0]).sin();
+            [p[0] + h * nn[0], p[1] + h * nn[1], p[2] + h * nn[2]]
+        }).collect();
+        let source = DetailSource::Meshes(vec![DetailMesh { vertices: &detail, faces: sub.fine_faces() }]);
+        let m = Model::fit_detailed(&ex[..1], &f, &c, 0, &options(Method::GeometryStretch), &source, &DetailOptions::default()).unwrap();
+        assert!(m.has_details() && m.detail_levels() == Some(1) && m.detailed_faces().unwrap() == sub.fine_faces());
+        let (base, got) = m.synthesize_detailed(&gather(&ex[0], &c), DetailMode::Predicted).unwrap();
+        assert_eq!(base.len(), ex[0].len());
+        for (a, b) in got.iter().zip(&detail) {
+            for k in 0..3 {
+                assert!((a[k] - b[k]).abs() < 1e-6, "{a:?} vs {b:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn smooth_details_round_trip_and_modes() {
+        let (ex, f, c) = training_set();
+        // Wrinkles along the bar that deepen with the bend.
+        let wrinkled: Vec<Vec<Vec3>> = ex.iter().enumerate().map(|(i, e)| {
+            e.iter().enumerate().map(|(v, q)| {
+                let a = 0.01 * (1.0 + i as f64) * if (v / 4) % 2 == 0 { 1.0 } else { -1.0 };
+                [q[0], q[1] * (1.0 + a), q[2] * (1.0 + a)]
+            }).collect()
+        }).collect();
+        let source = DetailSource::Smooth(crate::taubin_smoothing::TaubinOptions::default());
+        for method in [Method::GeometryStretch, Method::Ridge] {
+            let m = Model::fit_detailed(&wrinkled, &f, &c, 0, &options(method), &source, &DetailOptions { levels: 0, ..Default::default() }).unwrap();
+            let bytes = m.to_bytes();
+            let back = Model::from_bytes(&bytes).unwrap();
+            assert_eq!(back.to_bytes(), bytes);
+            let q = gather(&wrinkled[3], &c);
+            for mode in DetailMode::ALL {
+                if mode == DetailMode::Cascaded && method == Method::Ridge {
+                    assert!(m.synthesize_detailed(&q, mode).err().unwrap().to_string().contains("bone method"));
+                    continue;
+                }
+                let (b1, d1) = m.synthesize_detailed(&q, mode).unwrap();
+                let (b2, d2) = back.synthesize_detailed(&q, mode).unwrap();
+                assert!(b1 == b2 && d1 == d2, "{} {}", method.name(), mode.name());
+            }
+            // A training pose: the detailed prediction is closer to the wrinkled truth than the base.
+            let (b, d) = m.synthesize_detailed(&q, DetailMode::Predicted).unwrap();
+            let err = |p: &[Vec3]| crate::rms_error::rms_error(p, &wrinkled[3], &wrinkled[0]).unwrap();
+            assert!(err(&d) < 0.5 * err(&b), "{}: detailed {} vs base {}", method.name(), err(&d), err(&b));
+            // Truncations inside the detail layer are format errors.
+            let at = bytes.windows(4).position(|w| w == b"DMEA").unwrap();
+            assert!(matches!(Model::from_bytes(&patched_at(&bytes, b"DLVL", 0, 7u64.to_le_bytes())), Err(Error::Format(_))));
+            assert!(matches!(Model::from_bytes(&patched_at(&bytes, b"DMEA", 8, f32::NAN.to_bits().to_le_bytes().repeat(2).try_into().unwrap())), Err(Error::Format(_))));
+            assert!(at > 0);
+        }
+        let plain = Model::fit(&ex, &f, &c, 0, &options(Method::Local)).unwrap();
+        assert!(!plain.has_details() && plain.synthesize_detailed(&gather(&ex[0], &c), DetailMode::Predicted).is_err());
+        let e = Model::fit_detailed(&ex, &f, &c, 0, &options(Method::Local), &DetailSource::Meshes(vec![]), &DetailOptions::default()).err().unwrap();
+        assert!(matches!(e, Error::ShapeMismatch { .. }), "{e}");
+        let e = Model::fit_detailed(&ex, &f, &c, 0, &options(Method::Local), &source, &DetailOptions { levels: 3, ..Default::default() }).err().unwrap();
+        assert!(e.to_string().contains("levels"), "{e}");
     }
 }

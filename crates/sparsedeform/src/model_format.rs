@@ -76,6 +76,24 @@ impl Writer {
         }
     }
 
+    /// `f32` values (the fine-scale layer's compact per-vertex data).
+    pub fn f32s(&mut self, tag: &[u8; 4], xs: &[f32]) {
+        self.tag(tag);
+        self.buf.extend_from_slice(&(xs.len() as u64).to_le_bytes());
+        for x in xs {
+            self.buf.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+
+    /// `i16` values (quantised per-vertex data).
+    pub fn i16s(&mut self, tag: &[u8; 4], xs: &[i16]) {
+        self.tag(tag);
+        self.buf.extend_from_slice(&(xs.len() as u64).to_le_bytes());
+        for x in xs {
+            self.buf.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+
     /// The complete file: header plus payload.
     pub fn finish(self) -> Vec<u8> {
         let mut out = Vec::with_capacity(HEADER_LEN + self.buf.len());
@@ -190,6 +208,26 @@ impl<'a> Reader<'a> {
         Ok(raw.chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")) as usize).collect())
     }
 
+    pub fn f32s(&mut self, tag: &[u8; 4]) -> Result<Vec<f32>> {
+        self.expect_tag(tag)?;
+        let n = self.len(tag, 4)?;
+        let raw = self.take(4 * n, tag)?;
+        Ok(raw.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect())
+    }
+
+    pub fn i16s(&mut self, tag: &[u8; 4]) -> Result<Vec<i16>> {
+        self.expect_tag(tag)?;
+        let n = self.len(tag, 2)?;
+        let raw = self.take(2 * n, tag)?;
+        Ok(raw.chunks_exact(2).map(|c| i16::from_le_bytes(c.try_into().expect("2 bytes"))).collect())
+    }
+
+    /// Whether the next field has tag `tag` (for optional trailing sections, such as the
+    /// fine-scale layer: files without it end before it).
+    pub fn next_is(&self, tag: &[u8; 4]) -> bool {
+        self.buf.get(self.pos..self.pos + 4) == Some(&tag[..])
+    }
+
     /// Errors unless the whole payload was consumed.
     pub fn finish(self) -> Result<()> {
         if self.pos != self.buf.len() {
@@ -240,5 +278,18 @@ mod tests {
         assert!(Reader::new(&v2).err().unwrap().to_string().contains("version 99"));
         let mut r = Reader::new(&bytes).unwrap();
         assert!(r.f64(b"XXXX").unwrap_err().to_string().contains("expected field 'XXXX'"));
+    }
+    #[test]
+    fn compact_arrays_and_optional_sections() {
+        let mut w = Writer::new();
+        w.f32s(b"F32S", &[1.5, -0.0, f32::MAX]);
+        w.i16s(b"I16S", &[i16::MIN, 0, i16::MAX]);
+        let bytes = w.finish();
+        let mut r = Reader::new(&bytes).unwrap();
+        assert!(r.next_is(b"F32S") && !r.next_is(b"I16S"));
+        assert_eq!(r.f32s(b"F32S").unwrap(), vec![1.5, -0.0, f32::MAX]);
+        assert_eq!(r.i16s(b"I16S").unwrap(), vec![i16::MIN, 0, i16::MAX]);
+        assert!(!r.next_is(b"I16S"));
+        r.finish().unwrap();
     }
 }

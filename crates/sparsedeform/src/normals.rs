@@ -55,6 +55,88 @@ pub fn vertex_normals_of(vertices: &[Vec3], faces: &[[usize; 3]], weighting: Nor
         .collect()
 }
 
+/// Area-weighted unit vertex normals of one fixed topology, for per-frame use (the
+/// fine-scale layer, Eq. 4): the vertex–face incidence is built once, and a frame computes
+/// the face cross products and gathers them per vertex, both in parallel. Extraction and
+/// synthesis of details use this same operator, so their normals agree exactly.
+#[derive(Debug, Clone)]
+pub struct VertexNormalsOperator {
+    faces: Vec<[usize; 3]>,
+    /// CSR of the incident faces of each vertex: vertex `i` has `incident[offsets[i]..offsets[i+1]]`.
+    offsets: Vec<usize>,
+    incident: Vec<u32>,
+}
+
+impl VertexNormalsOperator {
+    /// For `faces` (#T) over `n_vertices` vertices (validated).
+    pub fn new(faces: &[[usize; 3]], n_vertices: usize) -> crate::Result<Self> {
+        crate::mesh::validate_faces(faces, n_vertices)?;
+        if faces.len() > u32::MAX as usize {
+            return Err(crate::Error::InvalidInput(format!("{} faces are too many for the normals operator", faces.len())));
+        }
+        let mut counts = vec![0usize; n_vertices + 1];
+        for t in faces {
+            for &i in t {
+                counts[i + 1] += 1;
+            }
+        }
+        for i in 0..n_vertices {
+            counts[i + 1] += counts[i];
+        }
+        let offsets = counts.clone();
+        let mut fill = counts;
+        let mut incident = vec![0u32; 3 * faces.len()];
+        for (f, t) in faces.iter().enumerate() {
+            for &i in t {
+                incident[fill[i]] = f as u32;
+                fill[i] += 1;
+            }
+        }
+        Ok(Self { faces: faces.to_vec(), offsets, incident })
+    }
+
+    /// #V.
+    pub fn n_vertices(&self) -> usize {
+        self.offsets.len() - 1
+    }
+
+    /// Normals of `vertices` (#V) into `out` (#V); `cross` is a reusable #T work buffer.
+    /// A vertex whose faces cancel out gets a zero normal.
+    #[track_caller]
+    pub fn compute_into(&self, vertices: &[Vec3], cross: &mut Vec<Vec3>, out: &mut [Vec3]) {
+        use rayon::prelude::*;
+        assert_eq!(vertices.len(), self.n_vertices(), "normals: vertex count");
+        assert_eq!(out.len(), self.n_vertices(), "normals: output length");
+        cross.resize(self.faces.len(), [0.0; 3]);
+        cross.par_iter_mut().zip(self.faces.par_iter()).with_min_len(4096).for_each(|(c, t)| {
+            let (a, b, d) = (vertices[t[0]], vertices[t[1]], vertices[t[2]]);
+            let u = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+            let v = [d[0] - a[0], d[1] - a[1], d[2] - a[2]];
+            *c = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
+        });
+        let cross = &cross[..];
+        out.par_iter_mut().enumerate().with_min_len(4096).for_each(|(i, n)| {
+            let mut s = [0.0; 3];
+            for &f in &self.incident[self.offsets[i]..self.offsets[i + 1]] {
+                let c = cross[f as usize];
+                s[0] += c[0];
+                s[1] += c[1];
+                s[2] += c[2];
+            }
+            let len = (s[0] * s[0] + s[1] * s[1] + s[2] * s[2]).sqrt();
+            *n = if len > 0.0 { [s[0] / len, s[1] / len, s[2] / len] } else { [0.0; 3] };
+        });
+    }
+
+    /// Normals of `vertices` (#V), a new vector.
+    #[track_caller]
+    pub fn compute(&self, vertices: &[Vec3]) -> Vec<Vec3> {
+        let mut out = vec![[0.0; 3]; vertices.len()];
+        self.compute_into(vertices, &mut Vec::new(), &mut out);
+        out
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -84,5 +166,18 @@ mod tests {
         // Flat side: 45° + 45° of normal +z; the folded triangle: 90° of normal -x.
         let s = 0.5f64.sqrt();
         assert!((n[0] + s).abs() < 1e-12 && n[1].abs() < 1e-12 && (n[2] - s).abs() < 1e-12, "{n:?}");
+    }
+    #[test]
+    fn operator_equals_area_weighting() {
+        let m = octahedron();
+        let moved: Vec<Vec3> = m.vertices().iter().enumerate().map(|(i, v)| [v[0] * (1.0 + 0.1 * i as f64), v[1] - 0.05 * i as f64, v[2] * 0.7]).collect();
+        let op = VertexNormalsOperator::new(m.faces(), m.n_vertices()).unwrap();
+        let want = vertex_normals_of(&moved, m.faces(), NormalWeighting::Area);
+        for (a, b) in op.compute(&moved).iter().zip(&want) {
+            for k in 0..3 {
+                assert!((a[k] - b[k]).abs() < 1e-14);
+            }
+        }
+        assert!(VertexNormalsOperator::new(&[[0, 1, 7]], 3).is_err());
     }
 }

@@ -1,0 +1,599 @@
+//! The fine-scale layer (§5, §6.2, Eq. 4): per-vertex displacements along the normals of the
+//! Loop-subdivided base, regressed from the control points by kernel CCA.
+//!
+//! Training, per example `f` (reference first, as in [`crate::model::Model`]):
+//! 1. subdivide the low-res base `levels` times ([`LoopSubdivision`], the same operator at
+//!    synthesis) and take its area-weighted vertex normals ([`VertexNormalsOperator`]);
+//! 2. measure one scalar displacement `h_f,i` per subdivided vertex `i` along its normal to
+//!    the detailed surface ([`crate::normal_displacement`]: directly when the detailed mesh
+//!    has the subdivided topology, else by ray casting with a nearest-point fallback);
+//! 3. fit one scalar kernel-CCA model per vertex from the full control vector ([`ScalarKcca`]:
+//!    the kernel part is shared by all vertices, each vertex keeps its centred training
+//!    displacements and one canonical gain).
+//!
+//! Synthesis (Eq. 4): `v_i = S(base)_i + h_i(c) n_i(S(base))`, every stage parallel.
+//!
+//! Storage per detailed vertex, `16 + 2F` bytes (`F` training examples): the mean
+//! displacement, a quantisation step and two gains (`f32` each), and the centred training
+//! displacements quantised to `i16` on that step (error at most half a step, `1.5e-5` of the
+//! vertex's largest centred displacement). 44 bytes for 14 examples; at most 64 up to 24.
+//! The same data give the two baselines of the paper's figures for free: the static map of
+//! the reference pose (Fig. 8: `h_i = ȳ_i + y_c,i,0`) and the cascaded scheme (Fig. 7c:
+//! the same regression driven by the predicted bone transforms instead of the controls,
+//! with its own shared kernel part and gain).
+
+use crate::kcca::KccaOptions;
+use crate::loop_subdivision::LoopSubdivision;
+use crate::mesh::{bounding_box, validate_faces, validate_points};
+use crate::model_format::{Reader, Writer};
+use crate::normal_displacement::{direct_displacements, ray_displacements, DetailSurface};
+use crate::normals::VertexNormalsOperator;
+use crate::scalar_kcca::ScalarKcca;
+use crate::taubin_smoothing::TaubinOptions;
+use crate::{Error, Result, Vec3};
+use rayon::prelude::*;
+use std::time::Instant;
+
+/// The most Loop levels of a detail layer (each multiplies the triangles by 4).
+pub const MAX_DETAIL_LEVELS: usize = 2;
+
+/// Which displacements are added at synthesis.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DetailMode {
+    /// The paper: per-vertex kernel CCA from all control points (§6.2).
+    Predicted,
+    /// Baseline (Fig. 8): the reference pose's displacements, whatever the pose.
+    Static,
+    /// Baseline (Fig. 7c): regressed from the predicted bone transforms.
+    Cascaded,
+    /// No displacement: the subdivided base.
+    None,
+}
+
+impl DetailMode {
+    pub const ALL: [DetailMode; 4] = [DetailMode::Predicted, DetailMode::Static, DetailMode::Cascaded, DetailMode::None];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            DetailMode::Predicted => "predicted",
+            DetailMode::Static => "static",
+            DetailMode::Cascaded => "cascaded",
+            DetailMode::None => "none",
+        }
+    }
+
+    pub fn parse(s: &str) -> Result<Self> {
+        DetailMode::ALL.into_iter().find(|m| m.name() == s).ok_or_else(|| {
+            let names: Vec<&str> = DetailMode::ALL.iter().map(|m| m.name()).collect();
+            Error::InvalidInput(format!("unknown detail mode {s:?}; choose one of {}", names.join(", ")))
+        })
+    }
+}
+
+/// A detailed example mesh: any topology.
+#[derive(Debug, Clone, Copy)]
+pub struct DetailMesh<'a> {
+    pub vertices: &'a [Vec3],
+    pub faces: &'a [[usize; 3]],
+}
+
+/// Where the detail of each example comes from.
+#[derive(Debug, Clone)]
+pub enum DetailSource<'a> {
+    /// Separate high-res meshes, one per example, in the examples' order, in their frame.
+    Meshes(Vec<DetailMesh<'a>>),
+    /// The examples themselves: the base is each example smoothed (control points pinned),
+    /// the detail what smoothing removed; the large-scale model is trained on the bases.
+    Smooth(TaubinOptions),
+}
+
+/// Options of the fine-scale layer.
+#[derive(Debug, Clone, Copy)]
+pub struct DetailOptions {
+    /// Loop levels of the base, 0..=2 (default 1).
+    pub levels: usize,
+    /// Kernel CCA options of the displacement models (default: width 2×, κ = 1e-3, as the
+    /// bones).
+    pub kcca: KccaOptions,
+    /// Longest ray, as a fraction of the base's largest bounding-box side (default 0.05).
+    pub max_ray_distance: f64,
+}
+
+impl Default for DetailOptions {
+    fn default() -> Self {
+        Self { levels: 1, kcca: KccaOptions { width_scale: 2.0, ..KccaOptions::default() }, max_ray_distance: 0.05 }
+    }
+}
+
+impl DetailOptions {
+    /// Errors for an option out of range.
+    pub fn validate(&self) -> Result<()> {
+        if self.levels > MAX_DETAIL_LEVELS {
+            return Err(Error::InvalidInput(format!("detail subdivision levels must be in 0..={MAX_DETAIL_LEVELS}, got {}", self.levels)));
+        }
+        if !(self.kcca.width_scale > 0.0 && self.kcca.width_scale.is_finite()) || !(self.kcca.regularization >= 0.0 && self.kcca.regularization.is_finite()) {
+            return Err(Error::InvalidInput("the detail KCCA width must be positive and its regularisation non-negative".into()));
+        }
+        if !(self.max_ray_distance > 0.0 && self.max_ray_distance.is_finite()) {
+            return Err(Error::InvalidInput(format!("the ray length must be positive and finite, got {}", self.max_ray_distance)));
+        }
+        Ok(())
+    }
+}
+
+/// How the displacements were measured at training.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ExtractionStats {
+    /// Examples measured by direct difference (matching topology).
+    pub direct: usize,
+    /// Rays cast (two directions count once), over all ray-cast examples.
+    pub rays: usize,
+    /// Of those, points where both rays missed and the nearest point was used.
+    pub fallbacks: usize,
+}
+
+/// Per-frame time of each detail stage, in seconds.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct DetailTimes {
+    pub subdivide: f64,
+    pub normals: f64,
+    pub displace: f64,
+}
+
+/// The trained fine-scale layer.
+#[derive(Debug, Clone)]
+pub struct DetailLayer {
+    subdivision: LoopSubdivision,
+    normals: VertexNormalsOperator,
+    n_examples: usize,
+    /// Per detailed vertex (#V_fine each): mean displacement, quantisation step, gain from
+    /// the controls, gain from the bones.
+    mean: Vec<f32>,
+    step: Vec<f32>,
+    gain: Vec<f32>,
+    cascaded_gain: Vec<f32>,
+    /// Centred training displacements in steps, #V_fine × F row-major (example 0: the reference).
+    quantised: Vec<i16>,
+    controls: ScalarKcca,
+    /// The cascaded scheme's regression over bone transforms (bone methods only).
+    bones: Option<ScalarKcca>,
+    /// Smoothing of the `Smooth` source (None: separate high-res meshes).
+    smoothing: Option<TaubinOptions>,
+    stats: ExtractionStats,
+}
+
+impl DetailLayer {
+    /// Trains the layer.
+    ///
+    /// - `bases`: #F low-res bases (#V each, faces `faces`), reference first;
+    /// - `targets`: #F detailed meshes in the same frames;
+    /// - `control_x`: F × dc inputs of the predicted mode (the control vectors);
+    /// - `bone_x`: F × db inputs of the cascaded mode (bone transforms), if any;
+    /// - `smoothing`: recorded for the `Smooth` source.
+    pub fn fit(
+        bases: &[Vec<Vec3>],
+        faces: &[[usize; 3]],
+        targets: &[DetailMesh],
+        control_x: &[f64],
+        bone_x: Option<&[f64]>,
+        smoothing: Option<TaubinOptions>,
+        options: &DetailOptions,
+    ) -> Result<Self> {
+        options.validate()?;
+        let n = bases.len();
+        if n == 0 {
+            return Err(Error::InvalidInput("the detail layer needs at least one example".into()));
+        }
+        if targets.len() != n {
+            return Err(Error::ShapeMismatch { what: "detail meshes (one per example)", expected: n, got: targets.len() });
+        }
+        let nv = bases[0].len();
+        validate_faces(faces, nv)?;
+        for (f, t) in targets.iter().enumerate() {
+            validate_faces(t.faces, t.vertices.len()).map_err(|e| Error::InvalidInput(format!("detail mesh {f}: {e}")))?;
+            validate_points("detail vertex", t.vertices).map_err(|e| Error::InvalidInput(format!("detail mesh {f}: {e}")))?;
+        }
+        let subdivision = LoopSubdivision::new(faces, nv, options.levels)?;
+        let normals = VertexNormalsOperator::new(subdivision.fine_faces(), subdivision.n_fine())?;
+        let nf = subdivision.n_fine();
+        let mut stats = ExtractionStats::default();
+        let mut h: Vec<Vec<f64>> = Vec::with_capacity(n);
+        for (f, (base, target)) in bases.iter().zip(targets).enumerate() {
+            if base.len() != nv {
+                return Err(Error::InvalidInput(format!("example {f} has {} vertices, the reference has {nv}", base.len())));
+            }
+            let fine = subdivision.apply(base);
+            let nrm = normals.compute(&fine);
+            if target.vertices.len() == nf && target.faces == subdivision.fine_faces() {
+                h.push(direct_displacements(&fine, &nrm, target.vertices)?);
+                stats.direct += 1;
+            } else {
+                let (lo, hi) = bounding_box(base);
+                let side = (0..3).map(|k| hi[k] - lo[k]).fold(0.0, f64::max);
+                let surface = DetailSurface::new(target.vertices, target.faces).map_err(|e| Error::InvalidInput(format!("detail mesh {f}: {e}")))?;
+                let d = ray_displacements(&fine, &nrm, &surface, options.max_ray_distance * side);
+                stats.rays += nf;
+                stats.fallbacks += d.fallbacks;
+                h.push(d.values);
+            }
+        }
+        let controls = ScalarKcca::fit(control_x, n, &options.kcca)?;
+        let bones = bone_x.map(|x| ScalarKcca::fit(x, n, &options.kcca)).transpose()?;
+        let per_vertex: Vec<(f32, f32, f32, f32, Vec<i16>)> = (0..nf)
+            .into_par_iter()
+            .with_min_len(1024)
+            .map(|i| {
+                let y: Vec<f64> = (0..n).map(|f| h[f][i]).collect();
+                let mean = y.iter().sum::<f64>() / n as f64;
+                let mean32 = mean as f32;
+                let yc: Vec<f64> = y.iter().map(|v| v - mean32 as f64).collect();
+                let amax = yc.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+                let step = (amax / i16::MAX as f64) as f32;
+                let q: Vec<i16> = if step > 0.0 { yc.iter().map(|v| (v / step as f64).round().clamp(-32767.0, 32767.0) as i16).collect() } else { vec![0; n] };
+                // Gains are fitted to the values as stored, so training poses are reproduced
+                // from the quantised data.
+                let deq: Vec<f64> = q.iter().map(|&v| v as f64 * step as f64).collect();
+                let c = deq.iter().sum::<f64>() / n as f64;
+                let deq_c: Vec<f64> = deq.iter().map(|v| v - c).collect();
+                let g = controls.gain(&deq_c) as f32;
+                let gb = bones.as_ref().map_or(0.0, |b| b.gain(&deq_c) as f32);
+                (mean32, step, g, gb, q)
+            })
+            .collect();
+        let mut layer = Self {
+            subdivision,
+            normals,
+            n_examples: n,
+            mean: Vec::with_capacity(nf),
+            step: Vec::with_capacity(nf),
+            gain: Vec::with_capacity(nf),
+            cascaded_gain: Vec::with_capacity(nf),
+            quantised: Vec::with_capacity(nf * n),
+            controls,
+            bones,
+            smoothing,
+            stats,
+        };
+        for (m, s, g, gb, q) in per_vertex {
+            layer.mean.push(m);
+            layer.step.push(s);
+            layer.gain.push(g);
+            layer.cascaded_gain.push(gb);
+            layer.quantised.extend_from_slice(&q);
+        }
+        Ok(layer)
+    }
+
+    /// Loop levels.
+    pub fn levels(&self) -> usize {
+        self.subdivision.levels()
+    }
+
+    /// #V_fine, the detailed vertices.
+    pub fn n_detailed(&self) -> usize {
+        self.subdivision.n_fine()
+    }
+
+    /// The detailed triangles, 4^levels × #T.
+    pub fn faces(&self) -> &[[usize; 3]] {
+        self.subdivision.fine_faces()
+    }
+
+    /// The smoothing of the `Smooth` source, or None for separate detail meshes.
+    pub fn smoothing(&self) -> Option<TaubinOptions> {
+        self.smoothing
+    }
+
+    pub fn stats(&self) -> ExtractionStats {
+        self.stats
+    }
+
+    /// Whether the cascaded mode is available (the large-scale model has bones).
+    pub fn has_cascaded(&self) -> bool {
+        self.bones.is_some()
+    }
+
+    /// Bytes of per-vertex model data per detailed vertex (`16 + 2F`); the shared kernel
+    /// parts add a few KB per model.
+    pub fn bytes_per_vertex(&self) -> usize {
+        16 + 2 * self.n_examples
+    }
+
+    /// The displacement of every detailed vertex (#V_fine) for `mode`, given the inputs of
+    /// the predicted (`control_x`) and cascaded (`bone_x`) modes.
+    pub fn displacements(&self, mode: DetailMode, control_x: &[f64], bone_x: Option<&[f64]>) -> Result<Vec<f64>> {
+        let n = self.n_examples;
+        let (weights, gains) = match mode {
+            DetailMode::None => return Ok(vec![0.0; self.n_detailed()]),
+            DetailMode::Static => {
+                let mut w = vec![0.0; n];
+                w[0] = 1.0;
+                (w, None)
+            }
+            DetailMode::Predicted => {
+                if control_x.len() != self.controls.input_dim() {
+                    return Err(Error::ShapeMismatch { what: "detail control input", expected: self.controls.input_dim(), got: control_x.len() });
+                }
+                let mut w = vec![0.0; n];
+                self.controls.weights_into(control_x, &mut w);
+                (w, Some(&self.gain))
+            }
+            DetailMode::Cascaded => {
+                let bones = self.bones.as_ref().ok_or_else(|| Error::InvalidInput("the cascaded detail mode needs a bone method (this model's large-scale layer has no bones)".into()))?;
+                let x = bone_x.ok_or_else(|| Error::InvalidInput("the cascaded detail mode needs the predicted bone transforms".into()))?;
+                if x.len() != bones.input_dim() {
+                    return Err(Error::ShapeMismatch { what: "cascaded detail input", expected: bones.input_dim(), got: x.len() });
+                }
+                let mut w = vec![0.0; n];
+                bones.weights_into(x, &mut w);
+                (w, Some(&self.cascaded_gain))
+            }
+        };
+        let static_mode = gains.is_none();
+        Ok((0..self.n_detailed())
+            .into_par_iter()
+            .with_min_len(4096)
+            .map(|i| {
+                let q = &self.quantised[i * n..(i + 1) * n];
+                let mut s = 0.0;
+                for (&qi, &wi) in q.iter().zip(&weights) {
+                    s += qi as f64 * wi;
+                }
+                let g = if static_mode { 1.0 } else { gains.expect("gains")[i] as f64 };
+                self.mean[i] as f64 + g * self.step[i] as f64 * s
+            })
+            .collect())
+    }
+
+    /// Eq. (4): subdivides `base` (#V), recomputes normals and adds the displacements of
+    /// `mode`; the detailed vertices (#V_fine) and the time of each stage.
+    pub fn synthesize(&self, base: &[Vec3], mode: DetailMode, control_x: &[f64], bone_x: Option<&[f64]>) -> Result<(Vec<Vec3>, DetailTimes)> {
+        if base.len() != self.subdivision.n_coarse() {
+            return Err(Error::ShapeMismatch { what: "base vertex count", expected: self.subdivision.n_coarse(), got: base.len() });
+        }
+        let mut times = DetailTimes::default();
+        let t0 = Instant::now();
+        let mut fine = self.subdivision.apply(base);
+        times.subdivide = t0.elapsed().as_secs_f64();
+        if mode == DetailMode::None {
+            return Ok((fine, times));
+        }
+        let t1 = Instant::now();
+        let nrm = self.normals.compute(&fine);
+        times.normals = t1.elapsed().as_secs_f64();
+        let t2 = Instant::now();
+        let h = self.displacements(mode, control_x, bone_x)?;
+        fine.par_iter_mut().zip(nrm.par_iter()).zip(h.par_iter()).with_min_len(4096).for_each(|((v, n), &d)| {
+            for k in 0..3 {
+                v[k] += d * n[k];
+            }
+        });
+        times.displace = t2.elapsed().as_secs_f64();
+        Ok((fine, times))
+    }
+
+    /// Appends the layer to a model file payload.
+    pub(crate) fn write(&self, w: &mut Writer) {
+        w.u64(b"DLVL", self.levels() as u64);
+        w.u64(b"DNEX", self.n_examples as u64);
+        match self.smoothing {
+            Some(t) => {
+                w.u64(b"DSMO", t.iterations as u64 + 1);
+                w.f64(b"DSML", t.lambda);
+                w.f64(b"DSMM", t.mu);
+            }
+            None => {
+                w.u64(b"DSMO", 0);
+                w.f64(b"DSML", 0.0);
+                w.f64(b"DSMM", 0.0);
+            }
+        }
+        w.usizes(b"DSTA", &[self.stats.direct, self.stats.rays, self.stats.fallbacks]);
+        w.f32s(b"DMEA", &self.mean);
+        w.f32s(b"DSTP", &self.step);
+        w.f32s(b"DGAI", &self.gain);
+        w.f32s(b"DGAB", &self.cascaded_gain);
+        w.i16s(b"DQNT", &self.quantised);
+        self.controls.write(w);
+        w.u64(b"DBON", self.bones.is_some() as u64);
+        if let Some(b) = &self.bones {
+            b.write(w);
+        }
+    }
+
+    /// Reads a layer written by [`Self::write`] for a base of `n_vertices` vertices and
+    /// `faces`, `n_examples` training examples, control inputs of dimension `control_dim`
+    /// and, for bone methods, bone inputs of dimension `bone_dim`.
+    pub(crate) fn read(r: &mut Reader, faces: &[[usize; 3]], n_vertices: usize, n_examples: usize, control_dim: usize, bone_dim: Option<usize>) -> Result<Self> {
+        let bad = |what: &str| Error::Format(format!("model file: the detail layer has {what}"));
+        let levels = r.usize(b"DLVL")?;
+        if levels > MAX_DETAIL_LEVELS {
+            return Err(bad("an impossible subdivision level"));
+        }
+        let n = r.usize(b"DNEX")?;
+        if n != n_examples {
+            return Err(bad("a different example count than the model"));
+        }
+        let smo = r.usize(b"DSMO")?;
+        let (lambda, mu) = (r.f64(b"DSML")?, r.f64(b"DSMM")?);
+        let smoothing = if smo == 0 {
+            None
+        } else {
+            let t = TaubinOptions { iterations: smo - 1, lambda, mu };
+            t.validate().map_err(|e| Error::Format(format!("model file: the detail layer's smoothing: {e}")))?;
+            Some(t)
+        };
+        let st = r.usizes(b"DSTA")?;
+        if st.len() != 3 {
+            return Err(bad("bad extraction statistics"));
+        }
+        let stats = ExtractionStats { direct: st[0], rays: st[1], fallbacks: st[2] };
+        let mean = r.f32s(b"DMEA")?;
+        let step = r.f32s(b"DSTP")?;
+        let gain = r.f32s(b"DGAI")?;
+        let cascaded_gain = r.f32s(b"DGAB")?;
+        let quantised = r.i16s(b"DQNT")?;
+        let controls = ScalarKcca::read(r)?;
+        let has_bones = r.u64(b"DBON")?;
+        let bones = match has_bones {
+            0 => None,
+            1 => Some(ScalarKcca::read(r)?),
+            _ => return Err(bad("a bad cascaded flag")),
+        };
+        let subdivision = LoopSubdivision::new(faces, n_vertices, levels).map_err(|e| Error::Format(format!("model file: detail subdivision: {e}")))?;
+        let nf = subdivision.n_fine();
+        if mean.len() != nf || step.len() != nf || gain.len() != nf || cascaded_gain.len() != nf || quantised.len() != nf * n {
+            return Err(bad("per-vertex arrays of the wrong length"));
+        }
+        if mean.iter().chain(&gain).chain(&cascaded_gain).any(|x| !x.is_finite()) || step.iter().any(|s| !(s.is_finite() && *s >= 0.0)) {
+            return Err(bad("a non-finite value"));
+        }
+        if controls.n_samples() != n || controls.input_dim() != control_dim {
+            return Err(bad("a control regressor of the wrong shape"));
+        }
+        match (&bones, bone_dim) {
+            (None, _) => {}
+            (Some(b), Some(d)) if b.n_samples() == n && b.input_dim() == d => {}
+            _ => return Err(bad("a cascaded regressor that does not fit the bones")),
+        }
+        let normals = VertexNormalsOperator::new(subdivision.fine_faces(), nf).map_err(|e| Error::Format(format!("model file: detail normals: {e}")))?;
+        Ok(Self { subdivision, normals, n_examples: n, mean, step, gain, cascaded_gain, quantised, controls, bones, smoothing, stats })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::tests::octahedron;
+
+    fn sphere_base(levels: usize) -> (Vec<Vec3>, Vec<[usize; 3]>) {
+        let m = octahedron();
+        let s = LoopSubdivision::new(m.faces(), m.n_vertices(), levels).unwrap();
+        let v = s.apply(m.vertices()).into_iter().map(|q| {
+            let l = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).sqrt();
+            [q[0] / l, q[1] / l, q[2] / l]
+        }).collect();
+        (v, s.fine_faces().to_vec())
+    }
+
+    /// The base subdivided and pushed along its normals by `h(i)`: a detailed mesh of the
+    /// subdivided topology.
+    fn offset(base: &[Vec3], faces: &[[usize; 3]], levels: usize, h: impl Fn(usize, Vec3) -> f64) -> (Vec<Vec3>, Vec<[usize; 3]>) {
+        let s = LoopSubdivision::new(faces, base.len(), levels).unwrap();
+        let fine = s.apply(base);
+        let n = VertexNormalsOperator::new(s.fine_faces(), fine.len()).unwrap().compute(&fine);
+        let v = fine.iter().zip(&n).enumerate().map(|(i, (p, nn))| {
+            let d = h(i, *p);
+            [p[0] + d * nn[0], p[1] + d * nn[1], p[2] + d * nn[2]]
+        }).collect();
+        (v, s.fine_faces().to_vec())
+    }
+
+    #[test]
+    fn zero_displacement_reproduces_the_subdivided_base() {
+        let (base, faces) = sphere_base(1);
+        for levels in 0..=2 {
+            let (detail, df) = offset(&base, &faces, levels, |_, _| 0.0);
+            let layer = DetailLayer::fit(&[base.clone()], &faces, &[DetailMesh { vertices: &detail, faces: &df }], &[0.0], None, None, &DetailOptions { levels, ..Default::default() }).unwrap();
+            let want = LoopSubdivision::new(&faces, base.len(), levels).unwrap().apply(&base);
+            for mode in [DetailMode::Predicted, DetailMode::Static, DetailMode::None] {
+                let (got, _) = layer.synthesize(&base, mode, &[0.3], None).unwrap();
+                assert_eq!(got.len(), want.len());
+                for (a, b) in got.iter().zip(&want) {
+                    for k in 0..3 {
+                        assert!((a[k] - b[k]).abs() < 1e-15, "levels {levels} {}: {a:?} vs {b:?}", mode.name());
+                    }
+                }
+            }
+            assert_eq!(layer.stats().direct, 1);
+        }
+    }
+
+    #[test]
+    fn one_example_reproduces_its_detail_by_ray_casting() {
+        // A detail mesh of another topology (two more levels than the base's one level) that
+        // is the offset surface: the ray-cast displacements recover it at the base's vertices.
+        let (base, faces) = sphere_base(1);
+        let h = |p: Vec3| 0.01 * (6.0 * p[0]).sin() * (4.0 * p[1]).cos();
+        let (detail, df) = offset(&base, &faces, 1, |_, p| h(p));
+        let (fine_detail, ffaces) = {
+            // Subdivide the detail mesh twice more, linearly (midpoints), so its surface is the same.
+            let mut v = detail.clone();
+            let mut f = df.clone();
+            for _ in 0..2 {
+                let edges = crate::mesh::edges(&f);
+                let n0 = v.len();
+                for e in &edges {
+                    v.push([(v[e[0]][0] + v[e[1]][0]) / 2.0, (v[e[0]][1] + v[e[1]][1]) / 2.0, (v[e[0]][2] + v[e[1]][2]) / 2.0]);
+                }
+                let mid = |a: usize, b: usize| n0 + edges.binary_search(&crate::mesh::sorted_edge(a, b)).unwrap();
+                f = f.iter().flat_map(|&[a, b, c]| {
+                    let (ab, bc, ca) = (mid(a, b), mid(b, c), mid(c, a));
+                    [[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]
+                }).collect();
+            }
+            (v, f)
+        };
+        let layer = DetailLayer::fit(&[base.clone()], &faces, &[DetailMesh { vertices: &fine_detail, faces: &ffaces }], &[1.0, 2.0], None, None, &DetailOptions::default()).unwrap();
+        assert_eq!(layer.stats().direct, 0);
+        assert_eq!(layer.stats().fallbacks, 0);
+        let (got, _) = layer.synthesize(&base, DetailMode::Predicted, &[5.0, -1.0], None).unwrap();
+        for (a, b) in got.iter().zip(&detail) {
+            for k in 0..3 {
+                assert!((a[k] - b[k]).abs() < 1e-6, "{a:?} vs {b:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn training_examples_are_reproduced_and_novel_inputs_interpolate() {
+        // Three poses of a sphere whose bump amplitude is a function of a scalar control.
+        let (base, faces) = sphere_base(1);
+        let amp = [0.0, 0.5, 1.0];
+        let bump = |a: f64, p: Vec3| 0.02 * a * (5.0 * p[2]).cos();
+        let details: Vec<(Vec<Vec3>, Vec<[usize; 3]>)> = amp.iter().map(|&a| offset(&base, &faces, 1, |_, p| bump(a, p))).collect();
+        let meshes: Vec<DetailMesh> = details.iter().map(|(v, f)| DetailMesh { vertices: v, faces: f }).collect();
+        let bases = vec![base.clone(); 3];
+        let opts = DetailOptions { kcca: KccaOptions { regularization: 1e-9, width_scale: 2.0, ..KccaOptions::default() }, ..Default::default() };
+        let layer = DetailLayer::fit(&bases, &faces, &meshes, &amp, Some(&amp), None, &opts).unwrap();
+        let fine = LoopSubdivision::new(&faces, base.len(), 1).unwrap().apply(&base);
+        for (f, &a) in amp.iter().enumerate() {
+            for mode in [DetailMode::Predicted, DetailMode::Cascaded] {
+                let h = layer.displacements(mode, &[a], Some(&[a])).unwrap();
+                for (i, p) in fine.iter().enumerate() {
+                    assert!((h[i] - bump(a, *p)).abs() < 1e-6, "{} example {f} vertex {i}: {} vs {}", mode.name(), h[i], bump(a, *p));
+                }
+            }
+        }
+        // Static: the reference (first) example's displacements, whatever the input.
+        let h = layer.displacements(DetailMode::Static, &[0.9], None).unwrap();
+        assert!(h.iter().all(|v| v.abs() < 1e-9));
+        // A novel amplitude lands between its neighbours.
+        let h = layer.displacements(DetailMode::Predicted, &[0.75], None).unwrap();
+        for (i, p) in fine.iter().enumerate() {
+            let (lo, hi) = (bump(0.5, *p).min(bump(1.0, *p)), bump(0.5, *p).max(bump(1.0, *p)));
+            assert!(h[i] >= lo - 1e-9 && h[i] <= hi + 1e-9, "vertex {i}: {} not in [{lo}, {hi}]", h[i]);
+        }
+        assert_eq!(layer.bytes_per_vertex(), 22);
+    }
+
+    #[test]
+    fn bad_input_is_an_error() {
+        let (base, faces) = sphere_base(0);
+        let (d, df) = offset(&base, &faces, 1, |_, _| 0.0);
+        let mesh = DetailMesh { vertices: &d, faces: &df };
+        let fit = |opts: &DetailOptions, targets: &[DetailMesh], x: &[f64]| DetailLayer::fit(&[base.clone()], &faces, targets, x, None, None, opts);
+        assert!(fit(&DetailOptions { levels: 3, ..Default::default() }, &[mesh], &[0.0]).is_err());
+        assert!(fit(&DetailOptions { max_ray_distance: -1.0, ..Default::default() }, &[mesh], &[0.0]).is_err());
+        assert!(matches!(fit(&DetailOptions::default(), &[mesh, mesh], &[0.0]), Err(Error::ShapeMismatch { .. })));
+        let mut nan = d.clone();
+        nan[3][1] = f64::NAN;
+        let e = fit(&DetailOptions::default(), &[DetailMesh { vertices: &nan, faces: &df }], &[0.0]).unwrap_err();
+        assert!(e.to_string().contains("detail mesh 0"), "{e}");
+        let layer = fit(&DetailOptions::default(), &[mesh], &[0.0]).unwrap();
+        assert!(matches!(layer.synthesize(&base[..3], DetailMode::Predicted, &[0.0], None), Err(Error::ShapeMismatch { .. })));
+        assert!(matches!(layer.synthesize(&base, DetailMode::Predicted, &[0.0, 1.0], None), Err(Error::ShapeMismatch { .. })));
+        assert!(layer.synthesize(&base, DetailMode::Cascaded, &[0.0], None).unwrap_err().to_string().contains("bone"));
+        assert!(DetailMode::parse("wrinkly").unwrap_err().to_string().contains("predicted"));
+    }
+}

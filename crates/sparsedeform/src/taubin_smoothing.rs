@@ -1,0 +1,221 @@
+//! Taubin λ|μ smoothing (Taubin 1995, "A signal processing approach to fair surface
+//! design"): the low-pass filter that separates a single-resolution example into a smooth
+//! base and the detail it removed (§5, for examples whose detail lives in the mesh itself,
+//! like samba's dress folds or the face's wrinkles).
+//!
+//! Each iteration is two umbrella steps, `v ← v + λ L(v)` then `v ← v + μ L(v)` with
+//! `L(v)_i = mean_{j ∈ N(i)} v_j − v_i`, `λ > 0 > μ`, `|μ| > λ`: the first shrinks, the second
+//! inflates back, so the mesh keeps its volume (unlike plain Laplacian smoothing) while
+//! frequencies above the pass band `k_pb = 1/λ + 1/μ` are damped. Boundary vertices are
+//! smoothed along the boundary only (their neighbours over boundary edges), so open meshes
+//! keep their outline; a vertex on a non-manifold boundary stays put.
+
+use crate::mesh::{sorted_edge, validate_faces, validate_points};
+use crate::{Error, Result, Vec3};
+use rayon::prelude::*;
+
+/// Options of [`taubin_smoothing`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TaubinOptions {
+    /// λ|μ iterations, the strength (default 10; 0 leaves the mesh unchanged).
+    pub iterations: usize,
+    /// The shrinking step λ, in (0, 1) (default 0.5).
+    pub lambda: f64,
+    /// The inflating step μ, negative with `|μ| > λ` (default −0.53).
+    pub mu: f64,
+}
+
+impl Default for TaubinOptions {
+    fn default() -> Self {
+        Self { iterations: 10, lambda: 0.5, mu: -0.53 }
+    }
+}
+
+impl TaubinOptions {
+    /// Errors for steps outside `0 < λ < 1`, `μ < −λ`, `μ > −1`.
+    pub fn validate(&self) -> Result<()> {
+        if !(self.lambda > 0.0 && self.lambda < 1.0) {
+            return Err(Error::InvalidInput(format!("Taubin λ must be in (0, 1), got {}", self.lambda)));
+        }
+        if !(self.mu < -self.lambda && self.mu > -1.0) {
+            return Err(Error::InvalidInput(format!("Taubin μ must be in (−1, −λ) = (−1, {}), got {}", -self.lambda, self.mu)));
+        }
+        Ok(())
+    }
+}
+
+/// The neighbours used by the smoothing step of each vertex, as CSR.
+struct Umbrella {
+    offsets: Vec<usize>,
+    neighbours: Vec<usize>,
+}
+
+impl Umbrella {
+    fn new(faces: &[[usize; 3]], n: usize) -> Self {
+        let mut e: Vec<[usize; 2]> = faces.iter().flat_map(|t| (0..3).map(move |k| sorted_edge(t[k], t[(k + 1) % 3]))).collect();
+        e.sort_unstable();
+        let mut all = vec![Vec::new(); n];
+        let mut boundary = vec![Vec::new(); n];
+        for group in e.chunk_by(|a, b| a == b) {
+            let [a, b] = group[0];
+            all[a].push(b);
+            all[b].push(a);
+            if group.len() == 1 {
+                boundary[a].push(b);
+                boundary[b].push(a);
+            }
+        }
+        let mut offsets = vec![0];
+        let mut neighbours = Vec::new();
+        for i in 0..n {
+            match boundary[i].len() {
+                0 => neighbours.extend_from_slice(&all[i]),
+                2 => neighbours.extend_from_slice(&boundary[i]),
+                _ => {} // a corner of a non-manifold boundary: fixed
+            }
+            offsets.push(neighbours.len());
+        }
+        Self { offsets, neighbours }
+    }
+
+    /// Removes the neighbours of every pinned vertex, so it stays put.
+    fn pin(&mut self, pinned: &[bool]) {
+        let mut offsets = vec![0];
+        let mut neighbours = Vec::with_capacity(self.neighbours.len());
+        for i in 0..pinned.len() {
+            if !pinned[i] {
+                neighbours.extend_from_slice(&self.neighbours[self.offsets[i]..self.offsets[i + 1]]);
+            }
+            offsets.push(neighbours.len());
+        }
+        self.offsets = offsets;
+        self.neighbours = neighbours;
+    }
+
+    fn step(&self, from: &[Vec3], to: &mut [Vec3], factor: f64) {
+        to.par_iter_mut().enumerate().with_min_len(2048).for_each(|(i, out)| {
+            let nb = &self.neighbours[self.offsets[i]..self.offsets[i + 1]];
+            let v = from[i];
+            if nb.is_empty() {
+                *out = v;
+                return;
+            }
+            let mut m = [0.0; 3];
+            for &j in nb {
+                for k in 0..3 {
+                    m[k] += from[j][k];
+                }
+            }
+            let inv = 1.0 / nb.len() as f64;
+            for k in 0..3 {
+                out[k] = v[k] + factor * (m[k] * inv - v[k]);
+            }
+        });
+    }
+}
+
+/// `vertices` (#V) of the mesh `faces` (#T) after `options.iterations` λ|μ iterations;
+/// the vertices listed in `fixed` stay where they are (the fine-scale layer pins the control
+/// points, so a smoothed base still passes through the captured control positions).
+pub fn taubin_smoothing(vertices: &[Vec3], faces: &[[usize; 3]], fixed: &[usize], options: &TaubinOptions) -> Result<Vec<Vec3>> {
+    validate_faces(faces, vertices.len())?;
+    validate_points("vertex", vertices)?;
+    options.validate()?;
+    let mut umbrella = Umbrella::new(faces, vertices.len());
+    let mut pinned = vec![false; vertices.len()];
+    for &i in fixed {
+        if i >= vertices.len() {
+            return Err(Error::IndexOutOfRange { what: "fixed vertex", index: i, len: vertices.len() });
+        }
+        pinned[i] = true;
+    }
+    umbrella.pin(&pinned);
+    let mut a = vertices.to_vec();
+    let mut b = vec![[0.0; 3]; vertices.len()];
+    for _ in 0..options.iterations {
+        umbrella.step(&a, &mut b, options.lambda);
+        umbrella.step(&b, &mut a, options.mu);
+    }
+    Ok(a)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::loop_subdivision::LoopSubdivision;
+    use crate::mesh::tests::octahedron;
+
+    fn sphere(levels: usize) -> (Vec<Vec3>, Vec<[usize; 3]>) {
+        let m = octahedron();
+        let s = LoopSubdivision::new(m.faces(), m.n_vertices(), levels).unwrap();
+        let v = s.apply(m.vertices()).into_iter().map(|q| {
+            let l = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).sqrt();
+            [q[0] / l, q[1] / l, q[2] / l]
+        }).collect();
+        (v, s.fine_faces().to_vec())
+    }
+
+    fn volume(v: &[Vec3], f: &[[usize; 3]]) -> f64 {
+        f.iter().map(|t| {
+            let (a, b, c) = (v[t[0]], v[t[1]], v[t[2]]);
+            (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0]) + a[2] * (b[0] * c[1] - b[1] * c[0])) / 6.0
+        }).sum()
+    }
+
+    #[test]
+    fn removes_bumps_and_keeps_volume() {
+        let (v, f) = sphere(4);
+        // Smoothing is linear: smooth(bumpy) − smooth(sphere) is the filtered bump field.
+        let bump = |q: &Vec3| 0.03 * (20.0 * q[0]).sin() * (16.0 * q[1]).cos();
+        let bumpy: Vec<Vec3> = v.iter().map(|q| {
+            let r = 1.0 + bump(q);
+            [q[0] * r, q[1] * r, q[2] * r]
+        }).collect();
+        let opts = TaubinOptions { iterations: 20, ..Default::default() };
+        let (s, s0) = (taubin_smoothing(&bumpy, &f, &[], &opts).unwrap(), taubin_smoothing(&v, &f, &[], &opts).unwrap());
+        let rms = |x: &mut dyn Iterator<Item = f64>| {
+            let (s, c) = x.fold((0.0, 0.0), |(s, c), e| (s + e * e, c + 1.0));
+            (s / c).sqrt()
+        };
+        let left = rms(&mut s.iter().zip(&s0).map(|(a, b)| (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>().sqrt()));
+        let before = rms(&mut v.iter().map(|q| bump(q)));
+        assert!(left < 0.4 * before, "bump left {left} of {before} (RMS)");
+        // Volume-preserving: plain Laplacian smoothing (μ → 0) shrinks the sphere; Taubin not.
+        let (v0, vs) = (volume(&v, &f), volume(&s0, &f));
+        assert!((vs - v0).abs() < 0.02 * v0, "volume {vs} vs {v0}");
+    }
+
+    #[test]
+    fn planes_and_zero_iterations_are_fixed_points() {
+        let (v, f) = sphere(1);
+        let same = taubin_smoothing(&v, &f, &[], &TaubinOptions { iterations: 0, ..Default::default() }).unwrap();
+        assert_eq!(same, v);
+        // A flat grid with a boundary: interior and boundary vertices stay in the plane.
+        let n = 6;
+        let grid: Vec<Vec3> = (0..n * n).map(|i| [(i % n) as f64, (i / n) as f64, 0.3 * (i % n) as f64]).collect();
+        let mut faces = Vec::new();
+        for y in 0..n - 1 {
+            for x in 0..n - 1 {
+                let a = y * n + x;
+                faces.push([a, a + 1, a + n + 1]);
+                faces.push([a, a + n + 1, a + n]);
+            }
+        }
+        let s = taubin_smoothing(&grid, &faces, &[14], &TaubinOptions::default()).unwrap();
+        assert_eq!(s[14], grid[14]);
+        for q in &s {
+            assert!((q[2] - 0.3 * q[0]).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn bad_input_is_an_error() {
+        let (v, f) = sphere(0);
+        assert!(matches!(taubin_smoothing(&v, &f, &[6], &TaubinOptions::default()), Err(Error::IndexOutOfRange { .. })));
+        assert!(taubin_smoothing(&v, &f, &[], &TaubinOptions { lambda: 0.0, ..Default::default() }).is_err());
+        assert!(taubin_smoothing(&v, &f, &[], &TaubinOptions { mu: -0.4, ..Default::default() }).is_err());
+        let mut nan = v.clone();
+        nan[1][0] = f64::NAN;
+        assert!(matches!(taubin_smoothing(&nan, &f, &[], &TaubinOptions::default()), Err(Error::NonFinite { index: 1, .. })));
+    }
+}
