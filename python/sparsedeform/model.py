@@ -18,7 +18,9 @@ from .errors import FormatError, InputError
 from .formats import ExampleSet, _as_indices, atomic_write, load_controls, load_examples
 from .geometry import align_frames
 
-__all__ = ["Model", "METHODS", "DEFAULT_METHOD"]
+__all__ = ["Model", "METHODS", "DEFAULT_METHOD", "DETAIL_MODES"]
+
+from .details import DETAIL_MODES, DEFAULT_DETAIL_MODE, check_detail_mode, resolve_details  # noqa: E402
 
 #: Every method name `Model.fit` accepts: the paper's, its ablations and two baselines.
 METHODS: tuple[str, ...] = tuple(_core.METHODS)
@@ -58,6 +60,15 @@ class Model:
         translation_prior: float = 0.0,
         kcca_regularization: float = 1e-3,
         kcca_width: float = 2.0,
+        details=None,
+        detail_faces=None,
+        subdivisions: int = 1,
+        smoothing: int = 10,
+        smoothing_lambda: float = 0.5,
+        smoothing_mu: float = -0.53,
+        detail_kcca_regularization: float = 1e-3,
+        detail_kcca_width: float = 2.0,
+        max_ray_distance: float = 0.05,
     ) -> "Model":
         """Train a model.
 
@@ -82,7 +93,21 @@ class Model:
         reference : int
             The example that is the rest pose.
         align : bool
-            Rigidly align every example to the reference first (Kabsch over all vertices).
+            Rigidly align every example to the reference first (Kabsch over all vertices);
+            detail meshes get the same transform as their example.
+        details : None, "smooth", ExampleSet, path, (F, V', 3) array or list of (V', 3) arrays
+            The fine-scale layer (§5, §6.2): ``"smooth"`` takes the detail from the examples
+            themselves (the bones are then trained on the smoothed examples); otherwise one
+            high-res mesh per example, in its example's frame, of any topology (arrays need
+            ``detail_faces``). See :mod:`sparsedeform.details`.
+        subdivisions : int
+            Loop levels of the detailed mesh over the base, 0..2.
+        smoothing, smoothing_lambda, smoothing_mu
+            Taubin λ|μ iterations (the strength) and steps of the ``"smooth"`` source.
+        detail_kcca_regularization, detail_kcca_width
+            Kernel CCA options of the per-vertex displacement models.
+        max_ray_distance
+            Longest displacement ray, as a fraction of the example's largest bounding-box side.
         """
         ex = _as_example_set(examples, faces)
         idx = resolve_controls(ex, controls)
@@ -97,6 +122,29 @@ class Model:
                 raise InputError(f"{name} must be an integer >= {lo}, got {value!r}")
         if bones is not None and (not isinstance(bones, (int, np.integer)) or bones < 1):
             raise InputError(f"bones must be a positive integer, got {bones!r}")
+        source = resolve_details(details, ex.n_frames, detail_faces)
+        if source is not None:
+            if isinstance(subdivisions, bool) or not isinstance(subdivisions, (int, np.integer)) or not 0 <= subdivisions <= 2:
+                raise InputError(f"subdivisions must be an integer in 0..2, got {subdivisions!r}")
+            if isinstance(smoothing, bool) or not isinstance(smoothing, (int, np.integer)) or smoothing < 0:
+                raise InputError(f"smoothing must be a non-negative integer (Taubin iterations), got {smoothing!r}")
+            meshes_v = meshes_f = None
+            if source != "smooth":
+                transforms = align_frames(ex.vertices, reference)[1] if align else None
+                meshes_v = [np.ascontiguousarray(t.apply(v) if transforms else v, dtype=np.float64)
+                            for t, v in zip(transforms or [None] * len(source), source.vertices)]
+                meshes_f = source.faces
+            core = _core.Model.fit_detailed(
+                np.ascontiguousarray(vertices, dtype=np.float64),
+                np.ascontiguousarray(ex.faces, dtype=np.int64),
+                [int(i) for i in idx], int(reference), method, None if bones is None else int(bones),
+                int(kc), int(kp), float(beta), int(max_influences), int(refits), float(sigma_scale),
+                float(translation_prior), float(kcca_regularization), float(kcca_width),
+                meshes_v, meshes_f, int(subdivisions), int(smoothing), float(smoothing_lambda),
+                float(smoothing_mu), float(detail_kcca_regularization), float(detail_kcca_width),
+                float(max_ray_distance),
+            )
+            return cls(core)
         core = _core.Model.fit(
             np.ascontiguousarray(vertices, dtype=np.float64),
             np.ascontiguousarray(ex.faces, dtype=np.int64),
@@ -117,9 +165,22 @@ class Model:
         return cls(core)
 
     # ------------------------------------------------------------------ synthesis
-    def synthesize(self, controls) -> np.ndarray:
-        """Vertices for control positions: (K, 3) -> (V, 3), or a batch (F, K, 3) -> (F, V, 3)."""
+    def synthesize(self, controls, details: bool = False, mode: str = DEFAULT_DETAIL_MODE) -> np.ndarray:
+        """Vertices for control positions: (K, 3) -> (V, 3), or a batch (F, K, 3) -> (F, V, 3).
+
+        With ``details=True`` (a model trained with details) the detailed mesh instead:
+        (K, 3) -> (V', 3) or (F, K, 3) -> (F, V', 3), faces :attr:`detailed_faces`, with the
+        displacements of ``mode`` (one of :data:`DETAIL_MODES`, default ``predicted``).
+        """
         c = np.asarray(controls, dtype=np.float64)
+        if details:
+            self._require_details()
+            check_detail_mode(mode)
+            if c.ndim == 2:
+                return self._m.synthesize_detailed(np.ascontiguousarray(c), mode)[1]
+            if c.ndim == 3:
+                return self._m.synthesize_detailed_batch(np.ascontiguousarray(c), mode)
+            raise InputError(f"controls must have shape (K, 3) or (F, K, 3), got {c.shape}")
         if c.ndim == 2:
             return self._m.synthesize(np.ascontiguousarray(c))
         if c.ndim == 3:
@@ -129,6 +190,23 @@ class Model:
     def synthesize_timed(self, controls) -> tuple[np.ndarray, dict]:
         """One frame (K, 3) with the seconds spent in each stage."""
         return self._m.synthesize_timed(np.ascontiguousarray(controls, dtype=np.float64))
+
+    def synthesize_detailed(self, controls, mode: str = DEFAULT_DETAIL_MODE) -> tuple[np.ndarray, np.ndarray]:
+        """One frame (K, 3) -> (base (V, 3), detailed (V', 3))."""
+        self._require_details()
+        return self._m.synthesize_detailed(np.ascontiguousarray(controls, dtype=np.float64), check_detail_mode(mode))
+
+    def synthesize_detailed_timed(self, controls, mode: str = DEFAULT_DETAIL_MODE) -> tuple[np.ndarray, np.ndarray, dict]:
+        """One detailed frame with the seconds of every stage (the large-scale ones and
+        ``subdivide``, ``normals``, ``displace``)."""
+        self._require_details()
+        return self._m.synthesize_detailed_timed(np.ascontiguousarray(controls, dtype=np.float64),
+                                                 check_detail_mode(mode))
+
+    def _require_details(self) -> None:
+        if not self._m.has_details:
+            raise InputError("this model has no detail layer; train it with details=... "
+                             "(or --details on the command line)")
 
     # ------------------------------------------------------------------ files
     def to_bytes(self) -> bytes:
@@ -214,6 +292,30 @@ class Model:
     def bone_inputs(self) -> Optional[list[list[int]]]:
         """Each bone's control-point slots (its geometry-local set)."""
         return self._m.bone_inputs
+
+    @property
+    def has_details(self) -> bool:
+        """Whether the model has a fine-scale (detail) layer."""
+        return self._m.has_details
+
+    @property
+    def detail_levels(self) -> Optional[int]:
+        """Loop levels of the detailed mesh over the base, or None without details."""
+        info = self._m.detail_info
+        return None if info is None else int(info["levels"])
+
+    @property
+    def detailed_faces(self) -> Optional[np.ndarray]:
+        """(T', 3) triangles of the detailed mesh, or None without details."""
+        return self._m.detailed_faces
+
+    @property
+    def detail_info(self) -> Optional[dict]:
+        """The detail layer: ``levels``, ``detailed_vertices``, ``bytes_per_vertex``, ``source``
+        (``smooth`` or ``meshes``), ``smoothing``, ``direct`` (examples measured by direct
+        difference), ``rays`` and ``fallbacks`` (nearest-point fallbacks), ``cascaded``."""
+        info = self._m.detail_info
+        return None if info is None else dict(info)
 
     def __repr__(self) -> str:
         return (f"Model(method={self.method!r}, vertices={len(self.rest)}, bones={self.n_bones}, "

@@ -15,6 +15,8 @@ use sparsedeform::rigid_alignment::{rigid_alignment, AlignOptions};
 use sparsedeform::kcca::KccaOptions;
 use sparsedeform::model::{Method, Model as CoreModel, ModelOptions};
 use sparsedeform::{Error, TriMesh, Vec3};
+use sparsedeform::detail_layer::{DetailMesh, DetailMode, DetailOptions, DetailSource};
+use sparsedeform::taubin_smoothing::TaubinOptions;
 
 pyo3::import_exception!(sparsedeform.errors, InputError);
 pyo3::import_exception!(sparsedeform.errors, FormatError);
@@ -360,6 +362,157 @@ impl Model {
     fn bone_inputs(&self) -> Option<Vec<Vec<usize>>> {
         self.inner.bone_inputs().map(|b| b.into_iter().map(|s| s.to_vec()).collect())
     }
+
+    // ---- the fine-scale layer (§6.2): training with details and detailed synthesis ----
+
+    /// Trains with a detail layer; see `sparsedeform.Model.fit(details=...)`. `detail_vertices`
+    /// and `detail_faces` (one per example) for separate high-res meshes, or neither for the
+    /// smooth source (`smooth_iterations`, `smooth_lambda`, `smooth_mu`).
+    #[staticmethod]
+    #[pyo3(signature = (examples, faces, controls, reference, method, n_bones, kc, kp, beta, max_influences, refits, sigma_scale, translation_prior, kcca_regularization, kcca_width, detail_vertices, detail_faces, levels, smooth_iterations, smooth_lambda, smooth_mu, detail_kcca_regularization, detail_kcca_width, max_ray_distance))]
+    #[allow(clippy::too_many_arguments)]
+    fn fit_detailed(
+        py: Python<'_>,
+        examples: PyReadonlyArray3<f64>,
+        faces: PyReadonlyArray2<i64>,
+        controls: Vec<usize>,
+        reference: usize,
+        method: &str,
+        n_bones: Option<usize>,
+        kc: usize,
+        kp: usize,
+        beta: f64,
+        max_influences: usize,
+        refits: usize,
+        sigma_scale: f64,
+        translation_prior: f64,
+        kcca_regularization: f64,
+        kcca_width: f64,
+        detail_vertices: Option<Vec<PyReadonlyArray2<f64>>>,
+        detail_faces: Option<Vec<PyReadonlyArray2<i64>>>,
+        levels: usize,
+        smooth_iterations: usize,
+        smooth_lambda: f64,
+        smooth_mu: f64,
+        detail_kcca_regularization: f64,
+        detail_kcca_width: f64,
+        max_ray_distance: f64,
+    ) -> PyResult<Self> {
+        let ex = frames(&examples, "examples")?;
+        let f = triangles(&faces)?;
+        let options = ModelOptions {
+            method: Method::parse(method).map_err(to_py)?,
+            n_bones,
+            kc,
+            kp,
+            beta,
+            max_influences,
+            refits,
+            sigma_scale,
+            translation_prior,
+            kcca: KccaOptions { width_scale: kcca_width, regularization: kcca_regularization, components: None },
+        };
+        let meshes: Option<Vec<(Vec<Vec3>, Vec<[usize; 3]>)>> = match (detail_vertices, detail_faces) {
+            (Some(v), Some(t)) => {
+                if v.len() != t.len() {
+                    return Err(InputError::new_err(format!("{} detail vertex arrays but {} face arrays", v.len(), t.len())));
+                }
+                Some(v.iter().zip(&t).map(|(a, b)| Ok((points(a, "detail vertices")?, triangles(b)?))).collect::<PyResult<Vec<_>>>()?)
+            }
+            (None, None) => None,
+            _ => return Err(InputError::new_err("detail vertices and detail faces go together")),
+        };
+        let detail_options = DetailOptions {
+            levels,
+            kcca: KccaOptions { width_scale: detail_kcca_width, regularization: detail_kcca_regularization, components: None },
+            max_ray_distance,
+        };
+        let inner = py
+            .allow_threads(|| {
+                let source = match &meshes {
+                    Some(m) => DetailSource::Meshes(m.iter().map(|(v, t)| DetailMesh { vertices: v, faces: t }).collect()),
+                    None => DetailSource::Smooth(TaubinOptions { iterations: smooth_iterations, lambda: smooth_lambda, mu: smooth_mu }),
+                };
+                CoreModel::fit_detailed(&ex, &f, &controls, reference, &options, &source, &detail_options)
+            })
+            .map_err(to_py)?;
+        Ok(Self { inner })
+    }
+
+    /// One frame: controls (K, 3) -> (base (V, 3), detailed (V', 3)) with detail `mode`.
+    fn synthesize_detailed<'py>(&self, py: Python<'py>, controls: PyReadonlyArray2<f64>, mode: &str) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>)> {
+        let c = points(&controls, "controls")?;
+        let mode = DetailMode::parse(mode).map_err(to_py)?;
+        let (b, d) = py.allow_threads(|| self.inner.synthesize_detailed(&c, mode)).map_err(to_py)?;
+        Ok((points_out(py, &b), points_out(py, &d)))
+    }
+
+    /// A batch: controls (F, K, 3) -> detailed vertices (F, V', 3), the GIL released throughout.
+    fn synthesize_detailed_batch<'py>(&self, py: Python<'py>, controls: PyReadonlyArray3<f64>, mode: &str) -> PyResult<Bound<'py, PyArray3<f64>>> {
+        let c = frames(&controls, "controls")?;
+        let mode = DetailMode::parse(mode).map_err(to_py)?;
+        let out = py
+            .allow_threads(|| c.iter().map(|f| self.inner.synthesize_detailed(f, mode).map(|(_, d)| d)).collect::<Result<Vec<_>, Error>>())
+            .map_err(to_py)?;
+        let nv = self.inner.details().map_or(0, |d| d.n_detailed());
+        let flat: Vec<f64> = out.iter().flatten().flatten().copied().collect();
+        Ok(numpy::ndarray::Array3::from_shape_vec((out.len(), nv, 3), flat).expect("F×V'×3").into_pyarray(py))
+    }
+
+    /// One detailed frame with per-stage seconds: (base, detailed, {"rotations", "translations",
+    /// "skinning", "subdivide", "normals", "displace"}).
+    fn synthesize_detailed_timed<'py>(&self, py: Python<'py>, controls: PyReadonlyArray2<f64>, mode: &str) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, Bound<'py, PyDict>)> {
+        let c = points(&controls, "controls")?;
+        let mode = DetailMode::parse(mode).map_err(to_py)?;
+        let (b, d, t) = py.allow_threads(|| self.inner.synthesize_detailed_timed(&c, mode)).map_err(to_py)?;
+        let dict = PyDict::new(py);
+        dict.set_item("rotations", t.base.rotations)?;
+        dict.set_item("translations", t.base.translations)?;
+        dict.set_item("skinning", t.base.skinning)?;
+        dict.set_item("subdivide", t.detail.subdivide)?;
+        dict.set_item("normals", t.detail.normals)?;
+        dict.set_item("displace", t.detail.displace)?;
+        Ok((points_out(py, &b), points_out(py, &d), dict))
+    }
+
+    #[getter]
+    fn has_details(&self) -> bool {
+        self.inner.has_details()
+    }
+
+    /// Triangles of the detailed mesh (T', 3), or None.
+    #[getter]
+    fn detailed_faces<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyArray2<i64>>> {
+        self.inner.detailed_faces().map(|f| triangles_out(py, f))
+    }
+
+    /// The detail layer as a dict (levels, detailed_vertices, bytes_per_vertex, source,
+    /// smoothing, direct, rays, fallbacks, cascaded), or None.
+    #[getter]
+    fn detail_info<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyDict>>> {
+        let Some(d) = self.inner.details() else { return Ok(None) };
+        let out = PyDict::new(py);
+        out.set_item("levels", d.levels())?;
+        out.set_item("detailed_vertices", d.n_detailed())?;
+        out.set_item("bytes_per_vertex", d.bytes_per_vertex())?;
+        out.set_item("source", if d.smoothing().is_some() { "smooth" } else { "meshes" })?;
+        match d.smoothing() {
+            Some(t) => {
+                let s = PyDict::new(py);
+                s.set_item("iterations", t.iterations)?;
+                s.set_item("lambda", t.lambda)?;
+                s.set_item("mu", t.mu)?;
+                out.set_item("smoothing", s)?;
+            }
+            None => out.set_item("smoothing", py.None())?,
+        }
+        let st = d.stats();
+        out.set_item("direct", st.direct)?;
+        out.set_item("rays", st.rays)?;
+        out.set_item("fallbacks", st.fallbacks)?;
+        out.set_item("cascaded", d.has_cascaded())?;
+        Ok(Some(out))
+    }
 }
 
 #[pymodule]
@@ -374,5 +527,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Geodesic>()?;
     m.add_class::<Model>()?;
     m.add("METHODS", Method::ALL.iter().map(|m| m.name()).collect::<Vec<_>>())?;
+    m.add("DETAIL_MODES", DetailMode::ALL.iter().map(|m| m.name()).collect::<Vec<_>>())?;
     Ok(())
 }
