@@ -154,5 +154,10 @@ def test_normal_angles():
     m = trimesh.creation.icosphere(subdivisions=2)
     v, f = np.asarray(m.vertices), np.asarray(m.faces)
     assert np.allclose(normal_angles(v, v, f), 0.0, atol=1e-6)
-    assert np.allclose(normal_angles(v, -v, f[:, ::-1]), 0.0, atol=1e-6)
-    assert np.allclose(normal_angles(v, v, f[:, ::-1]), 180.0, atol=1e-6)
+    assert np.allclose(normal_angles(v, 3.0 * v, f), 0.0, atol=1e-6)
+    # Turned by θ about z, a normal n moves by arccos(cos θ + (1 − cos θ) n_z²).
+    t = np.radians(30.0)
+    r = np.array([[np.cos(t), -np.sin(t), 0.0], [np.sin(t), np.cos(t), 0.0], [0.0, 0.0, 1.0]])
+    n = sd.vertex_normals(v, f)
+    want = np.degrees(np.arccos(np.clip(np.cos(t) + (1 - np.cos(t)) * n[:, 2] ** 2, -1, 1)))
+    np.testing.assert_allclose(normal_angles(v, v @ r.T, f), want, atol=1e-4)
