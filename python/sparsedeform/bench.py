@@ -3,7 +3,10 @@
 The paper reports per-frame synthesis times of its hand (about 50K vertices) split into the
 bone rotations (regression), the Poisson translation solve and the skinning. :func:`run_bench`
 measures the same stages with :meth:`Model.synthesize_timed`, optionally after Loop
-subdivision of the examples to reach that scale.
+subdivision of the examples to reach that scale (``upsample``). With ``details`` it trains the
+fine-scale layer too and times the detailed frame (:meth:`Model.synthesize_detailed_timed`):
+the stages ``subdivide``, ``normals`` and ``displace`` join the three above in ``synth_ms``
+and in its ``total``.
 """
 
 from __future__ import annotations
@@ -25,6 +28,8 @@ __all__ = ["run_bench", "subdivided_examples", "interpolated_poses", "machine_in
 
 #: The stages every benchmark reports (``synth_ms`` also has ``total``, their per-frame sum).
 STAGES = ("rotations", "translations", "skinning")
+#: The further stages of a detailed benchmark (Eq. 4).
+DETAIL_STAGES = ("subdivide", "normals", "displace")
 
 
 def subdivided_examples(examples: ExampleSet, levels: int) -> ExampleSet:
@@ -75,7 +80,8 @@ def machine_info() -> dict:
 
 
 def run_bench(examples, controls=None, *, method: Optional[str] = None, bones: Optional[int] = None,
-              subdivisions: int = 0, frames: int = 50, **fit_options) -> dict:
+              upsample: int = 0, frames: int = 50, details=None, subdivisions: int = 1,
+              detail_mode: str = "predicted", **fit_options) -> dict:
     """Train once and time the synthesis of ``frames`` novel poses.
 
     Parameters
@@ -86,8 +92,15 @@ def run_bench(examples, controls=None, *, method: Optional[str] = None, bones: O
         Control vertex indices or a control-point file; default: the example set's.
     method, bones, **fit_options
         Passed to :meth:`Model.fit`.
+    upsample : int
+        Loop-subdivide every example this many times first (0..4), to reach a larger scale.
+    details : None, "smooth" or high-res meshes
+        Train and time the fine-scale layer too (see :meth:`Model.fit`); high-res meshes are
+        not upsampled, so use them with ``upsample=0``.
     subdivisions : int
-        Loop-subdivide every example this many times first (0..4).
+        Loop levels of the detailed mesh over the (upsampled) base, 0..2 (with ``details``).
+    detail_mode : str
+        The detail mode timed (default ``predicted``).
     frames : int
         Poses to time: the examples' control positions after rigid alignment to frame 0,
         interpolated between consecutive examples (:func:`interpolated_poses`).
@@ -96,43 +109,68 @@ def run_bench(examples, controls=None, *, method: Optional[str] = None, bones: O
     -------
     dict
         ``method``, ``examples`` (source), ``vertices``, ``triangles``, ``controls``, ``bones``,
-        ``subdivisions``, ``frames``, ``train_seconds``, ``synth_ms`` ({stage: median ms} for
+        ``upsample``, ``frames``, ``train_seconds``, ``synth_ms`` ({stage: median ms} for
         rotations, translations, skinning and ``total``, the median of the per-frame sum),
         ``synth_wall_ms`` (median wall-clock ms of a whole call), ``options``, and the
-        :func:`machine_info` fields.
+        :func:`machine_info` fields. With ``details`` also ``details`` (the source),
+        ``subdivisions``, ``detail_mode``, ``detailed_vertices``, ``bytes_per_detailed_vertex``,
+        ``model_bytes``, ``base_train_seconds`` (the same model without details, trained
+        separately), ``detail_train_seconds`` (the difference), ``ray_fallbacks``, and the
+        detail stages in ``synth_ms``.
     """
     ex = examples if isinstance(examples, ExampleSet) else load_examples(examples)
     if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
         raise InputError(f"frames must be a positive integer, got {frames!r}")
-    if isinstance(subdivisions, bool) or not isinstance(subdivisions, (int, np.integer)) or not 0 <= subdivisions <= 4:
-        raise InputError(f"subdivisions must be an integer in 0..4, got {subdivisions!r}")
+    if isinstance(upsample, bool) or not isinstance(upsample, (int, np.integer)) or not 0 <= upsample <= 4:
+        raise InputError(f"upsample must be an integer in 0..4, got {upsample!r}")
+    if details is not None:
+        from .details import check_detail_mode
+
+        check_detail_mode(detail_mode)
+        if not (isinstance(details, str) and details == "smooth") and upsample:
+            raise InputError("high-res detail meshes cannot be combined with upsample (they would no longer "
+                             "match the upsampled examples); use details='smooth' or upsample=0")
     if ex.n_frames < 2:
         raise InputError(f"{ex.source}: the benchmark interpolates between examples and needs at least 2, "
                          f"got {ex.n_frames}")
     idx = resolve_controls(ex, controls)
     method = DEFAULT_METHOD if method is None else method
 
-    ex = subdivided_examples(ex, int(subdivisions))
-    aligned, _ = align_frames(ex.vertices, 0)
+    ex = subdivided_examples(ex, int(upsample))
+    aligned, transforms = align_frames(ex.vertices, 0)
     train_set = ExampleSet(aligned, ex.faces)
+    detail_fit = {}
+    if details is not None:
+        from .details import resolve_details
+
+        source = resolve_details(details, ex.n_frames)
+        if source != "smooth":
+            source.vertices = [t.apply(v) for t, v in zip(transforms, source.vertices)]
+        detail_fit = {"details": source, "subdivisions": subdivisions}
     t0 = time.perf_counter()
-    model = Model.fit(train_set, controls=idx, method=method, bones=bones, align=False, **fit_options)
+    model = Model.fit(train_set, controls=idx, method=method, bones=bones, align=False, **detail_fit, **fit_options)
     train_seconds = time.perf_counter() - t0
 
     poses = interpolated_poses(aligned[:, idx], int(frames))
-    model.synthesize_timed(poses[0])  # warm-up: first-touch allocations, caches
+    if details is None:
+        def timed(p):
+            return model.synthesize_timed(p)[1]
+    else:
+        def timed(p):
+            return model.synthesize_detailed_timed(p, detail_mode)[2]
+    timed(poses[0])  # warm-up: first-touch allocations, caches
     stages: dict[str, list[float]] = {}
     walls = []
     for p in poses:
         t1 = time.perf_counter()
-        _, seconds = model.synthesize_timed(p)
+        seconds = timed(p)
         walls.append(time.perf_counter() - t1)
         for name, s in seconds.items():
             stages.setdefault(name, []).append(float(s))
     totals = np.sum([stages[name] for name in stages], axis=0)
     synth_ms = {name: 1e3 * float(np.median(stages[name])) for name in stages}
     synth_ms["total"] = 1e3 * float(np.median(totals))
-    return {
+    result = {
         "method": model.method,
         "examples": ex.source,
         "n_examples": ex.n_frames,
@@ -140,7 +178,7 @@ def run_bench(examples, controls=None, *, method: Optional[str] = None, bones: O
         "triangles": ex.n_faces,
         "controls": int(len(idx)),
         "bones": model.n_bones,
-        "subdivisions": int(subdivisions),
+        "upsample": int(upsample),
         "frames": int(frames),
         "train_seconds": train_seconds,
         "synth_ms": synth_ms,
@@ -148,3 +186,22 @@ def run_bench(examples, controls=None, *, method: Optional[str] = None, bones: O
         "options": dict(model.options, beta=model.beta),
         **machine_info(),
     }
+    if details is not None:
+        info = model.detail_info
+        t0 = time.perf_counter()
+        Model.fit(train_set, controls=idx, method=method, bones=bones, align=False, **fit_options)
+        base_seconds = time.perf_counter() - t0
+        model_bytes = len(model.to_bytes())
+        result.update({
+            "details": "smooth" if isinstance(details, str) and details == "smooth" else str(getattr(source, "source", "meshes")),
+            "subdivisions": int(info["levels"]),
+            "detail_mode": detail_mode,
+            "detailed_vertices": int(info["detailed_vertices"]),
+            "bytes_per_detailed_vertex": int(info["bytes_per_vertex"]),
+            "model_bytes": model_bytes,
+            "base_train_seconds": base_seconds,
+            "detail_train_seconds": train_seconds - base_seconds,
+            "ray_fallbacks": int(info["fallbacks"]),
+            "rays": int(info["rays"]),
+        })
+    return result

@@ -68,6 +68,7 @@ def _parser() -> argparse.ArgumentParser:
     train.add_argument("--max-influences", type=int, default=4, help="skinning influences per vertex, 1..8 (default: %(default)s)")
     train.add_argument("--no-align", action="store_true",
                        help="train on the examples as they are (already registered), without rigid alignment to frame 0")
+    _add_detail_options(train)
     train.add_argument("-o", "--output", required=True, help="model file to write (e.g. hand.model)")
     train.set_defaults(run=_train)
 
@@ -76,6 +77,11 @@ def _parser() -> argparse.ArgumentParser:
     synth.add_argument("track", help="control-point track (.npz or .csv), in the model's rest frame")
     synth.add_argument("-o", "--output", required=True,
                        help="OUT.npz (all frames), or OUT.obj/.ply (one frame; several: OUT_0000.obj, ...)")
+    synth.add_argument("--detail-mode", metavar="MODE",
+                       help="for a model trained with details: predicted (default), static, cascaded or none "
+                            "(the detail layer is part of the model, so --details and --subdivisions are train options)")
+    synth.add_argument("--no-details", action="store_true",
+                       help="write the low-res base even when the model has details (the fast preview)")
     synth.set_defaults(run=_synth)
 
     cv = sub.add_parser("crossval", help="leave-one-out or held-out-frame evaluation (Table 2 error)")
@@ -87,13 +93,16 @@ def _parser() -> argparse.ArgumentParser:
     cv.add_argument("--out", required=True, metavar="PRED.npz",
                     help="predictions: frames, vertices (in the input's own frame), faces")
     cv.add_argument("--json", required=True, metavar="REPORT.json", help="the report")
+    _add_detail_options(cv, mode=True)
     cv.set_defaults(run=_crossval)
 
     bench = sub.add_parser("bench", help="time training and the synthesis stages on novel poses")
     bench.add_argument("examples", help="example set (.npz, mesh folder or mesh file)")
     _add_fit_options(bench, beta=False)
-    bench.add_argument("--subdivisions", type=int, default=0,
-                       help="Loop-subdivide every example this many times first, 0..4 (default: %(default)s)")
+    bench.add_argument("--upsample", type=int, default=0,
+                       help="Loop-subdivide every example this many times first, to reach a larger scale, 0..4 "
+                            "(default: %(default)s)")
+    _add_detail_options(bench, mode=True)
     bench.add_argument("--frames", type=int, default=50, help="novel poses to time (default: %(default)s)")
     bench.add_argument("--json", required=True, metavar="OUT.json", help="the benchmark report")
     bench.set_defaults(run=_bench)
@@ -144,6 +153,39 @@ def _add_fit_options(p: argparse.ArgumentParser, *, all_methods: bool = False, b
                        help="weight of the control term of the Poisson solve (default: %(default)s)")
 
 
+def _add_detail_options(p: argparse.ArgumentParser, *, mode: bool = False) -> None:
+    """The fine-scale layer's options (§5, §6.2)."""
+    p.add_argument("--details", metavar="PATH|smooth",
+                   help="train the detail layer: high-res example meshes (one per example, e.g. hand/details.npz) "
+                        "or 'smooth' (the detail the examples carry themselves, over Taubin-smoothed bases)")
+    p.add_argument("--subdivisions", type=int, default=1,
+                   help="Loop levels of the detailed mesh over the base, 0..2 (default: %(default)s)")
+    p.add_argument("--smoothing", type=int, default=10,
+                   help="Taubin iterations of --details smooth, the smoothing strength (default: %(default)s)")
+    if mode:
+        p.add_argument("--detail-mode", default="predicted",
+                       help="predicted (the paper), static (reference-pose map), cascaded (from the predicted bones) "
+                            "or none (default: %(default)s)")
+
+
+def _detail_fit(args: argparse.Namespace) -> dict:
+    """Model.fit keywords for the detail options (empty without --details)."""
+    if args.details is None:
+        return {}
+    if not 0 <= args.subdivisions <= 2:
+        raise InputError(f"--subdivisions must be in 0..2, got {args.subdivisions}")
+    if args.smoothing < 0:
+        raise InputError(f"--smoothing must be at least 0, got {args.smoothing}")
+    if getattr(args, "detail_mode", None) is not None:
+        from .details import check_detail_mode
+
+        check_detail_mode(args.detail_mode)
+    details = "smooth" if args.details == "smooth" else args.details
+    if details != "smooth" and not Path(details).exists():
+        raise InputError(f"--details {details}: no such file or folder (give a high-res example set or 'smooth')")
+    return {"details": details, "subdivisions": args.subdivisions, "smoothing": args.smoothing}
+
+
 def _load_examples_and_controls(args: argparse.Namespace):
     from .formats import load_controls, load_examples
 
@@ -183,18 +225,30 @@ def _train(args: argparse.Namespace) -> None:
 
     out = _check_output(args.output, "-o")
     ex, idx = _load_examples_and_controls(args)
+    detail = _detail_fit(args)
     t0 = time.perf_counter()
     model = Model.fit(ex, controls=idx, method=args.method, bones=args.bones, kc=args.kc, kp=args.kp,
-                      beta=args.beta, max_influences=args.max_influences, align=not args.no_align)
+                      beta=args.beta, max_influences=args.max_influences, align=not args.no_align, **detail)
     seconds = time.perf_counter() - t0
     model.save(out)
     print(f"trained {model.method} on {ex.n_frames} examples in {seconds:.2f} s: {ex.n_vertices} vertices, "
           f"{model.n_bones} bones, {len(idx)} controls")
+    if model.has_details:
+        print(_detail_summary(model.detail_info))
     lbs = model.lbs_errors
     if lbs is not None and len(lbs) > 1:
         print(f"LBS fitting error (Table 2 units, {len(lbs) - 1} non-reference examples): "
               f"mean {float(lbs[1:].mean()):.5f}, max {float(lbs[1:].max()):.5f}")
     print(f"model written to {out}")
+
+
+def _detail_summary(info: dict) -> str:
+    source = "smooth" if info["source"] == "smooth" else "high-res meshes"
+    how = f"{info['direct']} examples by direct difference"
+    if info["rays"]:
+        how += f", {info['rays']} rays ({info['fallbacks']} nearest-point fallbacks)"
+    return (f"details ({source}): {info['levels']} Loop level(s), {info['detailed_vertices']} detailed vertices, "
+            f"{info['bytes_per_vertex']} bytes per detailed vertex; {how}")
 
 
 def _synth(args: argparse.Namespace) -> None:
@@ -204,11 +258,22 @@ def _synth(args: argparse.Namespace) -> None:
 
     out = check_frames_path(args.output)
     model = Model.load(args.model)
+    detailed = model.has_details and not args.no_details
+    if args.detail_mode is not None:
+        from .details import check_detail_mode
+
+        check_detail_mode(args.detail_mode)
+        if not model.has_details:
+            raise InputError(f"--detail-mode: {args.model} has no detail layer (train it with --details)")
+        if args.no_details:
+            raise InputError("--detail-mode and --no-details contradict each other")
     track = load_track(args.track)
     t0 = time.perf_counter()
-    vertices = synthesize_track(model, track, source=str(args.track))
+    vertices = synthesize_track(model, track, source=str(args.track), details=detailed,
+                                mode=args.detail_mode or "predicted")
+    faces = model.detailed_faces if detailed else model.faces
     seconds = time.perf_counter() - t0
-    written = save_frames(out, vertices, model.faces)
+    written = save_frames(out, vertices, faces)
     where = str(written[0]) if len(written) == 1 else f"{written[0]} .. {written[-1].name}"
     print(f"{track.n_frames} frames synthesised in {seconds:.2f} s "
           f"({1e3 * seconds / track.n_frames:.2f} ms per frame), written to {where}")
@@ -279,8 +344,15 @@ def _crossval(args: argparse.Namespace) -> None:
     fit = {"beta": args.beta}
     if args.bones is not None:
         fit["bones"] = args.bones
+    detail = _detail_fit(args)
     results = []
     for m in methods:
+        if detail:
+            from .detail_evaluation import crossval_details
+
+            results.append(crossval_details(ex, idx, method=m, mode=args.detail_mode, train_frames=train_frames,
+                                            progress=_progress(m), **fit, **detail))
+            continue
         results.append(crossval(ex, idx, method=m, train_frames=train_frames, progress=_progress(m), **fit))
     pred = next((r for r in results if r.method == DEFAULT_METHOD), results[0])
     header = {"examples": str(args.examples), "vertices": ex.n_vertices, "controls": int(len(idx))}
@@ -290,7 +362,7 @@ def _crossval(args: argparse.Namespace) -> None:
     else:
         report = {**results[0].report(), **header}
     existed = pred_path.exists()
-    save_mesh_sequence(pred_path, pred.vertices, ex.faces, frames=pred.frames.astype(np.int64))
+    save_mesh_sequence(pred_path, pred.vertices, getattr(pred, "faces", ex.faces), frames=pred.frames.astype(np.int64))
     try:
         write_json(json_path, report)
     except BaseException:
@@ -301,9 +373,21 @@ def _crossval(args: argparse.Namespace) -> None:
     for r in results:
         print(f"{r.method:<16} {r.mean_rms:9.5f} {float(np.max(r.rms)):9.5f} "
               f"{float(np.mean(r.train_seconds)):8.2f} {float(np.median(r.synth_ms)):9.2f}")
+    if detail:
+        _print_detail_modes(results)
     kind = "leave-one-out" if train_frames is None else f"trained on frames {','.join(map(str, sorted(train_frames)))}"
     print(f"{kind}: {len(pred.frames)} frames predicted; predictions ({pred.method}) written to {pred_path}, "
           f"report to {json_path}")
+
+
+def _print_detail_modes(results) -> None:
+    r0 = results[0]
+    print(f"detailed meshes ({r0.vertices.shape[1]} vertices, compared at {r0.compared_vertices}): "
+          f"RMS and mean normal angle (degrees) against the truth, by detail mode")
+    print(f"{'method':<16} {'mode':<10} {'mean RMS':>9} {'angle':>7}")
+    for r in results:
+        for mode, e in r.modes.items():
+            print(f"{r.method:<16} {mode:<10} {float(np.mean(e['rms'])):9.5f} {float(np.mean(e['normal_angle'])):7.3f}")
 
 
 def _bench(args: argparse.Namespace) -> None:
@@ -313,11 +397,14 @@ def _bench(args: argparse.Namespace) -> None:
     out = _check_output(args.json, "--json", (".json",))
     if args.frames < 1:
         raise InputError(f"--frames must be at least 1, got {args.frames}")
-    if not 0 <= args.subdivisions <= 4:
-        raise InputError(f"--subdivisions must be in 0..4, got {args.subdivisions}")
+    if not 0 <= args.upsample <= 4:
+        raise InputError(f"--upsample must be in 0..4, got {args.upsample}")
+    detail = _detail_fit(args)
     ex, idx = _load_examples_and_controls(args)
-    result = run_bench(ex, idx, method=args.method, bones=args.bones, subdivisions=args.subdivisions,
-                       frames=args.frames)
+    if detail:
+        detail["detail_mode"] = args.detail_mode
+    result = run_bench(ex, idx, method=args.method, bones=args.bones, upsample=args.upsample,
+                       frames=args.frames, **detail)
     result["examples"] = str(args.examples)
     write_json(out, result)
     ms = result["synth_ms"]
@@ -325,6 +412,10 @@ def _bench(args: argparse.Namespace) -> None:
     print(f"{result['method']}: {result['vertices']} vertices, {result['bones']} bones; training "
           f"{result['train_seconds']:.2f} s; synthesis {ms['total']:.2f} ms per frame ({stages}) "
           f"over {result['frames']} novel poses on {result['cpu_count']} CPUs")
+    if detail:
+        print(f"details ({result['details']}, mode {result['detail_mode']}): {result['detailed_vertices']} detailed "
+              f"vertices, {result['bytes_per_detailed_vertex']} bytes per detailed vertex, detail training "
+              f"{result['detail_train_seconds']:.2f} s")
     print(f"written to {out}")
 
 

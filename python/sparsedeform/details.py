@@ -99,14 +99,18 @@ def normal_angles(predicted, truth, faces) -> np.ndarray:
     Normals are angle-weighted (:func:`sparsedeform.vertex_normals`); a vertex with a zero
     normal in either mesh counts as 90°.
     """
-    f = np.ascontiguousarray(faces, dtype=np.int64)
-    a = _core.vertex_normals(np.ascontiguousarray(predicted, dtype=np.float64), f, "angle")
-    b = _core.vertex_normals(np.ascontiguousarray(truth, dtype=np.float64), f, "angle")
+    a, b = _core_normals(predicted, faces), _core_normals(truth, faces)
     # atan2 of |a × b| and a·b: accurate near 0° and 180°, unlike arccos.
     angles = np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.einsum("ij,ij->i", a, b)))
     degenerate = (np.einsum("ij,ij->i", a, a) == 0) | (np.einsum("ij,ij->i", b, b) == 0)
     angles[degenerate] = 90.0
     return angles
+
+
+def _core_normals(vertices, faces) -> np.ndarray:
+    """Angle-weighted unit vertex normals (V, 3)."""
+    return _core.vertex_normals(np.ascontiguousarray(vertices, dtype=np.float64),
+                                np.ascontiguousarray(faces, dtype=np.int64), "angle")
 
 
 def mean_normal_angle(predicted, truth, faces, vertices: Optional[np.ndarray] = None) -> float:

@@ -26,7 +26,8 @@ FRAME_EXTENSIONS = (".npz", ".obj", ".ply")
 PathLike = Union[str, "os.PathLike[str]"]
 
 
-def synthesize_track(model, track: Track, source: str = "track") -> np.ndarray:
+def synthesize_track(model, track: Track, source: str = "track", *, details: bool = False,
+                     mode: str = "predicted") -> np.ndarray:
     """Synthesise every frame of ``track`` with ``model``.
 
     Parameters
@@ -37,10 +38,13 @@ def synthesize_track(model, track: Track, source: str = "track") -> np.ndarray:
         (F, K, 3) positions in the model's rest frame; every point visible in every frame.
     source : str
         Where the track came from, for error messages.
+    details, mode
+        With ``details=True`` (a model trained with details) the detailed meshes of ``mode``
+        (see :meth:`Model.synthesize`), on :attr:`Model.detailed_faces`.
 
     Returns
     -------
-    (F, V, 3) float64 vertices.
+    (F, V, 3) float64 vertices ((F, V', 3) detailed).
 
     Raises
     ------
@@ -59,7 +63,7 @@ def synthesize_track(model, track: Track, source: str = "track") -> np.ndarray:
             f"{source}: control points are missing (not visible) in {hidden.size} of {track.n_frames} "
             f"frames ({shown}); synth needs every point in every frame; filling gaps of a capture "
             f"comes with `sparsedeform animate --mode capture`")
-    return model.synthesize(track.positions)
+    return model.synthesize(track.positions, details=details, mode=mode) if details else model.synthesize(track.positions)
 
 
 def check_frames_path(path: PathLike) -> Path:

@@ -1,0 +1,206 @@
+"""Cross-validation of the fine-scale layer: RMS and normal-angle error of detailed predictions.
+
+What is compared with what:
+
+- ``details="smooth"``: the truth is the original (unsmoothed) held-out example. The detailed
+  prediction has ``4^L`` times the triangles; Loop subdivision keeps the coarse vertices first,
+  so its first ``V`` vertices correspond to the example's vertices, and both measures are taken
+  there: the RMS vertex distance (Table 2 units) and the angle between the prediction's vertex
+  normal (on the detailed mesh) and the truth's (on the original mesh). With ``L = 0`` this is
+  every vertex of one topology.
+- separate high-res meshes (the demo hand's ``details.npz``): the truth is the held-out
+  example's high-res mesh, which must have the detailed mesh's topology (e.g. one Loop level
+  of the low-res one, with ``subdivisions`` matching); every vertex is compared.
+
+Every mode of :data:`~sparsedeform.details.DETAIL_MODES` is measured from the same trained
+models (``cascaded`` only for bone methods), so one run gives the whole comparison table.
+The low-res (``base``) RMS against the low-res truth (the original examples) is reported too.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Optional, Sequence
+
+import numpy as np
+
+from .details import DEFAULT_DETAIL_MODE, DETAIL_MODES, _core_normals, check_detail_mode, resolve_details
+from .errors import InputError
+from .formats import ExampleSet
+from .geometry import align_frames, rms_error
+from .model import DEFAULT_METHOD, Model, resolve_controls
+
+__all__ = ["DetailCrossvalResult", "crossval_details"]
+
+
+@dataclass
+class DetailCrossvalResult:
+    """Predictions and errors of one detailed evaluation run.
+
+    frames          : held-out frames (H,)
+    vertices        : detailed predictions of ``mode`` in the input's own frame (H, V', 3)
+    faces           : the detailed mesh's triangles (T', 3)
+    base_rms        : Table 2 error of the base against the low-res truth (H,)
+    modes           : {mode: {"rms": (H,), "normal_angle": (H,) mean degrees}}
+    """
+
+    method: str
+    mode: str
+    frames: np.ndarray
+    vertices: np.ndarray
+    faces: np.ndarray
+    base_rms: np.ndarray
+    modes: dict
+    compared_vertices: int
+    detail_info: dict = field(default_factory=dict)
+    train_seconds: list[float] = field(default_factory=list)
+    synth_ms: list[float] = field(default_factory=list)
+    n_bones: int = 0
+    options: dict = field(default_factory=dict)
+
+    @property
+    def rms(self) -> np.ndarray:
+        return self.modes[self.mode]["rms"]
+
+    @property
+    def mean_rms(self) -> float:
+        return float(np.mean(self.rms))
+
+    @property
+    def mean_normal_angle(self) -> float:
+        return float(np.mean(self.modes[self.mode]["normal_angle"]))
+
+    def report(self) -> dict:
+        """The JSON report: the chosen mode's errors, every mode's, and the base's."""
+        return {
+            "method": self.method,
+            "detail_mode": self.mode,
+            "frames": [int(f) for f in self.frames],
+            "rms": [float(e) for e in self.rms],
+            "mean_rms": self.mean_rms,
+            "mean_normal_angle": self.mean_normal_angle,
+            "base_rms": [float(e) for e in self.base_rms],
+            "mean_base_rms": float(np.mean(self.base_rms)),
+            "details": {
+                "compared_vertices": self.compared_vertices,
+                "detailed_vertices": int(self.vertices.shape[1]),
+                **self.detail_info,
+                "modes": {m: {"mean_rms": float(np.mean(v["rms"])), "mean_normal_angle": float(np.mean(v["normal_angle"])),
+                              "rms": [float(e) for e in v["rms"]], "normal_angle": [float(e) for e in v["normal_angle"]]}
+                          for m, v in self.modes.items()},
+            },
+            "bones": self.n_bones,
+            "train_seconds": {"mean": float(np.mean(self.train_seconds)), "total": float(np.sum(self.train_seconds)),
+                              "folds": len(self.train_seconds)},
+            "synth_ms": {"median": float(np.median(self.synth_ms)), "mean": float(np.mean(self.synth_ms))},
+            "options": self.options,
+        }
+
+
+def crossval_details(examples: ExampleSet, controls=None, *, details, detail_faces=None,
+                     method: Optional[str] = None, mode: str = DEFAULT_DETAIL_MODE,
+                     train_frames: Optional[Sequence[int]] = None, progress=None,
+                     **fit_options) -> DetailCrossvalResult:
+    """Leave-one-out (or held-out frames) evaluation of a model with details.
+
+    ``details`` is ``"smooth"`` or one high-res mesh per example (see
+    :func:`~sparsedeform.details.resolve_details`); ``mode`` picks the detailed predictions
+    returned (all modes are measured). Frames are rigidly aligned to frame 0 as in
+    :func:`~sparsedeform.evaluation.crossval`; a detail mesh gets its example's transform.
+    ``fit_options`` go to :meth:`Model.fit` (``subdivisions``, ``smoothing``, ``bones``, ...).
+    """
+    ex = examples
+    check_detail_mode(mode)
+    if ex.n_frames < 2:
+        raise InputError(f"{ex.source}: evaluation needs at least 2 frames, got {ex.n_frames}")
+    source = resolve_details(details, ex.n_frames, detail_faces)
+    if source is None:
+        raise InputError("crossval_details needs details ('smooth' or high-res meshes)")
+    idx = resolve_controls(ex, controls)
+    aligned, transforms = align_frames(ex.vertices, 0)
+    method = DEFAULT_METHOD if method is None else method
+    high = None
+    if source != "smooth":
+        high = [t.apply(v) for t, v in zip(transforms, source.vertices)]
+    if train_frames is None:
+        folds = [([f for f in range(ex.n_frames) if f != h], [h]) for h in range(ex.n_frames)]
+    else:
+        train = sorted({int(f) for f in train_frames})
+        bad = [f for f in train if not 0 <= f < ex.n_frames]
+        if bad:
+            raise InputError(f"train frame {bad[0]} is out of range (there are {ex.n_frames} frames)")
+        held = [f for f in range(ex.n_frames) if f not in set(train)]
+        if not held:
+            raise InputError("every frame is a training frame: nothing is left to predict")
+        folds = [(train, held)]
+    reference = aligned[0]
+    frames, preds, base_rms, train_s, synth_ms = [], [], [], [], []
+    per_mode: dict[str, dict[str, list]] = {}
+    model = None
+    compared = 0
+    for k, (train, held) in enumerate(folds):
+        t0 = time.perf_counter()
+        train_set = ExampleSet(aligned[train], ex.faces)
+        if high is None:
+            d = "smooth"
+            model = Model.fit(train_set, controls=idx, method=method, align=False, details=d, **fit_options)
+        else:
+            d = [high[f] for f in train]
+            model = Model.fit(train_set, controls=idx, method=method, align=False, details=d,
+                              detail_faces=[source.faces[f] for f in train], **fit_options)
+        train_s.append(time.perf_counter() - t0)
+        faces_d = model.detailed_faces
+        modes = [m for m in DETAIL_MODES if m != "cascaded" or model.detail_info["cascaded"]]
+        if mode not in modes:
+            raise InputError(f"detail mode {mode!r} needs a bone method; {method} has no bones")
+        for h in held:
+            c = aligned[h][idx]
+            if high is None:
+                truth, truth_faces, n_cmp = aligned[h], ex.faces, ex.n_vertices
+            else:
+                truth, truth_faces = high[h], source.faces[h]
+                if truth.shape[0] != model.detail_info["detailed_vertices"] or not np.array_equal(truth_faces, faces_d):
+                    raise InputError(
+                        f"{source.source}: detail mesh {h} does not have the detailed mesh's topology "
+                        f"({truth.shape[0]} vertices vs {model.detail_info['detailed_vertices']}); crossval compares "
+                        f"vertex by vertex, so the high-res truth must be the base Loop-subdivided "
+                        f"{model.detail_levels} times (set subdivisions to match)")
+                n_cmp = truth.shape[0]
+            compared = n_cmp
+            for m in modes:
+                t1 = time.perf_counter()
+                base, p = model.synthesize_detailed(c, m)
+                if m == mode:
+                    synth_ms.append(1e3 * (time.perf_counter() - t1))
+                    preds.append(transforms[h].inverse().apply(p))
+                    base_rms.append(rms_error(base, aligned[h], reference))
+                # Angles: the prediction's normals on its own (detailed) mesh, the truth's on its own.
+                pn = _core_normals(p, faces_d)[:n_cmp]
+                tn = _core_normals(truth, truth_faces)[:n_cmp]
+                ang = np.degrees(np.arctan2(np.linalg.norm(np.cross(pn, tn), axis=1), np.einsum("ij,ij->i", pn, tn)))
+                e = per_mode.setdefault(m, {"rms": [], "normal_angle": []})
+                e["rms"].append(rms_error(p[:n_cmp], truth[:n_cmp], reference))
+                e["normal_angle"].append(float(np.mean(ang)))
+            frames.append(h)
+        if progress is not None:
+            progress(k + 1, len(folds))
+    order = np.argsort(frames)
+    info = model.detail_info
+    return DetailCrossvalResult(
+        method=method,
+        mode=mode,
+        frames=np.asarray(frames)[order],
+        vertices=np.stack(preds)[order],
+        faces=np.asarray(faces_d),
+        base_rms=np.asarray(base_rms)[order],
+        modes={m: {"rms": np.asarray(v["rms"])[order], "normal_angle": np.asarray(v["normal_angle"])[order]}
+               for m, v in per_mode.items()},
+        compared_vertices=int(compared),
+        detail_info={"levels": info["levels"], "source": info["source"], "smoothing": info["smoothing"],
+                     "bytes_per_vertex": info["bytes_per_vertex"]},
+        train_seconds=train_s,
+        synth_ms=synth_ms,
+        n_bones=model.n_bones,
+        options=dict(model.options, beta=model.beta),
+    )
