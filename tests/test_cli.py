@@ -367,12 +367,12 @@ def test_crossval_rejects_bad_output_names(hand_dir, tmp_path):
 
 def test_bench_writes_the_documented_keys(hand_dir, tmp_path):
     out = tmp_path / "bench.json"
-    p = run("bench", hand_dir / "examples.npz", "--bones", BONES, "--frames", "5", "--subdivisions", "1", "--json", out)
+    p = run("bench", hand_dir / "examples.npz", "--bones", BONES, "--frames", "5", "--upsample", "1", "--json", out)
     assert p.returncode == 0, p.stderr
     r = json.loads(out.read_text())
     assert {"vertices", "bones", "train_seconds", "synth_ms", "method", "examples", "frames", "cpu_count",
             "platform"} <= set(r)
-    assert r["vertices"] == 11514 and r["bones"] == 60 and r["frames"] == 5 and r["subdivisions"] == 1
+    assert r["vertices"] == 11514 and r["bones"] == 60 and r["frames"] == 5 and r["upsample"] == 1
     assert r["method"] == DEFAULT_METHOD and r["examples"] == str(hand_dir / "examples.npz")
     assert {"rotations", "translations", "skinning", "total"} <= set(r["synth_ms"])
     stages = sum(v for k, v in r["synth_ms"].items() if k != "total")
@@ -396,7 +396,7 @@ def test_run_bench_poses_are_novel_interpolations(hand_dir):
     "extra,match",
     [
         (["--frames", "0"], "--frames must be at least 1"),
-        (["--subdivisions", "5"], "--subdivisions must be in 0..4"),
+        (["--upsample", "5"], "--upsample must be in 0..4"),
         (["--method", "nope"], "unknown method 'nope'"),
     ],
 )
@@ -410,7 +410,7 @@ def test_demo_runs_end_to_end(tmp_path):
     out = tmp_path / "demo"
     p = run("demo", "--out", out, "--resolution", "small")
     assert p.returncode == 0, p.stderr
-    assert _only(out) == ["hand", "hand.model", "report.json", "synth.npz"]
+    assert _only(out) == ["hand", "hand.model", "report.json", "synth.npz", "synth_detailed.npz"]
     r = json.loads((out / "report.json").read_text())
     for key in ("method", "bones", "train_seconds", "synth_ms_per_frame", "rms", "lbs_fit_error"):
         assert key in r
@@ -424,6 +424,12 @@ def test_demo_runs_end_to_end(tmp_path):
     assert r["rms"]["mean"] == pytest.approx(np.mean(rms)) and r["rms"]["max"] == pytest.approx(np.max(rms))
     assert r["rms"]["mean"] < 0.03  # novel poses within 3 % of the hand's length on average
     assert Model.load(out / "hand.model").to_bytes() == Model.fit(
-        sd.load_examples(out / "hand" / "examples.npz"), align=False).to_bytes()  # deterministic
+        sd.load_examples(out / "hand" / "examples.npz"), align=False,
+        details=out / "hand" / "details.npz").to_bytes()  # deterministic
+    # The detailed track: its normals are closer to the high-res truth with predicted details.
+    d = r["details"]["modes"]
+    assert d["predicted"]["mean_normal_angle"] < min(d["static"]["mean_normal_angle"], d["none"]["mean_normal_angle"])
+    with np.load(out / "synth_detailed.npz") as z, np.load(out / "hand" / "truth.npz") as t:
+        assert z["vertices"].shape == t["vertices_high"].shape
     assert "RMS error vs truth" in p.stdout and "LBS fitting error" in p.stdout
     assert run("info", out).returncode == 0
