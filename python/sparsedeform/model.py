@@ -69,6 +69,7 @@ class Model:
         detail_kcca_regularization: float = 1e-3,
         detail_kcca_width: float = 2.0,
         max_ray_distance: float = 0.05,
+        detail_shrinkage: bool = True,
     ) -> "Model":
         """Train a model.
 
@@ -108,6 +109,10 @@ class Model:
             Kernel CCA options of the per-vertex displacement models.
         max_ray_distance
             Longest displacement ray, as a fraction of the example's largest bounding-box side.
+        detail_shrinkage
+            Shrink the regressed displacement deviations toward the mean detail by the factor
+            that minimises the leave-one-out error on the training examples (ours; False is the
+            paper's plain regression).
         """
         ex = _as_example_set(examples, faces)
         idx = resolve_controls(ex, controls)
@@ -142,7 +147,7 @@ class Model:
                 float(translation_prior), float(kcca_regularization), float(kcca_width),
                 meshes_v, meshes_f, int(subdivisions), int(smoothing), float(smoothing_lambda),
                 float(smoothing_mu), float(detail_kcca_regularization), float(detail_kcca_width),
-                float(max_ray_distance),
+                float(max_ray_distance), bool(detail_shrinkage),
             )
             return cls(core)
         core = _core.Model.fit(
@@ -313,7 +318,8 @@ class Model:
     def detail_info(self) -> Optional[dict]:
         """The detail layer: ``levels``, ``detailed_vertices``, ``bytes_per_vertex``, ``source``
         (``smooth`` or ``meshes``), ``smoothing``, ``direct`` (examples measured by direct
-        difference), ``rays`` and ``fallbacks`` (nearest-point fallbacks), ``cascaded``."""
+        difference), ``rays`` and ``fallbacks`` (nearest-point fallbacks), ``cascaded``,
+        ``shrinkage`` (the leave-one-out shrinkage of the predicted and cascaded modes)."""
         info = self._m.detail_info
         return None if info is None else dict(info)
 

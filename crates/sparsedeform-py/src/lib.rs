@@ -369,7 +369,7 @@ impl Model {
     /// and `detail_faces` (one per example) for separate high-res meshes, or neither for the
     /// smooth source (`smooth_iterations`, `smooth_lambda`, `smooth_mu`).
     #[staticmethod]
-    #[pyo3(signature = (examples, faces, controls, reference, method, n_bones, kc, kp, beta, max_influences, refits, sigma_scale, translation_prior, kcca_regularization, kcca_width, detail_vertices, detail_faces, levels, smooth_iterations, smooth_lambda, smooth_mu, detail_kcca_regularization, detail_kcca_width, max_ray_distance))]
+    #[pyo3(signature = (examples, faces, controls, reference, method, n_bones, kc, kp, beta, max_influences, refits, sigma_scale, translation_prior, kcca_regularization, kcca_width, detail_vertices, detail_faces, levels, smooth_iterations, smooth_lambda, smooth_mu, detail_kcca_regularization, detail_kcca_width, max_ray_distance, shrinkage))]
     #[allow(clippy::too_many_arguments)]
     fn fit_detailed(
         py: Python<'_>,
@@ -397,6 +397,7 @@ impl Model {
         detail_kcca_regularization: f64,
         detail_kcca_width: f64,
         max_ray_distance: f64,
+        shrinkage: bool,
     ) -> PyResult<Self> {
         let ex = frames(&examples, "examples")?;
         let f = triangles(&faces)?;
@@ -426,6 +427,7 @@ impl Model {
             levels,
             kcca: KccaOptions { width_scale: detail_kcca_width, regularization: detail_kcca_regularization, components: None },
             max_ray_distance,
+            shrinkage,
         };
         let inner = py
             .allow_threads(|| {
@@ -511,6 +513,7 @@ impl Model {
         out.set_item("rays", st.rays)?;
         out.set_item("fallbacks", st.fallbacks)?;
         out.set_item("cascaded", d.has_cascaded())?;
+        out.set_item("shrinkage", vec![d.shrinkage().0, d.shrinkage().1])?;
         Ok(Some(out))
     }
 }

@@ -97,11 +97,15 @@ pub struct DetailOptions {
     pub kcca: KccaOptions,
     /// Longest ray, as a fraction of the base's largest bounding-box side (default 0.05).
     pub max_ray_distance: f64,
+    /// Shrink the regressed deviation from the mean displacement by the factor that
+    /// minimises the leave-one-out error over the training examples (default true; false:
+    /// the paper's plain regression). See [`loo_shrinkage`].
+    pub shrinkage: bool,
 }
 
 impl Default for DetailOptions {
     fn default() -> Self {
-        Self { levels: 1, kcca: KccaOptions { width_scale: 2.0, ..KccaOptions::default() }, max_ray_distance: 0.05 }
+        Self { levels: 1, kcca: KccaOptions { width_scale: 2.0, ..KccaOptions::default() }, max_ray_distance: 0.05, shrinkage: true }
     }
 }
 
@@ -157,6 +161,9 @@ pub struct DetailLayer {
     controls: ScalarKcca,
     /// The cascaded scheme's regression over bone transforms (bone methods only).
     bones: Option<ScalarKcca>,
+    /// Leave-one-out shrinkage `s ∈ [0, 1]` of the predicted (`.0`) and cascaded (`.1`)
+    /// deviations from the mean displacement (ours; 1 is the paper's plain regression).
+    shrink: (f64, f64),
     /// Smoothing of the `Smooth` source (None: separate high-res meshes).
     smoothing: Option<TaubinOptions>,
     stats: ExtractionStats,
@@ -219,6 +226,11 @@ impl DetailLayer {
         }
         let controls = ScalarKcca::fit(control_x, n, &options.kcca)?;
         let bones = bone_x.map(|x| ScalarKcca::fit(x, n, &options.kcca)).transpose()?;
+        let shrink = if options.shrinkage {
+            (loo_shrinkage(&h, control_x, &options.kcca)?, bone_x.map(|x| loo_shrinkage(&h, x, &options.kcca)).transpose()?.unwrap_or(1.0))
+        } else {
+            (1.0, 1.0)
+        };
         let per_vertex: Vec<(f32, f32, f32, f32, Vec<i16>)> = (0..nf)
             .into_par_iter()
             .with_min_len(1024)
@@ -251,6 +263,7 @@ impl DetailLayer {
             quantised: Vec::with_capacity(nf * n),
             controls,
             bones,
+            shrink,
             smoothing,
             stats,
         };
@@ -293,6 +306,11 @@ impl DetailLayer {
         self.bones.is_some()
     }
 
+    /// The leave-one-out shrinkage of the predicted and the cascaded modes (1, 1 without).
+    pub fn shrinkage(&self) -> (f64, f64) {
+        self.shrink
+    }
+
     /// Bytes of per-vertex model data per detailed vertex (`16 + 2F`); the shared kernel
     /// parts add a few KB per model.
     pub fn bytes_per_vertex(&self) -> usize {
@@ -316,6 +334,7 @@ impl DetailLayer {
                 }
                 let mut w = vec![0.0; n];
                 self.controls.weights_into(control_x, &mut w);
+                w.iter_mut().for_each(|v| *v *= self.shrink.0);
                 (w, Some(&self.gain))
             }
             DetailMode::Cascaded => {
@@ -326,6 +345,7 @@ impl DetailLayer {
                 }
                 let mut w = vec![0.0; n];
                 bones.weights_into(x, &mut w);
+                w.iter_mut().for_each(|v| *v *= self.shrink.1);
                 (w, Some(&self.cascaded_gain))
             }
         };
@@ -394,6 +414,7 @@ impl DetailLayer {
         w.f32s(b"DGAI", &self.gain);
         w.f32s(b"DGAB", &self.cascaded_gain);
         w.i16s(b"DQNT", &self.quantised);
+        w.f64s(b"DSHR", &[self.shrink.0, self.shrink.1]);
         self.controls.write(w);
         w.u64(b"DBON", self.bones.is_some() as u64);
         if let Some(b) = &self.bones {
@@ -433,6 +454,11 @@ impl DetailLayer {
         let gain = r.f32s(b"DGAI")?;
         let cascaded_gain = r.f32s(b"DGAB")?;
         let quantised = r.i16s(b"DQNT")?;
+        let sh = r.f64s(b"DSHR")?;
+        if sh.len() != 2 || sh.iter().any(|v| !(0.0..=1.0).contains(v)) {
+            return Err(bad("a shrinkage outside [0, 1]"));
+        }
+        let shrink = (sh[0], sh[1]);
         let controls = ScalarKcca::read(r)?;
         let has_bones = r.u64(b"DBON")?;
         let bones = match has_bones {
@@ -457,8 +483,49 @@ impl DetailLayer {
             _ => return Err(bad("a cascaded regressor that does not fit the bones")),
         }
         let normals = VertexNormalsOperator::new(subdivision.fine_faces(), nf).map_err(|e| Error::Format(format!("model file: detail normals: {e}")))?;
-        Ok(Self { subdivision, normals, n_examples: n, mean, step, gain, cascaded_gain, quantised, controls, bones, smoothing, stats })
+        Ok(Self { subdivision, normals, n_examples: n, mean, step, gain, cascaded_gain, quantised, controls, bones, shrink, smoothing, stats })
     }
+}
+
+/// The shrinkage `s ∈ [0, 1]` of the regressed deviations that minimises the leave-one-out
+/// error of the displacements `h` (#F lists of #V_fine) over all vertices and examples:
+/// for each example `j`, the regression fitted on the others predicts
+/// `ȳ_{−j} + d_j` at its input, and `s = Σ d·(y_j − ȳ_{−j}) / Σ d²` (clamped).
+///
+/// Ours, not the paper's: with 8–26 examples, the deviation a held-out pose gets from the
+/// regression is partly noise (dynamic folds that the control points do not determine), and
+/// shrinking it toward the mean detail trades that noise for bias where it pays, as measured
+/// on the training data alone. `s = 1` when it does not pay, or for fewer than 3 examples.
+pub fn loo_shrinkage(h: &[Vec<f64>], x: &[f64], kcca: &KccaOptions) -> Result<f64> {
+    let n = h.len();
+    if n < 3 {
+        return Ok(1.0);
+    }
+    let dx = x.len() / n;
+    let nf = h[0].len();
+    let mut num = 0.0;
+    let mut den = 0.0;
+    for j in 0..n {
+        let others: Vec<usize> = (0..n).filter(|&l| l != j).collect();
+        let xo: Vec<f64> = others.iter().flat_map(|&l| x[l * dx..(l + 1) * dx].iter().copied()).collect();
+        let m = ScalarKcca::fit(&xo, n - 1, kcca)?;
+        let mut w = vec![0.0; n - 1];
+        m.weights_into(&x[j * dx..(j + 1) * dx], &mut w);
+        let (a, b) = (0..nf)
+            .into_par_iter()
+            .with_min_len(1024)
+            .map(|i| {
+                let y: Vec<f64> = others.iter().map(|&l| h[l][i]).collect();
+                let mean = y.iter().sum::<f64>() / y.len() as f64;
+                let yc: Vec<f64> = y.iter().map(|v| v - mean).collect();
+                let d = m.gain(&yc) * w.iter().zip(&yc).map(|(p, q)| p * q).sum::<f64>();
+                (d * (h[j][i] - mean), d * d)
+            })
+            .reduce(|| (0.0, 0.0), |p, q| (p.0 + q.0, p.1 + q.1));
+        num += a;
+        den += b;
+    }
+    Ok(if den > 0.0 { (num / den).clamp(0.0, 1.0) } else { 1.0 })
 }
 
 #[cfg(test)]
@@ -554,7 +621,7 @@ mod tests {
         let details: Vec<(Vec<Vec3>, Vec<[usize; 3]>)> = amp.iter().map(|&a| offset(&base, &faces, 1, |_, p| bump(a, p))).collect();
         let meshes: Vec<DetailMesh> = details.iter().map(|(v, f)| DetailMesh { vertices: v, faces: f }).collect();
         let bases = vec![base.clone(); 3];
-        let opts = DetailOptions { kcca: KccaOptions { regularization: 1e-9, width_scale: 2.0, ..KccaOptions::default() }, ..Default::default() };
+        let opts = DetailOptions { kcca: KccaOptions { regularization: 1e-9, width_scale: 2.0, ..KccaOptions::default() }, shrinkage: false, ..Default::default() };
         let layer = DetailLayer::fit(&bases, &faces, &meshes, &amp, Some(&amp), None, &opts).unwrap();
         let fine = LoopSubdivision::new(&faces, base.len(), 1).unwrap().apply(&base);
         for (f, &a) in amp.iter().enumerate() {
@@ -595,5 +662,24 @@ mod tests {
         assert!(matches!(layer.synthesize(&base, DetailMode::Predicted, &[0.0, 1.0], None), Err(Error::ShapeMismatch { .. })));
         assert!(layer.synthesize(&base, DetailMode::Cascaded, &[0.0], None).unwrap_err().to_string().contains("bone"));
         assert!(DetailMode::parse("wrinkly").unwrap_err().to_string().contains("predicted"));
+    }
+    #[test]
+    fn shrinkage_follows_predictability() {
+        let mut seed = 5u64;
+        let mut rnd = || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((seed >> 11) as f64) / ((1u64 << 53) as f64) * 2.0 - 1.0
+        };
+        let n = 12;
+        let x: Vec<f64> = (0..2 * n).map(|_| rnd()).collect();
+        // Displacements that are a smooth function of the input: little to shrink.
+        let smooth: Vec<Vec<f64>> = (0..n).map(|j| (0..200).map(|i| (x[2 * j] * (1.0 + i as f64 * 0.01)).sin() + 0.3 * x[2 * j + 1]).collect()).collect();
+        // Displacements unrelated to the input: the regression only adds noise.
+        let noise: Vec<Vec<f64>> = (0..n).map(|_| (0..200).map(|_| rnd()).collect()).collect();
+        let opts = KccaOptions { width_scale: 2.0, ..KccaOptions::default() };
+        let (a, b) = (loo_shrinkage(&smooth, &x, &opts).unwrap(), loo_shrinkage(&noise, &x, &opts).unwrap());
+        assert!(a > 0.8, "predictable: {a}");
+        assert!(b < 0.2, "noise: {b}");
+        assert_eq!(loo_shrinkage(&noise[..2], &x[..4], &opts).unwrap(), 1.0);
     }
 }
