@@ -70,6 +70,7 @@ class Model:
         detail_kcca_width: float = 2.0,
         max_ray_distance: float = 0.05,
         detail_shrinkage: bool = True,
+        smoothing_normal_only: bool = True,
     ) -> "Model":
         """Train a model.
 
@@ -105,6 +106,9 @@ class Model:
             Loop levels of the detailed mesh over the base, 0..2.
         smoothing, smoothing_lambda, smoothing_mu
             Taubin λ|μ iterations (the strength) and steps of the ``"smooth"`` source.
+        smoothing_normal_only
+            Smooth along the vertex normals only, boundary fixed (default), so the detail the
+            smoothing removes is a normal displacement; False: classic Taubin steps.
         detail_kcca_regularization, detail_kcca_width
             Kernel CCA options of the per-vertex displacement models.
         max_ray_distance
@@ -147,7 +151,7 @@ class Model:
                 float(translation_prior), float(kcca_regularization), float(kcca_width),
                 meshes_v, meshes_f, int(subdivisions), int(smoothing), float(smoothing_lambda),
                 float(smoothing_mu), float(detail_kcca_regularization), float(detail_kcca_width),
-                float(max_ray_distance), bool(detail_shrinkage),
+                float(max_ray_distance), bool(detail_shrinkage), bool(smoothing_normal_only),
             )
             return cls(core)
         core = _core.Model.fit(

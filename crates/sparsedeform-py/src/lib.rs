@@ -369,7 +369,7 @@ impl Model {
     /// and `detail_faces` (one per example) for separate high-res meshes, or neither for the
     /// smooth source (`smooth_iterations`, `smooth_lambda`, `smooth_mu`).
     #[staticmethod]
-    #[pyo3(signature = (examples, faces, controls, reference, method, n_bones, kc, kp, beta, max_influences, refits, sigma_scale, translation_prior, kcca_regularization, kcca_width, detail_vertices, detail_faces, levels, smooth_iterations, smooth_lambda, smooth_mu, detail_kcca_regularization, detail_kcca_width, max_ray_distance, shrinkage))]
+    #[pyo3(signature = (examples, faces, controls, reference, method, n_bones, kc, kp, beta, max_influences, refits, sigma_scale, translation_prior, kcca_regularization, kcca_width, detail_vertices, detail_faces, levels, smooth_iterations, smooth_lambda, smooth_mu, detail_kcca_regularization, detail_kcca_width, max_ray_distance, shrinkage, smooth_normal_only))]
     #[allow(clippy::too_many_arguments)]
     fn fit_detailed(
         py: Python<'_>,
@@ -398,6 +398,7 @@ impl Model {
         detail_kcca_width: f64,
         max_ray_distance: f64,
         shrinkage: bool,
+        smooth_normal_only: bool,
     ) -> PyResult<Self> {
         let ex = frames(&examples, "examples")?;
         let f = triangles(&faces)?;
@@ -433,7 +434,7 @@ impl Model {
             .allow_threads(|| {
                 let source = match &meshes {
                     Some(m) => DetailSource::Meshes(m.iter().map(|(v, t)| DetailMesh { vertices: v, faces: t }).collect()),
-                    None => DetailSource::Smooth(TaubinOptions { iterations: smooth_iterations, lambda: smooth_lambda, mu: smooth_mu }),
+                    None => DetailSource::Smooth(TaubinOptions { iterations: smooth_iterations, lambda: smooth_lambda, mu: smooth_mu, normal_only: smooth_normal_only }),
                 };
                 CoreModel::fit_detailed(&ex, &f, &controls, reference, &options, &source, &detail_options)
             })
@@ -504,6 +505,7 @@ impl Model {
                 s.set_item("iterations", t.iterations)?;
                 s.set_item("lambda", t.lambda)?;
                 s.set_item("mu", t.mu)?;
+                s.set_item("normal_only", t.normal_only)?;
                 out.set_item("smoothing", s)?;
             }
             None => out.set_item("smoothing", py.None())?,

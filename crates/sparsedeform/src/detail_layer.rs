@@ -401,11 +401,13 @@ impl DetailLayer {
                 w.u64(b"DSMO", t.iterations as u64 + 1);
                 w.f64(b"DSML", t.lambda);
                 w.f64(b"DSMM", t.mu);
+                w.u64(b"DSMN", t.normal_only as u64);
             }
             None => {
                 w.u64(b"DSMO", 0);
                 w.f64(b"DSML", 0.0);
                 w.f64(b"DSMM", 0.0);
+                w.u64(b"DSMN", 0);
             }
         }
         w.usizes(b"DSTA", &[self.stats.direct, self.stats.rays, self.stats.fallbacks]);
@@ -437,10 +439,15 @@ impl DetailLayer {
         }
         let smo = r.usize(b"DSMO")?;
         let (lambda, mu) = (r.f64(b"DSML")?, r.f64(b"DSMM")?);
+        let normal_only = match r.u64(b"DSMN")? {
+            0 => false,
+            1 => true,
+            _ => return Err(bad("a bad smoothing flag")),
+        };
         let smoothing = if smo == 0 {
             None
         } else {
-            let t = TaubinOptions { iterations: smo - 1, lambda, mu };
+            let t = TaubinOptions { iterations: smo - 1, lambda, mu, normal_only };
             t.validate().map_err(|e| Error::Format(format!("model file: the detail layer's smoothing: {e}")))?;
             Some(t)
         };

@@ -6,9 +6,17 @@
 //! Each iteration is two umbrella steps, `v ← v + λ L(v)` then `v ← v + μ L(v)` with
 //! `L(v)_i = mean_{j ∈ N(i)} v_j − v_i`, `λ > 0 > μ`, `|μ| > λ`: the first shrinks, the second
 //! inflates back, so the mesh keeps its volume (unlike plain Laplacian smoothing) while
-//! frequencies above the pass band `k_pb = 1/λ + 1/μ` are damped. Boundary vertices are
-//! smoothed along the boundary only (their neighbours over boundary edges), so open meshes
-//! keep their outline; a vertex on a non-manifold boundary stays put.
+//! frequencies above the pass band `k_pb = 1/λ + 1/μ` are damped.
+//!
+//! Two variants. Classic (`normal_only = false`): every vertex moves by its umbrella vector;
+//! boundary vertices are smoothed along the boundary only (their neighbours over boundary
+//! edges), and a vertex on a non-manifold boundary stays put. Normal-only (the default, for
+//! the fine-scale layer): each interior vertex moves only along its current (area-weighted)
+//! vertex normal by the normal part of its umbrella vector, and boundary vertices stay put.
+//! The umbrella vector of an irregular triangulation has a large tangential part that only
+//! re-meshes the surface; dropped, the smoothed vertex stays over its original, so the detail
+//! it removed is (nearly) a displacement along the normal, which is what the fine-scale layer
+//! can store (§5).
 
 use crate::mesh::{sorted_edge, validate_faces, validate_points};
 use crate::{Error, Result, Vec3};
@@ -23,11 +31,14 @@ pub struct TaubinOptions {
     pub lambda: f64,
     /// The inflating step μ, negative with `|μ| > λ` (default −0.53).
     pub mu: f64,
+    /// Move interior vertices along their normals only and keep the boundary fixed
+    /// (default true); false: the classic umbrella steps.
+    pub normal_only: bool,
 }
 
 impl Default for TaubinOptions {
     fn default() -> Self {
-        Self { iterations: 10, lambda: 0.5, mu: -0.53 }
+        Self { iterations: 10, lambda: 0.5, mu: -0.53, normal_only: true }
     }
 }
 
@@ -51,7 +62,8 @@ struct Umbrella {
 }
 
 impl Umbrella {
-    fn new(faces: &[[usize; 3]], n: usize) -> Self {
+    /// With `fix_boundary`, every boundary vertex gets no neighbours (it stays put).
+    fn new(faces: &[[usize; 3]], n: usize, fix_boundary: bool) -> Self {
         let mut e: Vec<[usize; 2]> = faces.iter().flat_map(|t| (0..3).map(move |k| sorted_edge(t[k], t[(k + 1) % 3]))).collect();
         e.sort_unstable();
         let mut all = vec![Vec::new(); n];
@@ -70,8 +82,8 @@ impl Umbrella {
         for i in 0..n {
             match boundary[i].len() {
                 0 => neighbours.extend_from_slice(&all[i]),
-                2 => neighbours.extend_from_slice(&boundary[i]),
-                _ => {} // a corner of a non-manifold boundary: fixed
+                2 if !fix_boundary => neighbours.extend_from_slice(&boundary[i]),
+                _ => {} // a corner of a non-manifold boundary, or any boundary vertex when fixed
             }
             offsets.push(neighbours.len());
         }
@@ -92,7 +104,8 @@ impl Umbrella {
         self.neighbours = neighbours;
     }
 
-    fn step(&self, from: &[Vec3], to: &mut [Vec3], factor: f64) {
+    /// One umbrella step from `from` into `to`; with `normals`, only its normal part.
+    fn step(&self, from: &[Vec3], to: &mut [Vec3], factor: f64, normals: Option<&[Vec3]>) {
         to.par_iter_mut().enumerate().with_min_len(2048).for_each(|(i, out)| {
             let nb = &self.neighbours[self.offsets[i]..self.offsets[i + 1]];
             let v = from[i];
@@ -107,8 +120,17 @@ impl Umbrella {
                 }
             }
             let inv = 1.0 / nb.len() as f64;
+            let mut d = [0.0; 3];
             for k in 0..3 {
-                out[k] = v[k] + factor * (m[k] * inv - v[k]);
+                d[k] = factor * (m[k] * inv - v[k]);
+            }
+            if let Some(nrm) = normals {
+                let n = nrm[i];
+                let along = d[0] * n[0] + d[1] * n[1] + d[2] * n[2];
+                d = [along * n[0], along * n[1], along * n[2]];
+            }
+            for k in 0..3 {
+                out[k] = v[k] + d[k];
             }
         });
     }
@@ -121,7 +143,7 @@ pub fn taubin_smoothing(vertices: &[Vec3], faces: &[[usize; 3]], fixed: &[usize]
     validate_faces(faces, vertices.len())?;
     validate_points("vertex", vertices)?;
     options.validate()?;
-    let mut umbrella = Umbrella::new(faces, vertices.len());
+    let mut umbrella = Umbrella::new(faces, vertices.len(), options.normal_only);
     let mut pinned = vec![false; vertices.len()];
     for &i in fixed {
         if i >= vertices.len() {
@@ -132,9 +154,20 @@ pub fn taubin_smoothing(vertices: &[Vec3], faces: &[[usize; 3]], fixed: &[usize]
     umbrella.pin(&pinned);
     let mut a = vertices.to_vec();
     let mut b = vec![[0.0; 3]; vertices.len()];
+    let normals_op = if options.normal_only { Some(crate::normals::VertexNormalsOperator::new(faces, vertices.len())?) } else { None };
+    let mut normals = vec![[0.0; 3]; vertices.len()];
+    let mut cross = Vec::new();
     for _ in 0..options.iterations {
-        umbrella.step(&a, &mut b, options.lambda);
-        umbrella.step(&b, &mut a, options.mu);
+        let n = normals_op.as_ref().map(|op| {
+            op.compute_into(&a, &mut cross, &mut normals);
+            &normals[..]
+        });
+        umbrella.step(&a, &mut b, options.lambda, n);
+        let n = normals_op.as_ref().map(|op| {
+            op.compute_into(&b, &mut cross, &mut normals);
+            &normals[..]
+        });
+        umbrella.step(&b, &mut a, options.mu, n);
     }
     Ok(a)
 }
@@ -171,7 +204,7 @@ mod tests {
             let r = 1.0 + bump(q);
             [q[0] * r, q[1] * r, q[2] * r]
         }).collect();
-        let opts = TaubinOptions { iterations: 20, ..Default::default() };
+        let opts = TaubinOptions { iterations: 20, normal_only: false, ..Default::default() };
         let (s, s0) = (taubin_smoothing(&bumpy, &f, &[], &opts).unwrap(), taubin_smoothing(&v, &f, &[], &opts).unwrap());
         let rms = |x: &mut dyn Iterator<Item = f64>| {
             let (s, c) = x.fold((0.0, 0.0), |(s, c), e| (s + e * e, c + 1.0));
@@ -201,7 +234,7 @@ mod tests {
                 faces.push([a, a + n + 1, a + n]);
             }
         }
-        let s = taubin_smoothing(&grid, &faces, &[14], &TaubinOptions::default()).unwrap();
+        let s = taubin_smoothing(&grid, &faces, &[14], &TaubinOptions { normal_only: false, ..Default::default() }).unwrap();
         assert_eq!(s[14], grid[14]);
         for q in &s {
             assert!((q[2] - 0.3 * q[0]).abs() < 1e-12);
@@ -217,5 +250,35 @@ mod tests {
         let mut nan = v.clone();
         nan[1][0] = f64::NAN;
         assert!(matches!(taubin_smoothing(&nan, &f, &[], &TaubinOptions::default()), Err(Error::NonFinite { index: 1, .. })));
+    }
+    #[test]
+    fn normal_only_smoothing_moves_along_normals_and_keeps_the_boundary() {
+        // A bumpy open grid: vertices move vertically (the grid's normal) only, the boundary not at all.
+        let n = 21;
+        let grid: Vec<Vec3> = (0..n * n).map(|i| {
+            let (x, y) = ((i % n) as f64 / 10.0, (i / n) as f64 / 10.0);
+            [x + 0.02 * (7.0 * y).sin(), y, 0.02 * (40.0 * x).sin() * (37.0 * y).cos()]
+        }).collect();
+        let mut faces = Vec::new();
+        for y in 0..n - 1 {
+            for x in 0..n - 1 {
+                let a = y * n + x;
+                faces.push([a, a + 1, a + n + 1]);
+                faces.push([a, a + n + 1, a + n]);
+            }
+        }
+        let s = taubin_smoothing(&grid, &faces, &[], &TaubinOptions::default()).unwrap();
+        let mut moved = 0.0f64;
+        for (i, (a, b)) in s.iter().zip(&grid).enumerate() {
+            let (x, y) = (i % n, i / n);
+            if x == 0 || y == 0 || x == n - 1 || y == n - 1 {
+                assert_eq!(a, b, "boundary vertex {i} moved");
+            }
+            // Tangential motion is second order in the bump slope: far below the normal motion.
+            let t = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
+            assert!(t < 0.2 * (a[2] - b[2]).abs() + 1e-4, "vertex {i}: tangential {t}");
+            moved = moved.max((a[2] - b[2]).abs());
+        }
+        assert!(moved > 0.005, "the bumps are smoothed: {moved}");
     }
 }
