@@ -161,3 +161,27 @@ def test_normal_angles():
     n = sd.vertex_normals(v, f)
     want = np.degrees(np.arccos(np.clip(np.cos(t) + (1 - np.cos(t)) * n[:, 2] ** 2, -1, 1)))
     np.testing.assert_allclose(normal_angles(v, v @ r.T, f), want, atol=1e-4)
+
+
+def test_local_normal_angles_measure_the_detail_alone():
+    from sparsedeform.details import local_normal_angles
+
+    rng = np.random.default_rng(3)
+
+    def unit(x):
+        return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+    truth_base, pred_base = unit(rng.normal(size=(50, 3))), unit(rng.normal(size=(50, 3)))
+    tilt = np.array([0.1, 0.0, 1.0]) / np.linalg.norm([0.1, 0.0, 1.0])  # the detail: a tilt of the base normal
+
+    def tilted(n):
+        # Turn each base normal by the same small rotation about an axis perpendicular to it.
+        axis = unit(np.cross(n, [0.0, 0.0, 1.0]) + 1e-9)
+        ang = np.arctan2(tilt[0], tilt[2])
+        return n * np.cos(ang) + np.cross(axis, n) * np.sin(ang) + axis * np.einsum("ij,ij->i", axis, n)[:, None] * (1 - np.cos(ang))
+    # No detail predicted: the truth's own tilt; the base error does not count.
+    none = local_normal_angles(pred_base, pred_base, tilted(truth_base), truth_base)
+    np.testing.assert_allclose(none, np.degrees(np.arctan2(tilt[0], tilt[2])), atol=1e-9)
+    # Predicted = truth in the local frame: 0 however far apart the bases are.
+    same = local_normal_angles(truth_base, truth_base, truth_base, truth_base)
+    assert np.abs(same).max() < 1e-9

@@ -383,11 +383,12 @@ def _crossval(args: argparse.Namespace) -> None:
 def _print_detail_modes(results) -> None:
     r0 = results[0]
     print(f"detailed meshes ({r0.vertices.shape[1]} vertices, compared at {r0.compared_vertices}): "
-          f"RMS and mean normal angle (degrees) against the truth, by detail mode")
-    print(f"{'method':<16} {'mode':<10} {'mean RMS':>9} {'angle':>7}")
+          f"RMS, mean normal angle and local (detail) normal angle in degrees against the truth, by detail mode")
+    print(f"{'method':<16} {'mode':<10} {'mean RMS':>9} {'angle':>7} {'local':>7}")
     for r in results:
         for mode, e in r.modes.items():
-            print(f"{r.method:<16} {mode:<10} {float(np.mean(e['rms'])):9.5f} {float(np.mean(e['normal_angle'])):7.3f}")
+            print(f"{r.method:<16} {mode:<10} {float(np.mean(e['rms'])):9.5f} {float(np.mean(e['normal_angle'])):7.3f} "
+                  f"{float(np.mean(e['local_normal_angle'])):7.3f}")
 
 
 def _bench(args: argparse.Namespace) -> None:

@@ -12,6 +12,12 @@ What is compared with what:
   example's high-res mesh, which must have the detailed mesh's topology (e.g. one Loop level
   of the low-res one, with ``subdivisions`` matching); every vertex is compared.
 
+Besides the plain normal angle, ``local_normal_angle`` compares the normals in the frame of
+each mesh's own smooth base (:func:`~sparsedeform.details.local_normal_angles`): the truth's
+base is the truth smoothed as at training (``smooth``) or the low-res truth Loop-subdivided
+(high-res meshes); the prediction's is its subdivided base. It measures the detail alone, where
+the plain angle is dominated by the large-scale error when that is large (the face).
+
 Every mode of :data:`~sparsedeform.details.DETAIL_MODES` is measured from the same trained
 models (``cascaded`` only for bone methods), so one run gives the whole comparison table.
 The low-res (``base``) RMS against the low-res truth (the original examples) is reported too.
@@ -25,7 +31,8 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from .details import DEFAULT_DETAIL_MODE, DETAIL_MODES, _core_normals, check_detail_mode, resolve_details
+from .details import (DEFAULT_DETAIL_MODE, DETAIL_MODES, _core_normals, check_detail_mode, local_normal_angles,
+                      resolve_details, smooth_mesh)
 from .errors import InputError
 from .formats import ExampleSet
 from .geometry import align_frames, rms_error
@@ -87,7 +94,9 @@ class DetailCrossvalResult:
                 "detailed_vertices": int(self.vertices.shape[1]),
                 **self.detail_info,
                 "modes": {m: {"mean_rms": float(np.mean(v["rms"])), "mean_normal_angle": float(np.mean(v["normal_angle"])),
-                              "rms": [float(e) for e in v["rms"]], "normal_angle": [float(e) for e in v["normal_angle"]]}
+                              "mean_local_normal_angle": float(np.mean(v["local_normal_angle"])),
+                              "rms": [float(e) for e in v["rms"]], "normal_angle": [float(e) for e in v["normal_angle"]],
+                              "local_normal_angle": [float(e) for e in v["local_normal_angle"]]}
                           for m, v in self.modes.items()},
             },
             "bones": self.n_bones,
@@ -168,20 +177,34 @@ def crossval_details(examples: ExampleSet, controls=None, *, details, detail_fac
                         f"{model.detail_levels} times (set subdivisions to match)")
                 n_cmp = truth.shape[0]
             compared = n_cmp
+            outputs = {m: model.synthesize_detailed(c, m) for m in modes}
+            tn = _core_normals(truth, truth_faces)[:n_cmp]
+            if high is None:
+                sm = model.detail_info["smoothing"]
+                truth_base = smooth_mesh(truth, truth_faces, idx, iterations=sm["iterations"], lambda_=sm["lambda"],
+                                         mu=sm["mu"], normal_only=sm["normal_only"])
+                tbn = _core_normals(truth_base, truth_faces)[:n_cmp]
+            else:
+                from .geometry import loop_subdivide
+
+                sub, sub_faces = loop_subdivide(aligned[h], ex.faces, model.detail_levels)
+                tbn = _core_normals(sub, sub_faces)[:n_cmp]
+            pbn = _core_normals(outputs["none"][1], faces_d)[:n_cmp]
             for m in modes:
-                t1 = time.perf_counter()
-                base, p = model.synthesize_detailed(c, m)
+                base, p = outputs[m]
                 if m == mode:
-                    synth_ms.append(1e3 * (time.perf_counter() - t1))
                     preds.append(transforms[h].inverse().apply(p))
                     base_rms.append(rms_error(base, aligned[h], reference))
                 # Angles: the prediction's normals on its own (detailed) mesh, the truth's on its own.
                 pn = _core_normals(p, faces_d)[:n_cmp]
-                tn = _core_normals(truth, truth_faces)[:n_cmp]
                 ang = np.degrees(np.arctan2(np.linalg.norm(np.cross(pn, tn), axis=1), np.einsum("ij,ij->i", pn, tn)))
-                e = per_mode.setdefault(m, {"rms": [], "normal_angle": []})
+                e = per_mode.setdefault(m, {"rms": [], "normal_angle": [], "local_normal_angle": []})
                 e["rms"].append(rms_error(p[:n_cmp], truth[:n_cmp], reference))
                 e["normal_angle"].append(float(np.mean(ang)))
+                e["local_normal_angle"].append(float(np.mean(local_normal_angles(pn, pbn, tn, tbn))))
+            t1 = time.perf_counter()
+            model.synthesize_detailed(c, mode)
+            synth_ms.append(1e3 * (time.perf_counter() - t1))
             frames.append(h)
         if progress is not None:
             progress(k + 1, len(folds))
@@ -194,8 +217,7 @@ def crossval_details(examples: ExampleSet, controls=None, *, details, detail_fac
         vertices=np.stack(preds)[order],
         faces=np.asarray(faces_d),
         base_rms=np.asarray(base_rms)[order],
-        modes={m: {"rms": np.asarray(v["rms"])[order], "normal_angle": np.asarray(v["normal_angle"])[order]}
-               for m, v in per_mode.items()},
+        modes={m: {k: np.asarray(v[k])[order] for k in v} for m, v in per_mode.items()},
         compared_vertices=int(compared),
         detail_info={"levels": info["levels"], "source": info["source"], "smoothing": info["smoothing"],
                      "bytes_per_vertex": info["bytes_per_vertex"], "shrinkage": info["shrinkage"],

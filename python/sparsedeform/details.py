@@ -26,7 +26,7 @@ from .errors import InputError
 from .formats import ExampleSet, load_examples
 
 __all__ = ["DETAIL_MODES", "DEFAULT_DETAIL_MODE", "DetailMeshes", "resolve_details", "check_detail_mode",
-           "normal_angles", "mean_normal_angle"]
+           "normal_angles", "mean_normal_angle", "smooth_mesh", "local_normal_angles"]
 
 #: Every detail mode: ``predicted`` (the paper, §6.2), ``static`` (the reference pose's
 #: displacements, Fig. 8), ``cascaded`` (regressed from the predicted bone transforms,
@@ -117,3 +117,37 @@ def mean_normal_angle(predicted, truth, faces, vertices: Optional[np.ndarray] = 
     """Mean of :func:`normal_angles`, over ``vertices`` (indices) or all."""
     a = normal_angles(predicted, truth, faces)
     return float(np.mean(a if vertices is None else a[vertices]))
+
+
+def smooth_mesh(vertices, faces, fixed=(), *, iterations: int = 10, lambda_: float = 0.5, mu: float = -0.53,
+                normal_only: bool = True) -> np.ndarray:
+    """The ``"smooth"`` source's base of one mesh (V, 3): Taubin λ|μ smoothing, ``fixed`` pinned."""
+    return _core.taubin_smooth(np.ascontiguousarray(vertices, dtype=np.float64),
+                               np.ascontiguousarray(faces, dtype=np.int64), [int(i) for i in fixed],
+                               int(iterations), float(lambda_), float(mu), bool(normal_only))
+
+
+def local_normal_angles(pred_normals, pred_base_normals, truth_normals, truth_base_normals) -> np.ndarray:
+    """Angles (degrees, (V,)) between the detail normals of prediction and truth, each taken in
+    the frame of its own smooth base: the predicted normal is turned by the smallest rotation
+    that takes its base's normal onto the truth base's normal, then compared with the truth's.
+
+    This isolates the detail (the wrinkles) from the large-scale error: no detail gives the
+    truth's own detail tilt, perfect detail gives 0 whatever the base error.
+    """
+    a = _unit(pred_base_normals)
+    b = _unit(truth_base_normals)
+    v = np.asarray(pred_normals, dtype=np.float64)
+    c = np.einsum("ij,ij->i", a, b)[:, None]
+    k = np.cross(a, b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        turned = v * c + np.cross(k, v) + k * np.einsum("ij,ij->i", k, v)[:, None] / (1.0 + c)
+    flip = c[:, 0] <= -1.0 + 1e-12
+    turned[flip] = -v[flip]
+    t = np.asarray(truth_normals, dtype=np.float64)
+    return np.degrees(np.arctan2(np.linalg.norm(np.cross(turned, t), axis=1), np.einsum("ij,ij->i", turned, t)))
+
+
+def _unit(n) -> np.ndarray:
+    n = np.asarray(n, dtype=np.float64)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)

@@ -123,6 +123,26 @@ fn loop_subdivide<'py>(
     Ok((points_out(py, &v), triangles_out(py, &f)))
 }
 
+/// Taubin λ|μ smoothing (the fine-scale layer's smooth bases): vertices (V, 3), `fixed` pinned.
+#[pyfunction]
+#[pyo3(signature = (vertices, faces, fixed, iterations, lambda_, mu, normal_only))]
+#[allow(clippy::too_many_arguments)]
+fn taubin_smooth<'py>(
+    py: Python<'py>,
+    vertices: PyReadonlyArray2<f64>,
+    faces: PyReadonlyArray2<i64>,
+    fixed: Vec<usize>,
+    iterations: usize,
+    lambda_: f64,
+    mu: f64,
+    normal_only: bool,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let m = mesh(&vertices, &faces)?;
+    let opts = TaubinOptions { iterations, lambda: lambda_, mu, normal_only };
+    let v = py.allow_threads(|| sparsedeform::taubin_smoothing::taubin_smoothing(m.vertices(), m.faces(), &fixed, &opts)).map_err(to_py)?;
+    Ok(points_out(py, &v))
+}
+
 /// Least-squares `target ≈ s·R·source + t`: returns (R (3, 3), t (3,), s).
 #[pyfunction]
 #[pyo3(signature = (source, target, indices=None, weights=None, with_scale=false))]
@@ -529,6 +549,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(loop_subdivide, m)?)?;
     m.add_function(wrap_pyfunction!(rigid_align, m)?)?;
     m.add_function(wrap_pyfunction!(rms_error, m)?)?;
+    m.add_function(wrap_pyfunction!(taubin_smooth, m)?)?;
     m.add_class::<Geodesic>()?;
     m.add_class::<Model>()?;
     m.add("METHODS", Method::ALL.iter().map(|m| m.name()).collect::<Vec<_>>())?;
