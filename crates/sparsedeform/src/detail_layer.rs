@@ -145,7 +145,7 @@ pub struct DetailTimes {
 }
 
 /// The trained fine-scale layer.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct DetailLayer {
     subdivision: LoopSubdivision,
     normals: VertexNormalsOperator,
@@ -167,6 +167,9 @@ pub struct DetailLayer {
     /// Smoothing of the `Smooth` source (None: separate high-res meshes).
     smoothing: Option<TaubinOptions>,
     stats: ExtractionStats,
+    /// Per-frame work buffers (face cross products, normals), reused so that a frame does
+    /// not page-fault fresh megabytes; a concurrent call finds it taken and allocates its own.
+    scratch: std::sync::Mutex<(Vec<Vec3>, Vec<Vec3>)>,
 }
 
 impl DetailLayer {
@@ -266,6 +269,7 @@ impl DetailLayer {
             shrink,
             smoothing,
             stats,
+            scratch: Default::default(),
         };
         for (m, s, g, gb, q) in per_vertex {
             layer.mean.push(m);
@@ -317,16 +321,16 @@ impl DetailLayer {
         16 + 2 * self.n_examples
     }
 
-    /// The displacement of every detailed vertex (#V_fine) for `mode`, given the inputs of
-    /// the predicted (`control_x`) and cascaded (`bone_x`) modes.
-    pub fn displacements(&self, mode: DetailMode, control_x: &[f64], bone_x: Option<&[f64]>) -> Result<Vec<f64>> {
+    /// The shared per-frame part of `mode`'s displacements: weights over the training
+    /// examples (`n`) and the per-vertex gains (None: static, gain 1). `None` for no detail.
+    fn frame_weights(&self, mode: DetailMode, control_x: &[f64], bone_x: Option<&[f64]>) -> Result<Option<(Vec<f64>, Option<&[f32]>)>> {
         let n = self.n_examples;
-        let (weights, gains) = match mode {
-            DetailMode::None => return Ok(vec![0.0; self.n_detailed()]),
+        Ok(match mode {
+            DetailMode::None => None,
             DetailMode::Static => {
                 let mut w = vec![0.0; n];
                 w[0] = 1.0;
-                (w, None)
+                Some((w, None))
             }
             DetailMode::Predicted => {
                 if control_x.len() != self.controls.input_dim() {
@@ -335,7 +339,7 @@ impl DetailLayer {
                 let mut w = vec![0.0; n];
                 self.controls.weights_into(control_x, &mut w);
                 w.iter_mut().for_each(|v| *v *= self.shrink.0);
-                (w, Some(&self.gain))
+                Some((w, Some(&self.gain[..])))
             }
             DetailMode::Cascaded => {
                 let bones = self.bones.as_ref().ok_or_else(|| Error::InvalidInput("the cascaded detail mode needs a bone method (this model's large-scale layer has no bones)".into()))?;
@@ -346,23 +350,31 @@ impl DetailLayer {
                 let mut w = vec![0.0; n];
                 bones.weights_into(x, &mut w);
                 w.iter_mut().for_each(|v| *v *= self.shrink.1);
-                (w, Some(&self.cascaded_gain))
+                Some((w, Some(&self.cascaded_gain[..])))
             }
-        };
-        let static_mode = gains.is_none();
-        Ok((0..self.n_detailed())
-            .into_par_iter()
-            .with_min_len(4096)
-            .map(|i| {
-                let q = &self.quantised[i * n..(i + 1) * n];
-                let mut s = 0.0;
-                for (&qi, &wi) in q.iter().zip(&weights) {
-                    s += qi as f64 * wi;
-                }
-                let g = if static_mode { 1.0 } else { gains.expect("gains")[i] as f64 };
-                self.mean[i] as f64 + g * self.step[i] as f64 * s
-            })
-            .collect())
+        })
+    }
+
+    /// Displacement of detailed vertex `i` given [`Self::frame_weights`].
+    #[inline]
+    fn displacement(&self, i: usize, weights: &[f64], gains: Option<&[f32]>) -> f64 {
+        let n = self.n_examples;
+        let q = &self.quantised[i * n..(i + 1) * n];
+        let mut s = 0.0;
+        for (&qi, &wi) in q.iter().zip(weights) {
+            s += qi as f64 * wi;
+        }
+        let g = gains.map_or(1.0, |g| g[i] as f64);
+        self.mean[i] as f64 + g * self.step[i] as f64 * s
+    }
+
+    /// The displacement of every detailed vertex (#V_fine) for `mode`, given the inputs of
+    /// the predicted (`control_x`) and cascaded (`bone_x`) modes.
+    pub fn displacements(&self, mode: DetailMode, control_x: &[f64], bone_x: Option<&[f64]>) -> Result<Vec<f64>> {
+        Ok(match self.frame_weights(mode, control_x, bone_x)? {
+            None => vec![0.0; self.n_detailed()],
+            Some((w, g)) => (0..self.n_detailed()).into_par_iter().with_min_len(4096).map(|i| self.displacement(i, &w, g)).collect(),
+        })
     }
 
     /// Eq. (4): subdivides `base` (#V), recomputes normals and adds the displacements of
@@ -371,19 +383,30 @@ impl DetailLayer {
         if base.len() != self.subdivision.n_coarse() {
             return Err(Error::ShapeMismatch { what: "base vertex count", expected: self.subdivision.n_coarse(), got: base.len() });
         }
+        let weights = self.frame_weights(mode, control_x, bone_x)?;
         let mut times = DetailTimes::default();
         let t0 = Instant::now();
         let mut fine = self.subdivision.apply(base);
         times.subdivide = t0.elapsed().as_secs_f64();
-        if mode == DetailMode::None {
-            return Ok((fine, times));
-        }
+        let Some((w, gains)) = weights else { return Ok((fine, times)) };
         let t1 = Instant::now();
-        let nrm = self.normals.compute(&fine);
+        let mut own = None;
+        let mut guard = self.scratch.try_lock().ok();
+        let (cross, nrm) = match guard.as_deref_mut() {
+            Some(buffers) => (&mut buffers.0, &mut buffers.1),
+            None => {
+                let b = own.insert((Vec::new(), Vec::new()));
+                (&mut b.0, &mut b.1)
+            }
+        };
+        nrm.resize(fine.len(), [0.0; 3]);
+        self.normals.compute_into(&fine, cross, nrm);
         times.normals = t1.elapsed().as_secs_f64();
         let t2 = Instant::now();
-        let h = self.displacements(mode, control_x, bone_x)?;
-        fine.par_iter_mut().zip(nrm.par_iter()).zip(h.par_iter()).with_min_len(4096).for_each(|((v, n), &d)| {
+        let nrm = &nrm[..];
+        fine.par_iter_mut().enumerate().with_min_len(4096).for_each(|(i, v)| {
+            let d = self.displacement(i, &w, gains);
+            let n = nrm[i];
             for k in 0..3 {
                 v[k] += d * n[k];
             }
@@ -490,7 +513,7 @@ impl DetailLayer {
             _ => return Err(bad("a cascaded regressor that does not fit the bones")),
         }
         let normals = VertexNormalsOperator::new(subdivision.fine_faces(), nf).map_err(|e| Error::Format(format!("model file: detail normals: {e}")))?;
-        Ok(Self { subdivision, normals, n_examples: n, mean, step, gain, cascaded_gain, quantised, controls, bones, shrink, smoothing, stats })
+        Ok(Self { subdivision, normals, n_examples: n, mean, step, gain, cascaded_gain, quantised, controls, bones, shrink, smoothing, stats, scratch: Default::default() })
     }
 }
 
