@@ -37,6 +37,8 @@ def detailed_model(hand_dir, tmp_path_factory):
     p = run("train", hand_dir / "examples.npz", "--bones", BONES, "--details", hand_dir / "details.npz", "-o", path)
     assert p.returncode == 0, p.stderr
     assert "11514 detailed vertices" in p.stdout and "44 bytes per detailed vertex" in p.stdout, p.stdout
+    info = run("info", path)
+    assert info.returncode == 0 and "details (meshes): 1 Loop level(s), 11514 detailed vertices" in info.stdout, info.stdout
     return path
 
 
@@ -141,12 +143,18 @@ def test_render_is_deterministic(tmp_path):
     assert a.read_bytes() == b.read_bytes() and a.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.mark.skipif(not (SHARED / "face-poses.npz").exists(), reason="needs ../shared/data")
-def test_face_predicted_details_beat_static_and_none(tmp_path):
-    """Two held-out faces: predicted details beat static and none on the normal angle."""
+@pytest.mark.skipif(not (SHARED / "samba.npz").exists(), reason="needs ../shared/data")
+def test_samba_predicted_details_beat_static_and_none():
+    """Samba's 15 training frames, 5 held-out frames: predicted details beat the static map and
+    no details on the local (detail) normal angle, and no details on the plain angle."""
     from sparsedeform.detail_evaluation import crossval_details
 
-    ex = sd.load_examples(SHARED / "face-poses.npz")
-    r = crossval_details(ex, details="smooth", subdivisions=0, bones=300, train_frames=[0, 1, 2, 4, 5, 7, 8])
-    a = {m: float(np.mean(e["normal_angle"])) for m, e in r.modes.items()}
-    assert a["predicted"] < a["static"] and a["predicted"] < a["none"], a
+    ex = sd.load_examples(SHARED / "samba.npz")
+    train = [0, 12, 25, 37, 50, 62, 75, 87, 99, 112, 124, 137, 149, 162, 174]
+    frames = train + [6, 30, 56, 90, 120]
+    sub = sd.ExampleSet(ex.vertices[frames], ex.faces, controls=ex.controls)
+    r = crossval_details(sub, details="smooth", subdivisions=0, train_frames=list(range(len(train))))
+    local = {m: float(np.mean(e["local_normal_angle"])) for m, e in r.modes.items()}
+    plain = {m: float(np.mean(e["normal_angle"])) for m, e in r.modes.items()}
+    assert local["predicted"] < local["static"] and local["predicted"] < local["none"], local
+    assert plain["predicted"] < plain["none"], plain

@@ -217,7 +217,7 @@ def _demo(args: argparse.Namespace) -> None:
     out = Path(args.out)
     report = run_demo(out, seed=args.seed, resolution=args.resolution, log=print)
     print(summary(report))
-    print(f"written to {out}: hand/, hand.model, synth.npz, report.json")
+    print(f"written to {out}: hand/, hand.model, synth.npz, synth_detailed.npz, report.json")
 
 
 def _train(args: argparse.Namespace) -> None:

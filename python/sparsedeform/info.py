@@ -70,8 +70,13 @@ def _describe_model(p: Path) -> str:
     m = Model.load(p)
     options = dict(m.options, beta=m.beta)
     opts = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in options.items())
-    return (f"model: method {m.method}, {len(m.rest)} vertices, {len(m.faces)} triangles, "
+    text = (f"model: method {m.method}, {len(m.rest)} vertices, {len(m.faces)} triangles, "
             f"{len(m.controls)} controls, {m.n_bones} bones, {m.n_examples} examples; options {opts}")
+    d = m.detail_info
+    if d is not None:
+        text += (f"; details ({d['source']}): {d['levels']} Loop level(s), {d['detailed_vertices']} detailed vertices, "
+                 f"{d['bytes_per_vertex']} bytes per detailed vertex")
+    return text
 
 
 def _describe_json(p: Path) -> str:
