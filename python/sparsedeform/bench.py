@@ -111,7 +111,8 @@ def run_bench(examples, controls=None, *, method: Optional[str] = None, bones: O
         ``method``, ``examples`` (source), ``vertices``, ``triangles``, ``controls``, ``bones``,
         ``upsample``, ``frames``, ``train_seconds``, ``synth_ms`` ({stage: median ms} for
         rotations, translations, skinning and ``total``, the median of the per-frame sum),
-        ``synth_wall_ms`` (median wall-clock ms of a whole call), ``options``, and the
+        ``synth_ms_min`` (the same with the fastest frame, the uncontended cost on a shared
+        machine), ``synth_wall_ms`` (median wall-clock ms of a whole call), ``options``, and the
         :func:`machine_info` fields. With ``details`` also ``details`` (the source),
         ``subdivisions``, ``detail_mode``, ``detailed_vertices``, ``bytes_per_detailed_vertex``,
         ``model_bytes``, ``base_train_seconds`` (the same model without details, trained
@@ -170,6 +171,9 @@ def run_bench(examples, controls=None, *, method: Optional[str] = None, bones: O
     totals = np.sum([stages[name] for name in stages], axis=0)
     synth_ms = {name: 1e3 * float(np.median(stages[name])) for name in stages}
     synth_ms["total"] = 1e3 * float(np.median(totals))
+    # The fastest frame of each stage: the best estimate of the uncontended cost on a shared machine.
+    synth_ms_min = {name: 1e3 * float(np.min(stages[name])) for name in stages}
+    synth_ms_min["total"] = 1e3 * float(np.min(totals))
     result = {
         "method": model.method,
         "examples": ex.source,
@@ -182,6 +186,7 @@ def run_bench(examples, controls=None, *, method: Optional[str] = None, bones: O
         "frames": int(frames),
         "train_seconds": train_seconds,
         "synth_ms": synth_ms,
+        "synth_ms_min": synth_ms_min,
         "synth_wall_ms": 1e3 * float(np.median(walls)),
         "options": dict(model.options, beta=model.beta),
         **machine_info(),
