@@ -36,6 +36,8 @@ from .geometry import (
 )
 from .model import DEFAULT_METHOD, METHODS, Model
 from .evaluation import CrossvalResult, crossval
+from .details import DETAIL_MODES
+from .detail_evaluation import DetailCrossvalResult, crossval_details
 from .synthesis import save_frames, synthesize_track
 from .bench import run_bench
 from .demo import run_demo
@@ -50,6 +52,7 @@ __all__ = [
     "Model", "METHODS", "DEFAULT_METHOD", "crossval", "CrossvalResult",
     "synthesize_track", "save_frames", "run_bench", "run_demo",
     "generate_hand",
+    "DETAIL_MODES", "crossval_details", "DetailCrossvalResult",
 ]
 
 
