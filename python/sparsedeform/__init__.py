@@ -36,6 +36,8 @@ from .geometry import (
 )
 from .model import DEFAULT_METHOD, METHODS, Model
 from .evaluation import CrossvalResult, crossval
+from .details import DETAIL_MODES
+from .detail_evaluation import DetailCrossvalResult, crossval_details
 from .synthesis import save_frames, synthesize_track
 from .bench import run_bench
 from .skeleton import IkResult, Skeleton
@@ -56,6 +58,7 @@ __all__ = [
     "generate_hand",
     "Skeleton", "IkResult", "Animation", "CaptureSettings", "save_animation", "tracks",
     "register", "Registration", "retile", "load_markers", "save_markers",
+    "DETAIL_MODES", "crossval_details", "DetailCrossvalResult",
 ]
 
 

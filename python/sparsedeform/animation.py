@@ -105,7 +105,9 @@ class Animation:
     ik_max_error : (F,) float or None
         Per frame the largest end-effector distance from its target (with IK).
     vertices_high : (F, V', 3) float64 or None
-        The detail layer's frames; None until models carry details (see ``_detail_frames``).
+        The detailed frames (a model with a detail layer), else None.
+    faces_high : (T', 3) or None
+        Their triangles (``model.detailed_faces``).
     """
 
     vertices: np.ndarray
@@ -117,6 +119,7 @@ class Animation:
     unaligned_frames: np.ndarray
     ik_max_error: Optional[np.ndarray] = None
     vertices_high: Optional[np.ndarray] = None
+    faces_high: Optional[np.ndarray] = None
 
     @property
     def n_frames(self) -> int:
@@ -229,7 +232,8 @@ def animate(model, track: Track, *, ik: Optional[Skeleton] = None,
     vertices, vertices_high = _synthesize(driver, points, progress, chunk)
     return Animation(vertices=vertices, faces=np.asarray(model.faces), controls=points, fps=track.fps,
                      filled_frames=np.flatnonzero(filled.any(axis=1)), filled=filled,
-                     unaligned_frames=unaligned, ik_max_error=ik_error, vertices_high=vertices_high)
+                     unaligned_frames=unaligned, ik_max_error=ik_error, vertices_high=vertices_high,
+                     faces_high=None if vertices_high is None else model.detailed_faces)
 
 
 def _driven_columns(k: int, ik: Optional[Skeleton]) -> np.ndarray:
@@ -250,14 +254,11 @@ def _synthesize(model, controls: np.ndarray, progress: Optional[Progress], chunk
 
 
 def _detail_frames(model, controls: np.ndarray, vertices: np.ndarray) -> Optional[np.ndarray]:
-    """The detail layer's frames (F, V', 3), or None for a model without details.
-
-    Hook for the detail layer (issue 4, another branch): once ``Model`` has ``has_details``
-    and ``synthesize_high(controls (F, K, 3)) -> (F, V', 3)``, this returns them and
-    :func:`animate` / ``sparsedeform animate`` carry them as ``vertices_high``.
-    """
-    if getattr(model, "has_details", False):
-        return np.asarray(model.synthesize_high(controls))
+    """The detailed frames (F, V', 3) with the predicted displacements (Eq. 4), or None for a
+    model without a detail layer; :func:`animate` / ``sparsedeform animate`` carry them as
+    ``vertices_high`` (faces: ``model.detailed_faces``)."""
+    if model.has_details:
+        return np.asarray(model.synthesize(controls, details=True))
     return None
 
 
@@ -423,6 +424,8 @@ def save_animation(path, animation: Animation, fmt: Optional[str] = None) -> lis
         extra = {"controls": animation.controls, "fps": np.float64(animation.fps), "filled": animation.filled}
         if animation.vertices_high is not None:
             extra["vertices_high"] = animation.vertices_high
+            if animation.faces_high is not None:
+                extra["faces_high"] = animation.faces_high
         save_mesh_sequence(path, animation.vertices, animation.faces, **extra)
         return [Path(path)]
     if fmt == "usd":

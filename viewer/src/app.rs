@@ -97,6 +97,8 @@ pub struct ViewerApp {
     pub vertices: Vec<Vec3>,
     needs_synth: bool,
     colors_dirty: bool,
+    /// Whether the mesh uploaded is the detailed one (else the base).
+    shown_detailed: bool,
     /// The 3D view's rect in egui points (last frame).
     pub view_rect: Rect,
     pub timings: Timings,
@@ -138,6 +140,7 @@ impl ViewerApp {
             vertices: Vec::new(),
             needs_synth: true,
             colors_dirty: false,
+            shown_detailed: false,
             view_rect: Rect::NOTHING,
             timings: Timings::default(),
             status: String::new(),
@@ -167,7 +170,20 @@ impl ViewerApp {
         self.pose = self.pending.clone().unwrap_or_else(|| self.doc.pose(self.frame));
         let start = Instant::now();
         match self.doc.synthesize(&self.pose, self.details && self.drag.is_none()) {
-            Ok(v) => self.vertices = v,
+            Ok(v) => {
+                // Details on or off switch the topology: upload the other mesh.
+                let detailed = v.len() != self.doc.model.rest().len();
+                if detailed != self.shown_detailed {
+                    let faces = match self.doc.model.detailed_faces() {
+                        Some(f) if detailed => f,
+                        _ => self.doc.model.faces(),
+                    };
+                    self.scene.set_mesh(&self.gfx.device, &v, faces, &vec![SKIN; v.len()]);
+                    self.shown_detailed = detailed;
+                    self.colors_dirty = true;
+                }
+                self.vertices = v;
+            }
             Err(e) => {
                 self.status = e;
                 if self.vertices.is_empty() {
@@ -276,8 +292,9 @@ impl ViewerApp {
         self.update_mesh();
         if self.colors_dirty {
             self.colors_dirty = false;
-            let colors = match (&self.doc.bone_colors, self.bone_colors) {
-                (Some(c), true) => c.clone(),
+            let bones = if self.shown_detailed { &self.doc.detailed_bone_colors } else { &self.doc.bone_colors };
+            let colors = match (bones, self.bone_colors) {
+                (Some(c), true) if c.len() == self.vertices.len() => c.clone(),
                 _ => vec![SKIN; self.vertices.len()],
             };
             self.scene.set_colors(&self.gfx.queue, &colors);

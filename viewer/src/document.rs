@@ -3,6 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
+use sparsedeform::detail_layer::DetailMode;
 use sparsedeform::model::Model;
 use sparsedeform::Vec3;
 
@@ -25,6 +26,8 @@ pub struct Document {
     pub skeleton: Option<SkeletonFile>,
     /// #V linear RGB colours by abstract bone (the paper's Fig. 4a); `None` for models without bones.
     pub bone_colors: Option<Vec<[f32; 3]>>,
+    /// The same colours on the detailed mesh (#V'), for models with a detail layer.
+    pub detailed_bone_colors: Option<Vec<[f32; 3]>>,
 }
 
 /// Reads a model file written by `Model.save` (Python) or [`Model::to_bytes`].
@@ -60,7 +63,11 @@ impl Document {
             None => Track::constant(&rest, STILL_FRAMES, STILL_FPS),
         };
         let bone_colors = model.face_bone().map(|fb| vertex_bone_colors(model.rest().len(), model.faces(), fb));
-        Ok(Document { model, model_path, track, track_path, keys: Keys::default(), skeleton, bone_colors })
+        let detailed_bone_colors = match (&bone_colors, model.detailed_faces()) {
+            (Some(c), Some(faces)) => Some(spread_colors(c, faces)),
+            _ => None,
+        };
+        Ok(Document { model, model_path, track, track_path, keys: Keys::default(), skeleton, bone_colors, detailed_bone_colors })
     }
 
     /// Frames in the track, #F ≥ 1.
@@ -79,17 +86,17 @@ impl Document {
         self.keys.set(frame, &self.track.positions[frame], pose);
     }
 
-    /// Whether the model has a fine-scale detail layer to add on top of the bones. The detail
-    /// layer is another issue's work; until a model can carry one this is always false.
+    /// Whether the model has a fine-scale detail layer to add on top of the bones.
     pub fn has_details(&self) -> bool {
-        false
+        self.model.has_details()
     }
 
-    /// The mesh for control positions `pose` (#K → #V); with `details`, the detail layer is
-    /// added when the model has one (see [`Self::has_details`]).
+    /// The mesh for control positions `pose`: the base (#V), or with `details` on a model that
+    /// has a detail layer the detailed mesh (#V', faces `model.detailed_faces()`, Eq. 4).
     pub fn synthesize(&self, pose: &[Vec3], details: bool) -> Result<Vec<Vec3>, String> {
-        // The detail layer plugs in here, when `details && self.has_details()`.
-        let _ = details;
+        if details && self.has_details() {
+            return self.model.synthesize_detailed(pose, DetailMode::Predicted).map(|(_, d)| d).map_err(|e| format!("detailed synthesis failed: {e}"));
+        }
         self.model.synthesize(pose).map_err(|e| format!("synthesis failed: {e}"))
     }
 
@@ -117,6 +124,31 @@ fn hold_gaps(track: &mut Track, rest: &[Vec3]) {
             }
         }
     }
+}
+
+/// Colours of the base vertices (#V) spread to a subdivided mesh over them (`faces`, whose
+/// first #V vertices are the base's, as Loop subdivision numbers them): each new vertex takes
+/// the colour of a coloured vertex of a face it shares, one ring per pass.
+fn spread_colors(base: &[[f32; 3]], faces: &[[usize; 3]]) -> Vec<[f32; 3]> {
+    let n = faces.iter().flatten().map(|&v| v + 1).max().unwrap_or(0).max(base.len());
+    let mut colors: Vec<Option<[f32; 3]>> = (0..n).map(|v| base.get(v).copied()).collect();
+    loop {
+        let mut changed = false;
+        for f in faces {
+            if let Some(c) = f.iter().find_map(|&v| colors[v]) {
+                for &v in f {
+                    if colors[v].is_none() {
+                        colors[v] = Some(c);
+                        changed = true;
+                    }
+                }
+            }
+        }
+        if !changed {
+            break;
+        }
+    }
+    colors.into_iter().map(|c| c.unwrap_or([0.5; 3])).collect()
 }
 
 /// A colour per vertex: the bone of its first incident face, hues spread by the golden ratio.

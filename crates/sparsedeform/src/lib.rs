@@ -9,6 +9,7 @@
 pub mod abstract_bones;
 pub mod closest_point;
 pub mod deformation_gradient;
+pub mod detail_layer;
 pub mod edge_stretch;
 pub mod error;
 pub mod farthest_point;
@@ -22,6 +23,7 @@ pub mod loop_subdivision;
 pub mod mesh;
 pub mod model;
 pub mod model_format;
+pub mod normal_displacement;
 pub mod normals;
 pub mod poisson_translation;
 pub mod quaternion;
@@ -31,8 +33,10 @@ pub mod registration;
 pub mod ridge;
 pub mod rigid_alignment;
 pub mod rms_error;
+pub mod scalar_kcca;
 pub mod skinning_weights;
 pub mod template_fitting;
+pub mod taubin_smoothing;
 
 pub use error::{Error, Result};
 pub use mesh::TriMesh;
