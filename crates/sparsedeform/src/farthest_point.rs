@@ -1,10 +1,13 @@
 //! Farthest-point sampling by geodesic distance: a suggestion of control points.
 
 use crate::geodesic::HeatGeodesic;
+use crate::local_controls::edge_path_distances;
 use crate::{Error, Result};
 
 /// `n` vertex indices spread over the surface, each the vertex geodesically farthest from
-/// those before it (Eldar et al. 1997). Deterministic: the first sample is the vertex
+/// those before it (Eldar et al. 1997), by shortest paths along the edges of the geodesic's
+/// mesh ([`edge_path_distances`]: the heat method's far field breaks down on meshes with very
+/// uneven triangles, which clustered the samples on the horse). Deterministic: the first sample is the vertex
 /// farthest from `start` (default: the vertex nearest the centroid), so extremities come
 /// first; ties go to the lowest index.
 pub fn farthest_points(geodesic: &HeatGeodesic, n: usize, start: Option<usize>) -> Result<Vec<usize>> {
@@ -18,12 +21,13 @@ pub fn farthest_points(geodesic: &HeatGeodesic, n: usize, start: Option<usize>) 
         Some(s) => s,
         None => nearest_to_centroid(mesh.vertices()),
     };
-    let mut nearest = geodesic.distance(&[start])?;
+    let distance = |s: usize| -> Result<Vec<f64>> { Ok(edge_path_distances(mesh, &[s])?.remove(0)) };
+    let mut nearest = distance(start)?;
     let mut chosen: Vec<usize> = Vec::with_capacity(n);
     while chosen.len() < n {
         let next = argmax(&nearest, &chosen);
         chosen.push(next);
-        let d = geodesic.distance(&[next])?;
+        let d = distance(next)?;
         if chosen.len() == 1 {
             nearest = d; // the start vertex only seeded the search
         } else {

@@ -1,6 +1,7 @@
 //! Geometry-local control sets (§6.1.1): each bone listens only to its `kc` geodesically
 //! nearest control points, so distant parts (thumb and pinky) are not falsely coupled.
 
+use rayon::prelude::*;
 use crate::geodesic::HeatGeodesic;
 use crate::mesh::p;
 use crate::{Error, Result, TriMesh};
@@ -52,6 +53,50 @@ pub fn control_distances(geodesic: &HeatGeodesic, controls: &[usize]) -> Result<
     controls.iter().map(|&c| geodesic.distance(&[c])).collect()
 }
 
+/// Per-control shortest-path distances along the mesh edges (Dijkstra), `K × #V`: an upper
+/// bound of the geodesic distance that never breaks down. The heat method does on meshes
+/// with very uneven triangles (the face's 1.4-long triangles beside 0.017 mean edges, where
+/// heat at `t = h²` cannot cross them): far vertices come out nearer than their Euclidean
+/// distance, which scrambles the nearest-control sets. Unreachable vertices get `+∞`.
+pub fn edge_path_distances(mesh: &crate::TriMesh, controls: &[usize]) -> Result<Vec<Vec<f64>>> {
+    use std::cmp::Reverse;
+    use std::collections::BinaryHeap;
+    let n = mesh.n_vertices();
+    if let Some(&index) = controls.iter().find(|&&c| c >= n) {
+        return Err(Error::IndexOutOfRange { what: "control vertex", index, len: n });
+    }
+    let v = mesh.vertices();
+    let mut adj: Vec<Vec<(usize, f64)>> = vec![Vec::new(); n];
+    for [a, b] in mesh.edges() {
+        let l = (0..3).map(|k| (v[a][k] - v[b][k]).powi(2)).sum::<f64>().sqrt();
+        adj[a].push((b, l));
+        adj[b].push((a, l));
+    }
+    Ok(controls
+        .par_iter()
+        .map(|&s| {
+            let mut d = vec![f64::INFINITY; n];
+            d[s] = 0.0;
+            // f64 distances are non-negative, so their bit patterns order like the values.
+            let mut heap = BinaryHeap::from([Reverse((0u64, s))]);
+            while let Some(Reverse((bits, u))) = heap.pop() {
+                let du = f64::from_bits(bits);
+                if du > d[u] {
+                    continue;
+                }
+                for &(w, l) in &adj[u] {
+                    let nd = du + l;
+                    if nd < d[w] {
+                        d[w] = nd;
+                        heap.push(Reverse((nd.to_bits(), w)));
+                    }
+                }
+            }
+            d
+        })
+        .collect())
+}
+
 /// The `kc` control points nearest to each bone centre (indices into `controls`, nearest
 /// first, ties by index), #B × min(kc, K). `distances` is [`control_distances`]' output.
 pub fn geometry_local_controls(distances: &[Vec<f64>], centres: &[usize], kc: usize) -> Result<Vec<Vec<usize>>> {
@@ -81,6 +126,34 @@ mod tests {
     use super::*;
     use crate::geodesic::tests::grid;
     use crate::geodesic::HeatOptions;
+
+    #[test]
+    fn edge_path_distances_bound_the_geodesic_and_reach_everything() {
+        let n = 21;
+        let m = grid(n);
+        let v = m.vertices();
+        let d = edge_path_distances(&m, &[0, n * n - 1]).unwrap();
+        for (s, field) in [0, n * n - 1].into_iter().zip(&d) {
+            assert_eq!(field[s], 0.0);
+            for (i, &x) in field.iter().enumerate() {
+                let euclid = (0..3).map(|k| (v[i][k] - v[s][k]).powi(2)).sum::<f64>().sqrt();
+                // Never below the straight line, at most √2 over it on a triangulated grid.
+                assert!(x >= euclid - 1e-12 && x <= std::f64::consts::SQRT_2 * euclid + 1e-12, "{i}: {x} vs {euclid}");
+            }
+        }
+        // Symmetric: the distance between the two sources either way.
+        assert!((d[0][n * n - 1] - d[1][0]).abs() < 1e-12);
+        // Another component is unreachable: +∞, not a wrong finite distance.
+        let mut verts = v.to_vec();
+        let mut faces = m.faces().to_vec();
+        let o = verts.len();
+        verts.extend([[5.0, 5.0, 0.0], [6.0, 5.0, 0.0], [5.0, 6.0, 0.0]]);
+        faces.push([o, o + 1, o + 2]);
+        let two = TriMesh::new(verts, faces).unwrap();
+        let d = edge_path_distances(&two, &[0]).unwrap();
+        assert!(d[0][o].is_infinite() && d[0][n * n - 1].is_finite());
+        assert!(matches!(edge_path_distances(&two, &[o + 3]), Err(Error::IndexOutOfRange { .. })));
+    }
 
     #[test]
     fn nearest_controls_on_a_plane() {

@@ -11,9 +11,8 @@ use crate::abstract_bones::{abstract_bones, AbstractBones, BoneOptions};
 use crate::detail_layer::{DetailLayer, DetailMesh, DetailMode, DetailOptions, DetailSource, DetailTimes};
 use crate::taubin_smoothing::taubin_smoothing;
 use crate::edge_stretch::EdgeStretch;
-use crate::geodesic::{HeatGeodesic, HeatOptions};
 use crate::kcca::{KccaOptions, KccaRegressor};
-use crate::local_controls::{bone_centre_vertices, control_distances, geometry_local_controls};
+use crate::local_controls::{bone_centre_vertices, edge_path_distances, geometry_local_controls};
 use crate::model_format::{Reader, Writer};
 use crate::poisson_translation::PoissonTranslation;
 use crate::quaternion::{blend, from_vec4, hemisphere_aligned, relative_rotation, to_vec4};
@@ -831,9 +830,9 @@ impl BoneRig {
         let nb = bones.n_bones;
 
         let inputs: Vec<Vec<usize>> = if options.method.geometry_local() {
-            let geodesic = HeatGeodesic::new(mesh, HeatOptions::default())?;
+            // Edge-path distances, not the heat method: see `edge_path_distances`.
             let centres = bone_centre_vertices(mesh, &bones.face_bone, nb)?;
-            let distances = control_distances(&geodesic, controls)?;
+            let distances = edge_path_distances(mesh, controls)?;
             geometry_local_controls(&distances, &centres, options.kc)?
         } else {
             vec![(0..controls.len()).collect(); nb]
