@@ -1,8 +1,11 @@
 //! Geodesic distance on a triangle mesh by the heat method (Crane, Weischedel & Wardetzky
 //! 2013), with both sparse Cholesky factorisations computed once per mesh.
 //!
-//! Used for the geometry-local control sets (§6.1.1: each bone's `kc` geodesically
-//! nearest control points) and for farthest-point control suggestion.
+//! Exposed to Python as `Geodesic`. With `t = h²` (mean edge length `h`) the heat decays
+//! too fast to cross very uneven meshes (long triangles beside short ones): far from the
+//! source the field is noise and distances come out below the straight line. The model's
+//! control sets and farthest-point sampling therefore use edge-path distances
+//! ([`crate::local_controls::edge_path_distances`]), which never break down.
 
 use crate::laplacian::{cotangent_laplacian, lumped_mass};
 use crate::mesh::p;

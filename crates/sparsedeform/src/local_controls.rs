@@ -1,10 +1,10 @@
 //! Geometry-local control sets (§6.1.1): each bone listens only to its `kc` geodesically
-//! nearest control points, so distant parts (thumb and pinky) are not falsely coupled.
+//! nearest control points (by shortest paths along the edges), so distant parts (thumb
+//! and pinky) are not falsely coupled.
 
-use rayon::prelude::*;
-use crate::geodesic::HeatGeodesic;
 use crate::mesh::p;
 use crate::{Error, Result, TriMesh};
+use rayon::prelude::*;
 use nalgebra::Vector3;
 
 /// For each bone, the mesh vertex nearest to the centre of the vertices it controls, #B.
@@ -48,17 +48,12 @@ pub fn bone_centre_vertices(mesh: &TriMesh, face_bone: &[usize], n_bones: usize)
         .collect()
 }
 
-/// Per-control geodesic distance fields, `K × #V`: one heat-method solve per control.
-pub fn control_distances(geodesic: &HeatGeodesic, controls: &[usize]) -> Result<Vec<Vec<f64>>> {
-    controls.iter().map(|&c| geodesic.distance(&[c])).collect()
-}
-
 /// Per-control shortest-path distances along the mesh edges (Dijkstra), `K × #V`: an upper
 /// bound of the geodesic distance that never breaks down. The heat method does on meshes
 /// with very uneven triangles (the face's 1.4-long triangles beside 0.017 mean edges, where
 /// heat at `t = h²` cannot cross them): far vertices come out nearer than their Euclidean
 /// distance, which scrambles the nearest-control sets. Unreachable vertices get `+∞`.
-pub fn edge_path_distances(mesh: &crate::TriMesh, controls: &[usize]) -> Result<Vec<Vec<f64>>> {
+pub fn edge_path_distances(mesh: &TriMesh, controls: &[usize]) -> Result<Vec<Vec<f64>>> {
     use std::cmp::Reverse;
     use std::collections::BinaryHeap;
     let n = mesh.n_vertices();
@@ -98,7 +93,7 @@ pub fn edge_path_distances(mesh: &crate::TriMesh, controls: &[usize]) -> Result<
 }
 
 /// The `kc` control points nearest to each bone centre (indices into `controls`, nearest
-/// first, ties by index), #B × min(kc, K). `distances` is [`control_distances`]' output.
+/// first, ties by index), #B × min(kc, K). `distances` is [`edge_path_distances`]' output.
 pub fn geometry_local_controls(distances: &[Vec<f64>], centres: &[usize], kc: usize) -> Result<Vec<Vec<usize>>> {
     if kc == 0 {
         return Err(Error::InvalidInput("kc (local control points per bone) must be at least 1".into()));
@@ -125,7 +120,6 @@ pub fn geometry_local_controls(distances: &[Vec<f64>], centres: &[usize], kc: us
 mod tests {
     use super::*;
     use crate::geodesic::tests::grid;
-    use crate::geodesic::HeatOptions;
 
     #[test]
     fn edge_path_distances_bound_the_geodesic_and_reach_everything() {
@@ -159,7 +153,6 @@ mod tests {
     fn nearest_controls_on_a_plane() {
         let n = 21;
         let m = grid(n);
-        let g = HeatGeodesic::new(&m, HeatOptions::default()).unwrap();
         // Bones: left and right halves of the grid (by triangle centroid).
         let face_bone: Vec<usize> = m.faces().iter().map(|t| {
             let x: f64 = t.iter().map(|&i| m.vertices()[i][0]).sum::<f64>() / 3.0;
@@ -170,7 +163,7 @@ mod tests {
         assert!((cx[0] - 0.25).abs() < 0.06 && (cx[1] - 0.75).abs() < 0.06, "{cx:?}");
         // Controls: left corners first, then right corners, then the centre.
         let controls = [0, n * (n - 1), n - 1, n * n - 1, (n / 2) * n + n / 2];
-        let d = control_distances(&g, &controls).unwrap();
+        let d = edge_path_distances(&m, &controls).unwrap();
         let local = geometry_local_controls(&d, &centres, 3).unwrap();
         let mut left = local[0].clone();
         left.sort();
