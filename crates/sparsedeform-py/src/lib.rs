@@ -249,18 +249,7 @@ impl Model {
     ) -> PyResult<Self> {
         let ex = frames(&examples, "examples")?;
         let f = triangles(&faces)?;
-        let options = ModelOptions {
-            method: Method::parse(method).map_err(to_py)?,
-            n_bones,
-            kc,
-            kp,
-            beta,
-            max_influences,
-            refits,
-            sigma_scale,
-            translation_prior,
-            kcca: KccaOptions { width_scale: kcca_width, regularization: kcca_regularization, components: None },
-        };
+        let options = model_options(method, n_bones, kc, kp, beta, max_influences, refits, sigma_scale, translation_prior, kcca_regularization, kcca_width)?;
         let inner = py.allow_threads(|| CoreModel::fit(&ex, &f, &controls, reference, &options)).map_err(to_py)?;
         Ok(Self { inner })
     }
@@ -443,18 +432,7 @@ impl Model {
     ) -> PyResult<Self> {
         let ex = frames(&examples, "examples")?;
         let f = triangles(&faces)?;
-        let options = ModelOptions {
-            method: Method::parse(method).map_err(to_py)?,
-            n_bones,
-            kc,
-            kp,
-            beta,
-            max_influences,
-            refits,
-            sigma_scale,
-            translation_prior,
-            kcca: KccaOptions { width_scale: kcca_width, regularization: kcca_regularization, components: None },
-        };
+        let options = model_options(method, n_bones, kc, kp, beta, max_influences, refits, sigma_scale, translation_prior, kcca_regularization, kcca_width)?;
         let meshes: Option<Vec<(Vec<Vec3>, Vec<[usize; 3]>)>> = match (detail_vertices, detail_faces) {
             (Some(v), Some(t)) => {
                 if v.len() != t.len() {
@@ -744,6 +722,35 @@ fn fit_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     d.set_item("point_to_plane", o.point_to_plane)?;
     d.set_item("marker_outlier", o.marker_outlier)?;
     Ok(d)
+}
+
+/// The core's training options from the keyword arguments both `fit` bindings take.
+#[allow(clippy::too_many_arguments)]
+fn model_options(
+    method: &str,
+    n_bones: Option<usize>,
+    kc: usize,
+    kp: usize,
+    beta: f64,
+    max_influences: usize,
+    refits: usize,
+    sigma_scale: f64,
+    translation_prior: f64,
+    kcca_regularization: f64,
+    kcca_width: f64,
+) -> PyResult<ModelOptions> {
+    Ok(ModelOptions {
+        method: Method::parse(method).map_err(to_py)?,
+        n_bones,
+        kc,
+        kp,
+        beta,
+        max_influences,
+        refits,
+        sigma_scale,
+        translation_prior,
+        kcca: KccaOptions { width_scale: kcca_width, regularization: kcca_regularization, components: None },
+    })
 }
 
 #[pymodule]

@@ -561,16 +561,11 @@ pub fn loo_shrinkage(h: &[Vec<f64>], x: &[f64], kcca: &KccaOptions) -> Result<f6
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mesh::tests::octahedron;
 
+    /// The unit sphere of the geodesic tests (a Loop-subdivided octahedron, projected).
     fn sphere_base(levels: usize) -> (Vec<Vec3>, Vec<[usize; 3]>) {
-        let m = octahedron();
-        let s = LoopSubdivision::new(m.faces(), m.n_vertices(), levels).unwrap();
-        let v = s.apply(m.vertices()).into_iter().map(|q| {
-            let l = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).sqrt();
-            [q[0] / l, q[1] / l, q[2] / l]
-        }).collect();
-        (v, s.fine_faces().to_vec())
+        let m = crate::geodesic::tests::sphere(levels);
+        (m.vertices().to_vec(), m.faces().to_vec())
     }
 
     /// The base subdivided and pushed along its normals by `h(i)`: a detailed mesh of the
