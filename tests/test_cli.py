@@ -169,14 +169,6 @@ def call(*args):
 
 
 @pytest.fixture(scope="module")
-def hand_dir(tmp_path_factory):
-    """The small demo hand (14 examples, 2,880 vertices, 20 controls, a 6-frame track)."""
-    out = tmp_path_factory.mktemp("hand")
-    sd.generate_hand(out, resolution="small", n_track_frames=6)
-    return out
-
-
-@pytest.fixture(scope="module")
 def trained(hand_dir, tmp_path_factory):
     path = tmp_path_factory.mktemp("model") / "hand.model"
     p = run("train", hand_dir / "examples.npz", "--bones", BONES, "-o", path)

@@ -17,16 +17,6 @@ BONES = 60
 
 
 @pytest.fixture(scope="module")
-def hand():
-    return sd.generate_hand(resolution="small", n_track_frames=4)
-
-
-@pytest.fixture(scope="module")
-def examples(hand):
-    return sd.ExampleSet(hand.example_vertices, hand.faces, controls=hand.controls)
-
-
-@pytest.fixture(scope="module")
 def high(hand):
     return sd.ExampleSet(hand.example_vertices_high, hand.faces_high)
 

@@ -25,13 +25,6 @@ def run(*args, cwd=None):
 
 
 @pytest.fixture(scope="module")
-def hand_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("hand")
-    sd.generate_hand(out, resolution="small", n_track_frames=6)
-    return out
-
-
-@pytest.fixture(scope="module")
 def detailed_model(hand_dir, tmp_path_factory):
     path = tmp_path_factory.mktemp("model") / "d.model"
     p = run("train", hand_dir / "examples.npz", "--bones", BONES, "--details", hand_dir / "details.npz", "-o", path)

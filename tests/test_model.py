@@ -18,16 +18,6 @@ BASELINES = ("ridge", "rbf")  # per-vertex regressions: no bones, exact at the e
 
 
 @pytest.fixture(scope="module")
-def hand():
-    return sd.generate_hand(resolution="small", n_track_frames=4)
-
-
-@pytest.fixture(scope="module")
-def examples(hand):
-    return sd.ExampleSet(hand.example_vertices, hand.faces, controls=hand.controls)
-
-
-@pytest.fixture(scope="module")
 def aligned(examples):
     """(F, V, 3) the examples rigidly aligned to frame 0: the frame every model lives in."""
     return sd.align_frames(examples.vertices, 0)[0]

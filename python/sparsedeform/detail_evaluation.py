@@ -34,6 +34,7 @@ import numpy as np
 from .details import (DEFAULT_DETAIL_MODE, DETAIL_MODES, _core_normals, check_detail_mode, local_normal_angles,
                       resolve_details, smooth_mesh)
 from .errors import InputError
+from .evaluation import crossval_folds
 from .formats import ExampleSet
 from .geometry import align_frames, rms_error
 from .model import DEFAULT_METHOD, Model, resolve_controls
@@ -132,17 +133,7 @@ def crossval_details(examples: ExampleSet, controls=None, *, details, detail_fac
     high = None
     if source != "smooth":
         high = [t.apply(v) for t, v in zip(transforms, source.vertices)]
-    if train_frames is None:
-        folds = [([f for f in range(ex.n_frames) if f != h], [h]) for h in range(ex.n_frames)]
-    else:
-        train = sorted({int(f) for f in train_frames})
-        bad = [f for f in train if not 0 <= f < ex.n_frames]
-        if bad:
-            raise InputError(f"train frame {bad[0]} is out of range (there are {ex.n_frames} frames)")
-        held = [f for f in range(ex.n_frames) if f not in set(train)]
-        if not held:
-            raise InputError("every frame is a training frame: nothing is left to predict")
-        folds = [(train, held)]
+    folds = crossval_folds(ex.n_frames, train_frames)
     reference = aligned[0]
     frames, preds, base_rms, train_s, synth_ms = [], [], [], [], []
     per_mode: dict[str, dict[str, list]] = {}

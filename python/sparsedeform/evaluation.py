@@ -53,6 +53,21 @@ class CrossvalResult:
         }
 
 
+
+def crossval_folds(n_frames: int, train_frames=None) -> list[tuple[list[int], list[int]]]:
+    """The (train, held-out) frame lists of an evaluation: leave-one-out over every frame
+    without ``train_frames``, else one fold training on those and holding out the rest."""
+    if train_frames is None:
+        return [([f for f in range(n_frames) if f != h], [h]) for h in range(n_frames)]
+    train = sorted({int(f) for f in train_frames})
+    bad = [f for f in train if not 0 <= f < n_frames]
+    if bad:
+        raise InputError(f"train frame {bad[0]} is out of range (there are {n_frames} frames)")
+    held = [f for f in range(n_frames) if f not in set(train)]
+    if not held:
+        raise InputError("every frame is a training frame: nothing is left to predict")
+    return [(train, held)]
+
 def crossval(examples: ExampleSet, controls=None, *, method: Optional[str] = None,
              train_frames: Optional[Sequence[int]] = None, progress=None, **fit_options) -> CrossvalResult:
     """Evaluate ``method`` on ``examples``.
@@ -71,17 +86,7 @@ def crossval(examples: ExampleSet, controls=None, *, method: Optional[str] = Non
     idx = resolve_controls(ex, controls)
     aligned, transforms = align_frames(ex.vertices, 0)
     method = DEFAULT_METHOD if method is None else method
-    if train_frames is None:
-        folds = [([f for f in range(ex.n_frames) if f != h], [h]) for h in range(ex.n_frames)]
-    else:
-        train = sorted({int(f) for f in train_frames})
-        bad = [f for f in train if not 0 <= f < ex.n_frames]
-        if bad:
-            raise InputError(f"train frame {bad[0]} is out of range (there are {ex.n_frames} frames)")
-        held = [f for f in range(ex.n_frames) if f not in set(train)]
-        if not held:
-            raise InputError("every frame is a training frame: nothing is left to predict")
-        folds = [(train, held)]
+    folds = crossval_folds(ex.n_frames, train_frames)
     frames, preds, errors, train_s, synth_ms = [], [], [], [], []
     n_bones = 0
     options = {}
