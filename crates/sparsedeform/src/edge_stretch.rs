@@ -12,7 +12,8 @@
 //! exact at every example and falls back to the mean stretch far from all of them.
 //! Training poses are then reproduced up to the LBS fitting error.
 //!
-//! Storage `#F × #E × 3`; per frame one RBF evaluation and `O(#F·#E)` for the blend.
+//! Storage `#F × #E × 3` 16-bit values (quantised per edge); per frame one RBF evaluation
+//! and `O(#F·#E)` for the blend.
 
 use crate::model_format::{Reader, Writer};
 use crate::poisson_translation::PoissonTranslation;
@@ -28,11 +29,23 @@ pub struct EdgeStretch {
     blend: RbfRegressor,
     /// Rest edge vectors `d_e`, #E.
     rest: Vec<Vector3<f64>>,
-    /// `s_e^l − d_e`, #E × #F (edge-major, so a frame streams it once), in `f32`: the
-    /// stretch is a small correction to `d_e`, and the per-frame blend is bound by memory
-    /// bandwidth. Stored in the model file as `f64` values, example-major.
-    delta: Vec<[f32; 3]>,
+    /// #F rounded up to a multiple of [`LANES`] (the padding is zero).
+    padded: usize,
+    /// `s_e^l − d_e` quantised per edge: edge `e`'s component `k` of example `l` is
+    /// `scale[e] · quantised[(3e + k)·padded + l]`. Edge- then component-major, so a frame
+    /// streams it once, and each component is a short dot product over the examples. The
+    /// per-frame blend is bound by memory bandwidth: 16 bits hold the stretch, a small
+    /// correction to `d_e`, to 1/65,534 of the edge's largest one.
+    quantised: Vec<i16>,
+    /// Per edge its quantisation step, `max_{l,k} |s_e^l − d_e|_k / 32,767`, #E.
+    scale: Vec<f32>,
 }
+
+/// The lane count of the per-edge dot products (the example axis is padded to it).
+const LANES: usize = 8;
+
+/// The largest quantised magnitude.
+const Q_MAX: f64 = i16::MAX as f64;
 
 impl EdgeStretch {
     /// Fits from `examples` (#F × #V), their bone rotations `rotations` (#F × #B, the
@@ -49,7 +62,7 @@ impl EdgeStretch {
         let rest_pose = &examples[0];
         let rest: Vec<Vector3<f64>> = edges.iter().map(|&[a, b]| Vector3::from(rest_pose[a]) - Vector3::from(rest_pose[b])).collect();
         let ne = edges.len();
-        let mut delta = vec![[0f32; 3]; n * ne];
+        let mut delta = vec![[0f64; 3]; n * ne];
         for (l, (ex, rot)) in examples.iter().zip(rotations).enumerate() {
             let r = poisson.edge_rotations(rot);
             let d: Vec<Vector3<f64>> = edges
@@ -59,10 +72,33 @@ impl EdgeStretch {
                 .map(|((&[a, b], q), d0)| q.inverse_transform_vector(&(Vector3::from(ex[a]) - Vector3::from(ex[b]))) - d0)
                 .collect();
             for (e, v) in d.iter().enumerate() {
-                delta[e * n + l] = [v.x as f32, v.y as f32, v.z as f32];
+                delta[e * n + l] = [v.x, v.y, v.z];
             }
         }
-        Ok(Self { blend, rest, delta })
+        Ok(Self::quantise(blend, rest, &delta, n))
+    }
+
+    /// The model from its edge-major deltas (`delta[e·n + l]`, #E × #F).
+    fn quantise(blend: RbfRegressor, rest: Vec<Vector3<f64>>, delta: &[[f64; 3]], n: usize) -> Self {
+        let padded = n.div_ceil(LANES) * LANES;
+        let ne = rest.len();
+        let mut quantised = vec![0i16; ne * 3 * padded];
+        let mut scale = vec![0f32; ne];
+        quantised.par_chunks_mut(3 * padded).zip(scale.par_iter_mut()).enumerate().for_each(|(e, (q, step))| {
+            let d = &delta[e * n..(e + 1) * n];
+            let largest = d.iter().flatten().fold(0.0f64, |m, x| m.max(x.abs()));
+            // The step is stored in f32: round it first so that quantising uses the same step.
+            *step = (largest / Q_MAX) as f32;
+            let h = *step as f64;
+            if h > 0.0 {
+                for (l, v) in d.iter().enumerate() {
+                    for k in 0..3 {
+                        q[k * padded + l] = (v[k] / h).round().clamp(-Q_MAX, Q_MAX) as i16;
+                    }
+                }
+            }
+        });
+        Self { blend, rest, padded, quantised, scale }
     }
 
     /// #E.
@@ -77,60 +113,172 @@ impl EdgeStretch {
 
     /// The predicted rest-frame edges `s_e(c)`, #E, for the full control vector `x` (3K).
     pub fn predict(&self, x: &[f64]) -> Vec<Vector3<f64>> {
-        let beta = self.blend.predict(x);
+        let beta = self.coefficients(x);
         (0..self.rest.len()).into_par_iter().with_min_len(4096).map(|e| self.edge(e, &beta)).collect()
     }
 
-    /// `β(c)`, #F, for the full control vector `x` (3K).
+    /// `β(c)` for the full control vector `x` (3K), in `f32`, zero-padded to the lane count.
     #[track_caller]
-    pub(crate) fn coefficients(&self, x: &[f64]) -> Vec<f64> {
-        self.blend.predict(x)
+    pub(crate) fn coefficients(&self, x: &[f64]) -> Vec<f32> {
+        let mut beta: Vec<f32> = self.blend.predict(x).iter().map(|&b| b as f32).collect();
+        beta.resize(self.padded, 0.0);
+        beta
     }
 
-    /// `s_e = d_e + Σ_l β_l (s_e^l − d_e)` for the coefficients `beta` (#F).
+    /// `s_e = d_e + Σ_l β_l (s_e^l − d_e)` for the coefficients `beta` of [`Self::coefficients`].
     #[inline]
-    pub(crate) fn edge(&self, e: usize, beta: &[f64]) -> Vector3<f64> {
-        let n = beta.len();
+    pub(crate) fn edge(&self, e: usize, beta: &[f32]) -> Vector3<f64> {
+        let p = self.padded;
+        let q = &self.quantised[3 * e * p..3 * (e + 1) * p];
         let mut s = [0.0f64; 3];
-        for (d, &b) in self.delta[e * n..(e + 1) * n].iter().zip(beta) {
-            for k in 0..3 {
-                s[k] += b * d[k] as f64;
+        for (k, row) in q.chunks_exact(p).enumerate() {
+            // Fixed-size lanes: the compiler keeps them in vector registers, and eight
+            // independent sums hide the add latency (a sequential f64 sum took twice as long).
+            let mut acc = [0.0f32; LANES];
+            for (c, b) in row.chunks_exact(LANES).zip(beta.chunks_exact(LANES)) {
+                let c: &[i16; LANES] = c.try_into().expect("LANES values");
+                let b: &[f32; LANES] = b.try_into().expect("LANES values");
+                for i in 0..LANES {
+                    acc[i] += c[i] as f32 * b[i];
+                }
             }
+            s[k] = (((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]))) as f64;
         }
-        self.rest[e] + Vector3::from(s)
+        self.rest[e] + Vector3::from(s) * self.scale[e] as f64
     }
 
     pub(crate) fn write(&self, w: &mut Writer) {
         self.blend.write(w);
         w.f64s(b"ESRE", &self.rest.iter().flat_map(|v| v.data.0[0]).collect::<Vec<_>>());
-        let (ne, n) = (self.rest.len(), self.delta.len() / self.rest.len().max(1));
-        let example_major: Vec<f64> = (0..n).flat_map(|l| (0..ne).flat_map(move |e| self.delta[e * n + l].map(f64::from))).collect();
-        w.f64s(b"ESDL", &example_major);
+        w.u64(b"ESPD", self.padded as u64);
+        w.f32s(b"ESSC", &self.scale);
+        w.i16s(b"ESDQ", &self.quantised);
     }
 
+    /// Reads [`Self::write`]'s fields; also the first model files' unquantised `f64` deltas
+    /// (example-major), quantised on reading.
     pub(crate) fn read(r: &mut Reader, n_edges: usize, n_examples: usize, control_dim: usize) -> Result<Self> {
+        let bad = || Error::Format("model file is inconsistent: edge stretch model".into());
         let blend = RbfRegressor::read(r)?;
-        let vecs = |flat: Vec<f64>| -> Option<Vec<Vector3<f64>>> {
-            (flat.len() % 3 == 0).then(|| flat.chunks_exact(3).map(|c| Vector3::new(c[0], c[1], c[2])).collect())
-        };
-        let rest = vecs(r.f64s(b"ESRE")?);
-        let delta = vecs(r.f64s(b"ESDL")?);
-        match (rest, delta) {
-            (Some(rest), Some(delta))
-                if rest.len() == n_edges
-                    && delta.len() == n_edges * n_examples
-                    && blend.input_dim() == control_dim
-                    && blend.output_dim() == n_examples
-                    && delta.iter().flatten().all(|x| x.is_finite() && x.abs() <= f32::MAX as f64) =>
-            {
-                let mut edge_major = vec![[0f32; 3]; delta.len()];
-                for (i, v) in delta.iter().enumerate() {
-                    let (l, e) = (i / n_edges, i % n_edges);
-                    edge_major[e * n_examples + l] = [v.x as f32, v.y as f32, v.z as f32];
-                }
-                Ok(Self { blend, rest, delta: edge_major })
-            }
-            _ => Err(Error::Format("model file is inconsistent: edge stretch model".into())),
+        if blend.input_dim() != control_dim || blend.output_dim() != n_examples {
+            return Err(bad());
         }
+        let flat = r.f64s(b"ESRE")?;
+        if flat.len() != 3 * n_edges || flat.iter().any(|x| !x.is_finite()) {
+            return Err(bad());
+        }
+        let rest: Vec<Vector3<f64>> = flat.chunks_exact(3).map(|c| Vector3::new(c[0], c[1], c[2])).collect();
+        if r.next_is(b"ESDL") {
+            let flat = r.f64s(b"ESDL")?;
+            if flat.len() != 3 * n_edges * n_examples || flat.iter().any(|x| !x.is_finite()) {
+                return Err(bad());
+            }
+            let mut delta = vec![[0f64; 3]; n_edges * n_examples];
+            for (i, c) in flat.chunks_exact(3).enumerate() {
+                let (l, e) = (i / n_edges, i % n_edges);
+                delta[e * n_examples + l] = [c[0], c[1], c[2]];
+            }
+            return Ok(Self::quantise(blend, rest, &delta, n_examples));
+        }
+        let padded = r.usize(b"ESPD")?;
+        let scale = r.f32s(b"ESSC")?;
+        let quantised = r.i16s(b"ESDQ")?;
+        let padding_is_zero = || quantised.chunks_exact(padded).all(|row| row[n_examples..].iter().all(|&q| q == 0));
+        if padded == 0
+            || padded != n_examples.div_ceil(LANES) * LANES
+            || scale.len() != n_edges
+            || scale.iter().any(|h| !(h.is_finite() && *h >= 0.0))
+            || quantised.len() != 3 * n_edges * padded
+            || !padding_is_zero()
+        {
+            return Err(bad());
+        }
+        Ok(Self { blend, rest, padded, quantised, scale })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 4 × 3 grid in the plane, one bone, and `n` examples stretching it by different
+    /// factors along x and y: edges change length, rotations stay the identity.
+    fn stretched_grid(n: usize) -> (PoissonTranslation, Vec<Vec<Vec3>>, Vec<Vec<Matrix3<f64>>>, Vec<f64>) {
+        let rest: Vec<Vec3> = (0..12).map(|i| [(i % 4) as f64, (i / 4) as f64, 0.0]).collect();
+        let mut edges = Vec::new();
+        for i in 0..12 {
+            if i % 4 < 3 {
+                edges.push([i, i + 1]);
+            }
+            if i / 4 < 2 {
+                edges.push([i, i + 4]);
+            }
+        }
+        let weights: Vec<Vec<(usize, f64)>> = vec![vec![(0, 1.0)]; 12];
+        let controls = [0, 3, 8, 11];
+        let poisson = PoissonTranslation::new(&rest, &edges, &weights, 1, &controls, 3.0, 0.0).unwrap();
+        let mut examples = Vec::new();
+        let mut xs = Vec::new();
+        for l in 0..n {
+            let (sx, sy) = (1.0 + 0.13 * l as f64, 1.0 - 0.07 * (l * l % 5) as f64);
+            let p: Vec<Vec3> = rest.iter().map(|q| [sx * q[0], sy * q[1], 0.01 * l as f64 * q[0] * q[1]]).collect();
+            xs.extend(controls.iter().flat_map(|&k| p[k]));
+            examples.push(p);
+        }
+        (poisson, examples, vec![vec![Matrix3::identity()]; n], xs)
+    }
+
+    #[test]
+    fn training_edges_are_reproduced_to_the_quantisation_step() {
+        for n in [1, 5, 8, 11] {
+            let (poisson, examples, rotations, xs) = stretched_grid(n);
+            let stretch = EdgeStretch::fit(&examples, &rotations, &xs, &poisson).unwrap();
+            assert_eq!(stretch.padded % LANES, 0);
+            let dim = xs.len() / n;
+            for (l, ex) in examples.iter().enumerate() {
+                let s = stretch.predict(&xs[l * dim..(l + 1) * dim]);
+                for (e, &[a, b]) in poisson.edges().iter().enumerate() {
+                    let truth = Vector3::from(ex[a]) - Vector3::from(ex[b]);
+                    // RBF interpolation is exact up to its 1e-8 ridge; the 16-bit deltas to
+                    // 1/65,534 of the largest stretch (here ≤ 1.3 edge lengths).
+                    assert!((s[e] - truth).norm() < 1e-4, "n {n} example {l} edge {e}: {} vs {truth}", s[e]);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn write_read_round_trip_is_exact_and_the_first_format_still_reads() {
+        let (poisson, examples, rotations, xs) = stretched_grid(6);
+        let stretch = EdgeStretch::fit(&examples, &rotations, &xs, &poisson).unwrap();
+        let mut w = Writer::new();
+        stretch.write(&mut w);
+        let bytes = w.finish();
+        let mut r = Reader::new(&bytes).unwrap();
+        let back = EdgeStretch::read(&mut r, poisson.edges().len(), 6, xs.len() / 6).unwrap();
+        assert_eq!(back.quantised, stretch.quantised);
+        assert_eq!(back.scale, stretch.scale);
+        let x = &xs[xs.len() / 6..2 * xs.len() / 6];
+        assert_eq!(back.predict(x), stretch.predict(x));
+
+        // The first model files stored unquantised f64 deltas, example-major.
+        let ne = poisson.edges().len();
+        let mut w = Writer::new();
+        stretch.blend.write(&mut w);
+        w.f64s(b"ESRE", &stretch.rest.iter().flat_map(|v| v.data.0[0]).collect::<Vec<_>>());
+        let legacy: Vec<f64> = (0..6)
+            .flat_map(|l| (0..ne).flat_map(move |e| (0..3).map(move |k| (e, k, l))))
+            .map(|(e, k, l)| stretch.scale[e] as f64 * stretch.quantised[(3 * e + k) * stretch.padded + l] as f64)
+            .collect();
+        w.f64s(b"ESDL", &legacy);
+        let bytes = w.finish();
+        let old = EdgeStretch::read(&mut Reader::new(&bytes).unwrap(), ne, 6, xs.len() / 6).unwrap();
+        for (a, b) in old.predict(x).iter().zip(stretch.predict(x)) {
+            assert!((a - b).norm() < 1e-4);
+        }
+
+        // Wrong counts are format errors, not panics.
+        let mut r = Reader::new(&bytes).unwrap();
+        assert!(matches!(EdgeStretch::read(&mut r, ne + 1, 6, xs.len() / 6), Err(Error::Format(_))));
     }
 }

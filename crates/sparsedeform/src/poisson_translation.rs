@@ -982,7 +982,7 @@ mod tests {
             .collect();
         let c: Vec<Vec3> = ctrl.iter().map(|&k| rig.rest[k]).collect();
         let x: Vec<f64> = (0..xs.len() / n_examples).map(|i| 0.5 * (xs[i] + xs[xs.len() / n_examples + i])).collect();
-        let frames = 60;
+        let frames = 200;
         let (mut t_predict, mut t_solve, mut t_stage, mut t_plain, mut t_fused) = (vec![], vec![], vec![], vec![], vec![]);
         let mut acc = 0.0;
         for _ in 0..frames {
@@ -1001,7 +1001,7 @@ mod tests {
             t_plain.push((t3 - t2).as_secs_f64());
         }
         println!(
-            "translation stage #B={} #V={} #E={} #F={n_examples} #K={}: stage {:.2} ms = predict {:.2} ms + solve {:.2} ms; fused solve_stretched {:.2} ms; plain solve {:.2} ms (median of {frames}; acc {acc:.6}, threads {})",
+            "translation stage #B={} #V={} #E={} #F={n_examples} #K={}: stage {:.2} ms = predict {:.2} ms + solve {:.2} ms; fused solve_stretched {:.2} ms (fastest {:.2} ms); plain solve {:.2} ms (fastest {:.2} ms) (median of {frames}; acc {acc:.6}, threads {})",
             rig.n_bones,
             rig.rest.len(),
             rig.edges.len(),
@@ -1009,8 +1009,10 @@ mod tests {
             median_ms(t_stage),
             median_ms(t_predict),
             median_ms(t_solve),
-            median_ms(t_fused),
-            median_ms(t_plain),
+            median_ms(t_fused.clone()),
+            t_fused.iter().cloned().fold(f64::MAX, f64::min) * 1e3,
+            median_ms(t_plain.clone()),
+            t_plain.iter().cloned().fold(f64::MAX, f64::min) * 1e3,
             rayon::current_num_threads()
         );
     }
