@@ -44,6 +44,22 @@ pub struct EdgeStretch {
 /// The lane count of the per-edge dot products (the example axis is padded to it).
 const LANES: usize = 8;
 
+/// `Σ_i q_i b_i` over equally long slices whose length is a multiple of [`LANES`], in `f32`
+/// lanes: fixed-size chunks, which the compiler keeps in vector registers (eight independent
+/// sums also hide the add latency: a sequential `f64` sum took twice as long).
+#[inline(always)]
+fn dot(q: &[i16], b: &[f32]) -> f64 {
+    let mut acc = [0.0f32; LANES];
+    for (c, b) in q.chunks_exact(LANES).zip(b.chunks_exact(LANES)) {
+        let c: &[i16; LANES] = c.try_into().expect("LANES values");
+        let b: &[f32; LANES] = b.try_into().expect("LANES values");
+        for i in 0..LANES {
+            acc[i] += c[i] as f32 * b[i];
+        }
+    }
+    (((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]))) as f64
+}
+
 /// The largest quantised magnitude.
 const Q_MAX: f64 = i16::MAX as f64;
 
@@ -114,7 +130,9 @@ impl EdgeStretch {
     /// The predicted rest-frame edges `s_e(c)`, #E, for the full control vector `x` (3K).
     pub fn predict(&self, x: &[f64]) -> Vec<Vector3<f64>> {
         let beta = self.coefficients(x);
-        (0..self.rest.len()).into_par_iter().with_min_len(4096).map(|e| self.edge(e, &beta)).collect()
+        let mut out = vec![Vector3::zeros(); self.rest.len()];
+        out.par_chunks_mut(4096).enumerate().for_each(|(chunk, out)| self.edges_into(chunk * 4096, &beta, out));
+        out
     }
 
     /// `β(c)` for the full control vector `x` (3K), in `f32`, zero-padded to the lane count.
@@ -125,26 +143,33 @@ impl EdgeStretch {
         beta
     }
 
-    /// `s_e = d_e + Σ_l β_l (s_e^l − d_e)` for the coefficients `beta` of [`Self::coefficients`].
-    #[inline]
-    pub(crate) fn edge(&self, e: usize, beta: &[f32]) -> Vector3<f64> {
-        let p = self.padded;
-        let q = &self.quantised[3 * e * p..3 * (e + 1) * p];
-        let mut s = [0.0f64; 3];
-        for (k, row) in q.chunks_exact(p).enumerate() {
-            // Fixed-size lanes: the compiler keeps them in vector registers, and eight
-            // independent sums hide the add latency (a sequential f64 sum took twice as long).
-            let mut acc = [0.0f32; LANES];
-            for (c, b) in row.chunks_exact(LANES).zip(beta.chunks_exact(LANES)) {
-                let c: &[i16; LANES] = c.try_into().expect("LANES values");
-                let b: &[f32; LANES] = b.try_into().expect("LANES values");
-                for i in 0..LANES {
-                    acc[i] += c[i] as f32 * b[i];
-                }
-            }
-            s[k] = (((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]))) as f64;
+    /// `s_e = d_e + Σ_l β_l (s_e^l − d_e)` of the edges `first..first + out.len()`, for the
+    /// coefficients `beta` of [`Self::coefficients`]. On x86-64 CPUs with AVX2 the same
+    /// arithmetic runs in 256-bit registers (the lanes and the order of every sum are fixed
+    /// in the code, and nothing is fused, so both paths give bit-identical results).
+    pub(crate) fn edges_into(&self, first: usize, beta: &[f32], out: &mut [Vector3<f64>]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the running CPU supports AVX2, checked just above.
+            return unsafe { self.edges_into_avx2(first, beta, out) };
         }
-        self.rest[e] + Vector3::from(s) * self.scale[e] as f64
+        self.edges_into_portable(first, beta, out)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn edges_into_avx2(&self, first: usize, beta: &[f32], out: &mut [Vector3<f64>]) {
+        self.edges_into_portable(first, beta, out)
+    }
+
+    #[inline(always)]
+    fn edges_into_portable(&self, first: usize, beta: &[f32], out: &mut [Vector3<f64>]) {
+        let p = self.padded;
+        let rows = &self.quantised[3 * first * p..3 * (first + out.len()) * p];
+        for (((o, q), d), h) in out.iter_mut().zip(rows.chunks_exact(3 * p)).zip(&self.rest[first..]).zip(&self.scale[first..]) {
+            let s = [dot(&q[..p], beta), dot(&q[p..2 * p], beta), dot(&q[2 * p..], beta)];
+            *o = d + Vector3::from(s) * *h as f64;
+        }
     }
 
     pub(crate) fn write(&self, w: &mut Writer) {
@@ -245,6 +270,21 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_vector_path_and_the_portable_path_agree_bit_for_bit() {
+        let (poisson, examples, rotations, xs) = stretched_grid(11);
+        let stretch = EdgeStretch::fit(&examples, &rotations, &xs, &poisson).unwrap();
+        let dim = xs.len() / 11;
+        let x: Vec<f64> = (0..dim).map(|i| 0.3 * xs[i] + 0.7 * xs[5 * dim + i] + 0.01).collect();
+        let beta = stretch.coefficients(&x);
+        let ne = stretch.n_edges();
+        let (mut a, mut b) = (vec![Vector3::zeros(); ne - 1], vec![Vector3::zeros(); ne - 1]);
+        stretch.edges_into(1, &beta, &mut a);
+        stretch.edges_into_portable(1, &beta, &mut b);
+        assert_eq!(a, b);
+        assert_eq!(stretch.predict(&x)[1..], a[..]);
     }
 
     #[test]

@@ -55,6 +55,9 @@ use std::sync::Mutex;
 /// (every sum below is a gather in a fixed order, so results do not depend on it anyway).
 const EDGE_CHUNK: usize = 4096;
 
+/// Edges whose rest-frame targets are made at once, into a buffer that stays in L1 (12 KiB).
+const TARGET_BLOCK: usize = 512;
+
 /// A sparse row of `(bone, coefficient)` pairs in compressed form.
 #[derive(Debug, Clone, Default)]
 struct SparseRows {
@@ -426,9 +429,13 @@ impl PoissonTranslation {
                 if d.len() != self.edges.len() {
                     return Err(Error::ShapeMismatch { what: "rest edge vectors", expected: self.edges.len(), got: d.len() });
                 }
-                self.solve_with(rotations, controls_pos, prior, |e| d[e])
+                self.solve_with(rotations, controls_pos, prior, |first, out| out.copy_from_slice(&d[first..first + out.len()]))
             }
-            None => self.solve_with(rotations, controls_pos, prior, |e| Vector3::from(self.rest_edges[e])),
+            None => self.solve_with(rotations, controls_pos, prior, |first, out| {
+                for (o, d) in out.iter_mut().zip(&self.rest_edges[first..]) {
+                    *o = Vector3::from(*d);
+                }
+            }),
         }
     }
 
@@ -451,16 +458,18 @@ impl PoissonTranslation {
             return Err(Error::ShapeMismatch { what: "edge stretch control vector", expected: stretch.input_dim(), got: x.len() });
         }
         let beta = stretch.coefficients(x);
-        self.solve_with(rotations, controls_pos, prior, |e| stretch.edge(e, &beta))
+        self.solve_with(rotations, controls_pos, prior, |first, out| stretch.edges_into(first, &beta, out))
     }
 
-    /// The solve, with `target(e)` the rest-frame vector that `R̃_e` rotates for edge `e`.
+    /// The solve, with `target(first, out)` writing the rest-frame vectors that `R̃_e` rotates
+    /// for the edges `first..first + out.len()` (a block at a time: the stretch blend
+    /// vectorises over a block, not edge by edge).
     fn solve_with(
         &self,
         rotations: &[Matrix3<f64>],
         controls_pos: &[Vec3],
         prior: Option<&[Vector3<f64>]>,
-        target: impl Fn(usize) -> Vector3<f64> + Sync,
+        target: impl Fn(usize, &mut [Vector3<f64>]) + Sync,
     ) -> Result<Vec<Vector3<f64>>> {
         match (prior, self.prior_scale > 0.0) {
             (Some(p), true) if p.len() != self.n_bones => {
@@ -498,13 +507,16 @@ impl PoissonTranslation {
         // `w_a − w_b` row into per-thread #B × 3 partial sums.
         residual.resize(self.edges.len(), [0.0; 3]);
         residual.par_chunks_mut(EDGE_CHUNK).enumerate().for_each(|(chunk, out)| {
-            let first = chunk * EDGE_CHUNK;
-            for (i, r) in out.iter_mut().enumerate() {
-                let e = first + i;
-                let [a, b] = self.edge_ends[e];
-                let (fa, fb) = (&frame[a as usize], &frame[b as usize]);
-                let t = rotate_by_sum(&fa.q, &fb.q, &target(e));
-                *r = [t.x, t.y, t.z];
+            let mut targets = [Vector3::zeros(); TARGET_BLOCK];
+            for (block, out) in out.chunks_mut(TARGET_BLOCK).enumerate() {
+                let first = chunk * EDGE_CHUNK + block * TARGET_BLOCK;
+                let targets = &mut targets[..out.len()];
+                target(first, targets);
+                for ((r, ends), d) in out.iter_mut().zip(&self.edge_ends[first..]).zip(targets.iter()) {
+                    let [a, b] = *ends;
+                    let t = rotate_by_sum(&frame[a as usize].q, &frame[b as usize].q, d);
+                    *r = [t.x, t.y, t.z];
+                }
             }
         });
         let residual = &residual[..];
