@@ -165,8 +165,9 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
     let mean_edge = template.mean_edge_length();
     let side = template.largest_side();
 
-    // Two stiffness operators over one fixed pattern (that of L², which contains L's):
-    // L² for the marker stage, L for the ICP stages; the diagonal changes with the matches.
+    // Two stiffness operators, each with its own pattern and symbolic Cholesky: L² (2-ring)
+    // for the marker stage, L (1-ring, far less fill) for the ICP stages; the diagonal
+    // changes with the matches.
     let mut trip = Vec::with_capacity(n * 64);
     for j in 0..n {
         let row = nbr_offsets[j]..nbr_offsets[j + 1];
@@ -179,12 +180,8 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
         }
     }
     let lap2 = SparseColMat::try_new_from_triplets(n, n, &trip).map_err(|e| Error::Numerical(format!("fitting matrix assembly: {e:?}")))?;
-    // L on the same pattern: explicit zeros where L² has 2-ring entries.
     trip.clear();
     for j in 0..n {
-        for (i, _) in lap2.row_idx_of_col(j).zip(lap2.val_of_col(j)) {
-            trip.push(Triplet::new(i, j, 0.0));
-        }
         let mut d = 0.0;
         for k in nbr_offsets[j]..nbr_offsets[j + 1] {
             trip.push(Triplet::new(nbr[k], j, -weight[k]));
@@ -194,27 +191,10 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
     }
     let lap1 = SparseColMat::try_new_from_triplets(n, n, &trip).map_err(|e| Error::Numerical(format!("fitting matrix assembly: {e:?}")))?;
     drop(trip);
-    assert_eq!(lap1.compute_nnz(), lap2.compute_nnz(), "L and L² share one pattern");
-    let diag_pos: Vec<usize> = (0..n)
-        .map(|j| {
-            let start = lap2.col_ptr()[j];
-            start + lap2.row_idx_of_col_raw(j).iter().position(|&r| r == j).expect("the diagonal is in the pattern")
-        })
-        .collect();
-    let symbolic = SymbolicLlt::try_new(lap2.symbolic(), Side::Lower).map_err(|e| Error::Numerical(format!("symbolic Cholesky of the fitting matrix: {e:?}")))?;
-    // `scale · op + diag(diag)`, factorised.
-    let factor = |op: &SparseColMat<usize, f64>, scale: f64, diag: &[f64]| -> Result<Llt<usize, f64>> {
-        let mut a = op.clone();
-        for v in a.val_mut() {
-            *v *= scale;
-        }
-        let vals = a.val_mut();
-        for (j, &at) in diag_pos.iter().enumerate() {
-            vals[at] += diag[j];
-        }
-        Llt::try_new_with_symbolic(symbolic.clone(), a.as_ref(), Side::Lower)
-            .map_err(|e| Error::Numerical(format!("Cholesky of the fitting matrix: {e:?}")))
-    };
+    let op2 = Operator::new(lap2)?;
+    let op1 = Operator::new(lap1)?;
+    let lap2 = &op2;
+    let lap1 = &op1;
     let delta: Vec<Vector3<f64>> = (0..n)
         .map(|i| (nbr_offsets[i]..nbr_offsets[i + 1]).map(|k| weight[k] * (p(rest, i) - p(rest, nbr[k]))).sum())
         .collect();
@@ -239,7 +219,7 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
             for m in &kept {
                 diag[m.vertex] += w;
             }
-            let llt = factor(&lap2, 1.0, &diag)?;
+            let llt = lap2.factor(1.0, &diag)?;
             let mut rhs = lap_delta.clone();
             for m in &kept {
                 for c in 0..3 {
@@ -294,7 +274,7 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
     for &(_, j, w) in &patches {
         diag[j] += mw0 * w;
     }
-    let llt = factor(&lap2, 1.0, &diag)?;
+    let llt = lap2.factor(1.0, &diag)?;
     for it in 0..options.marker_iterations {
         let rot = (it > 0).then(|| rotations(rest, &x, &nbr_offsets, &nbr, &weight));
         let rd: Vec<Vector3<f64>> = (0..n).map(|i| rot.as_ref().map_or(delta[i], |r| r[i] * delta[i])).collect();
@@ -355,7 +335,7 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
             add_markers(&mut rhs, Some(&rot), mw);
             let next = if plane == 0.0 {
                 let diag: Vec<f64> = (0..n).map(|i| data[i] + marker_diag[i]).collect();
-                let llt = factor(&lap1, 2.0 * s, &diag)?;
+                let llt = lap1.factor(2.0 * s, &diag)?;
                 llt.solve_in_place_with_conj(Conj::No, rhs.as_mut());
                 to_points(&rhs)
             } else {
@@ -407,6 +387,37 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
     let marker_sq: f64 = markers.iter().map(|m| (p(&x, m.vertex) - Vector3::from(m.point)).norm_squared()).sum();
     let marker_rms = (marker_sq / markers.len() as f64).sqrt() / side;
     Ok(TemplateFit { vertices: x, distances: matches.distances, matched: matches.accepted, rms_distance, marker_rms, iterations, rejected_markers })
+}
+
+/// A sparse symmetric operator with its symbolic Cholesky and the positions of its
+/// diagonal in the value array: `scale · op + diag(d)` is factorised numerically only.
+struct Operator {
+    matrix: SparseColMat<usize, f64>,
+    symbolic: SymbolicLlt<usize>,
+    diag_pos: Vec<usize>,
+}
+
+impl Operator {
+    fn new(matrix: SparseColMat<usize, f64>) -> Result<Self> {
+        let diag_pos = (0..matrix.ncols())
+            .map(|j| matrix.col_ptr()[j] + matrix.row_idx_of_col_raw(j).iter().position(|&r| r == j).expect("the diagonal is in the pattern"))
+            .collect();
+        let symbolic = SymbolicLlt::try_new(matrix.symbolic(), Side::Lower).map_err(|e| Error::Numerical(format!("symbolic Cholesky of the fitting matrix: {e:?}")))?;
+        Ok(Self { matrix, symbolic, diag_pos })
+    }
+
+    /// The Cholesky factor of `scale · op + diag(diag)`.
+    fn factor(&self, scale: f64, diag: &[f64]) -> Result<Llt<usize, f64>> {
+        let mut a = self.matrix.clone();
+        for v in a.val_mut() {
+            *v *= scale;
+        }
+        let vals = a.val_mut();
+        for (j, &at) in self.diag_pos.iter().enumerate() {
+            vals[at] += diag[j];
+        }
+        Llt::try_new_with_symbolic(self.symbolic.clone(), a.as_ref(), Side::Lower).map_err(|e| Error::Numerical(format!("Cholesky of the fitting matrix: {e:?}")))
+    }
 }
 
 fn validate(template: &TriMesh, markers: &[Marker], options: &FitOptions) -> Result<()> {
