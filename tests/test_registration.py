@@ -264,3 +264,18 @@ def test_simulated_horse_scans_register_close_to_the_truth():
         # Far below the best rigid fit of frame 0 and within 1% of the bbox (measured 0.72%, 0.64%).
         assert pose["rms"] < 0.15 * sd.rms_error(rigid, truth, v0)
         assert pose["rms"] < 0.01
+        # The floor (true vertices to their simulated scan: the jitter) is far below the error:
+        # what is left is sliding along the surface, not distance to it.
+        assert 0.0 < pose["floor"] < 0.2 * pose["rms"]
+
+
+@pytest.mark.skipif(not (SHARED / "horse-poses.npz").exists(), reason="shared data absent")
+def test_exact_scans_isolate_the_fitting_error():
+    from sparsedeform.registration_eval import evaluate_set
+
+    ex = sd.load_examples(SHARED / "horse-poses.npz")
+    r = evaluate_set(ex, n_markers=60, frames=[1], crossval=False, robustness=False, exact=True, log=lambda *_: None)
+    pose = r["poses"][0]
+    # The true pose is its own scan: no floor, and the registration slides as much as on the simulated scan (measured 0.72%, 0.72% there).
+    assert r["exact"] and pose["floor"] < 1e-6 and pose["scan_vertices"] == ex.n_vertices
+    assert 0.001 < pose["rms"] < 0.01

@@ -8,7 +8,11 @@ Gaussian jitter of ``--jitter`` mean scan edge lengths per coordinate), ``--mark
 template vertices are spread evenly over frame 0 (nearest vertices to k-means centres) and placed at
 their true positions in the pose, frame 0 is registered to every re-meshed pose, and the
 Table 2 RMS between each registered mesh (moved back into the scan's frame) and the true pose
-is reported in units of frame 0's largest bounding-box side. Then:
+is reported in units of frame 0's largest bounding-box side, next to its floor: the RMS
+distance of the true pose's vertices to its simulated scan (what the re-meshing and jitter
+alone put between a mesh on the scan and the truth). ``--exact`` registers to the true pose
+meshes themselves instead (no re-meshing, no jitter): what remains is the fitting's own
+tangential error, set by the markers and the deformation prior. Then:
 
 - the leave-one-out error (default method) of a model trained on the registered examples
   against one trained on the originals, and the registered model's predictions measured
@@ -89,8 +93,10 @@ def _cut_hole(v: np.ndarray, f: np.ndarray, centre: np.ndarray, radius: float) -
 
 def evaluate_set(ex: ExampleSet, *, n_markers: int = 60, keep: float = 0.6, jitter: float = 0.1, seed: int = 0,
                  radius: float = 0.1, frames: Optional[Sequence[int]] = None, crossval: bool = True,
-                 robustness: bool = True, log=print) -> dict:
-    """The measurements above on one example set; returns a JSON-ready dict."""
+                 robustness: bool = True, exact: bool = False, log=print) -> dict:
+    """The measurements above on one example set; returns a JSON-ready dict (``exact``: the
+    true pose meshes are the scans)."""
+    from . import _core
     from .evaluation import crossval as run_crossval
     from .registration import register
 
@@ -100,7 +106,10 @@ def evaluate_set(ex: ExampleSet, *, n_markers: int = 60, keep: float = 0.6, jitt
     poses = list(range(1, ex.n_frames)) if frames is None else [int(f) for f in frames]
     scans, marker_sets = [], []
     for f in poses:
-        scans.append(simulate_scan(ex.vertices[f], faces, keep=keep, jitter=jitter, seed=seed + f))
+        if exact:
+            scans.append((np.array(ex.vertices[f], dtype=np.float64), np.array(faces, dtype=np.int64)))
+        else:
+            scans.append(simulate_scan(ex.vertices[f], faces, keep=keep, jitter=jitter, seed=seed + f))
         marker_sets.append((idx, ex.vertices[f][idx]))
     t0 = time.perf_counter()
     reg = register((v0, faces), scans, marker_sets, names=[ex.names[f] for f in poses])
@@ -111,14 +120,19 @@ def evaluate_set(ex: ExampleSet, *, n_markers: int = 60, keep: float = 0.6, jitt
         p = reg.transforms[k + 1].inverse().apply(reg.examples.vertices[k + 1])
         back.append(p)
         err = rms_error(p, ex.vertices[f], v0)
-        per_pose.append({"frame": f, "rms": err, "scan_vertices": int(len(scans[k][0])),
+        truth = np.asarray(ex.vertices[f], dtype=np.float64)
+        floor = float(np.sqrt(np.mean(_core.surface_distances(scans[k][0], np.asarray(scans[k][1], dtype=np.int64), truth) ** 2))) / side
+        per_pose.append({"frame": f, "rms": err, "floor": floor, "scan_vertices": int(len(scans[k][0])),
                          "fit": reg.errors[k + 1]})
-        log(f"  frame {f}: RMS {err:.5f} ({len(scans[k][0])} scan vertices, {reg.errors[k + 1]['seconds']:.1f} s)")
+        log(f"  frame {f}: RMS {err:.5f}, floor {floor:.5f} ({len(scans[k][0])} scan vertices, "
+            f"{reg.errors[k + 1]['seconds']:.1f} s)")
     rms = [p["rms"] for p in per_pose]
     out = {"vertices": ex.n_vertices, "markers": int(n_markers), "keep": keep, "jitter": jitter, "seed": seed,
            "register_seconds": seconds, "poses": per_pose, "mean_rms": float(np.mean(rms)),
-           "max_rms": float(np.max(rms)), "bbox_side": side}
-    log(f"  registration RMS mean {out['mean_rms']:.5f}, max {out['max_rms']:.5f} ({seconds:.1f} s)")
+           "max_rms": float(np.max(rms)), "bbox_side": side, "exact": bool(exact),
+           "mean_floor": float(np.mean([p["floor"] for p in per_pose]))}
+    log(f"  registration RMS mean {out['mean_rms']:.5f}, max {out['max_rms']:.5f}, floor {out['mean_floor']:.5f} "
+        f"({seconds:.1f} s)")
     if crossval and frames is None:
         ctl = ex.controls
         original = run_crossval(ex, ctl)
@@ -187,6 +201,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-crossval", action="store_true", help="skip the leave-one-out comparison")
     p.add_argument("--no-robustness", action="store_true", help="skip the wrong-marker and hole runs")
+    p.add_argument("--exact", action="store_true",
+                   help="register to the true pose meshes themselves (no re-meshing or jitter): the fitting's own error")
     p.add_argument("--json", required=True, help="report to write")
     args = p.parse_args(argv)
     from .report import write_json
@@ -199,7 +215,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"{name}:")
         report["sets"][name] = evaluate_set(load_examples(path), n_markers=args.markers, keep=args.keep,
                                             jitter=args.jitter, seed=args.seed, crossval=not args.no_crossval,
-                                            robustness=not args.no_robustness)
+                                            robustness=not args.no_robustness, exact=args.exact)
     write_json(args.json, report)
     print(f"written to {args.json}")
     return 0

@@ -644,6 +644,15 @@ fn mesh_defects<'py>(py: Python<'py>, vertices: PyReadonlyArray2<f64>, faces: Py
     Ok(out)
 }
 
+/// Distance of every point (N, 3) to the surface of a mesh (any topology, holes allowed): (N,).
+#[pyfunction]
+fn surface_distances<'py>(py: Python<'py>, vertices: PyReadonlyArray2<f64>, faces: PyReadonlyArray2<i64>, points: PyReadonlyArray2<f64>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    let m = mesh(&vertices, &faces)?;
+    let q = self::points(&points, "points")?;
+    let d = py.allow_threads(|| sparsedeform::closest_point::ScanSurface::new(&m).map(|s| s.distances(&q))).map_err(to_py)?;
+    Ok(d.into_pyarray(py))
+}
+
 /// Implicit cotangent-Laplacian smoothing: `steps` steps of `strength` (in squared mean edge lengths).
 #[pyfunction]
 fn laplacian_smoothing<'py>(py: Python<'py>, vertices: PyReadonlyArray2<f64>, faces: PyReadonlyArray2<i64>, strength: f64, steps: usize) -> PyResult<Bound<'py, PyArray2<f64>>> {
@@ -768,6 +777,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(laplacian_smoothing, m)?)?;
     m.add_function(wrap_pyfunction!(register_scan, m)?)?;
     m.add_function(wrap_pyfunction!(fit_defaults, m)?)?;
+    m.add_function(wrap_pyfunction!(surface_distances, m)?)?;
     m.add_class::<Model>()?;
     m.add_class::<Skeleton>()?;
     m.add("METHODS", Method::ALL.iter().map(|m| m.name()).collect::<Vec<_>>())?;

@@ -142,6 +142,13 @@ impl ScanSurface {
         SurfaceHit { point, distance, face, normal: self.normals[face], on_boundary }
     }
 
+    /// The distance of every point of `qs` to the surface (in parallel): e.g. how far a
+    /// known true pose lies from a simulated scan of it, the floor of a fit's distance.
+    pub fn distances(&self, qs: &[Vec3]) -> Vec<f64> {
+        use rayon::prelude::*;
+        qs.par_iter().with_min_len(256).map(|&q| self.closest_point(q).distance).collect()
+    }
+
     /// The barycentre of triangle `f`, for tests and diagnostics.
     pub fn face_centre(&self, f: usize) -> Vec3 {
         let v = self.mesh.vertices();

@@ -693,6 +693,29 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn recovers_a_tangential_twist_along_the_surface() {
+        // The scan is the template's own surface (a finer tube), but the truth turns each ring
+        // about the tube's axis by up to 30° (a smooth twist, rising along the length): every
+        // vertex must slide along the surface, where the closest points say nothing and only
+        // the markers and the stiffness place it.
+        let (len, r) = (4.0, 0.5);
+        let template = capsule(25, 16, len, r);
+        let scan = ScanSurface::new(&capsule(49, 28, len, r)).unwrap();
+        let twist = |q: Vec3| {
+            let t = (q[0] / len).clamp(0.0, 1.0);
+            let a = 30f64.to_radians() * t * t * (3.0 - 2.0 * t);
+            [q[0], a.cos() * q[1] - a.sin() * q[2], a.sin() * q[1] + a.cos() * q[2]]
+        };
+        let truth: Vec<Vec3> = template.vertices().iter().map(|&q| twist(q)).collect();
+        let fit = fit_template(&template, &scan, &markers_of(&truth, &spread(template.n_vertices(), 20)), &FitOptions::default()).unwrap();
+        let side = template.largest_side();
+        let (before, after) = (rms(template.vertices(), &truth) / side, rms(&fit.vertices, &truth) / side);
+        // The fit stays on the surface and recovers most of the sliding.
+        assert!(fit.rms_distance < 1e-3, "{}", fit.rms_distance);
+        assert!(after < 0.1 * before, "twist: {after} of {before} left");
+    }
+
+    #[test]
     fn a_wrong_marker_is_dropped() {
         let m = capsule(20, 16, 4.0, 0.5);
         let scan = ScanSurface::new(&m).unwrap();
