@@ -190,6 +190,21 @@ def test_a_hole_and_a_wrong_marker_stay_local():
         assert rms(got[~far], v[~far], side) < 0.05
 
 
+def test_surface_distances_of_points_to_a_mesh():
+    from sparsedeform import _core
+    from sparsedeform.errors import InputError
+
+    v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    f = np.array([[0, 1, 2]])
+    # Above the interior, beyond an edge's end (nearest: a vertex), beside the hypotenuse.
+    q = np.array([[0.2, 0.2, 0.5], [2.0, 0, 0], [-1.0, -1, 0], [1.0, 1, 0]])
+    np.testing.assert_allclose(_core.surface_distances(v, f, q), [0.5, 1.0, np.sqrt(2), np.sqrt(0.5)], atol=1e-12)
+    bad = q.copy()
+    bad[2, 1] = np.nan
+    with pytest.raises(InputError, match="query point"):
+        _core.surface_distances(v, f, bad)
+
+
 def test_retiling_gives_a_smooth_manifold_low_res_template():
     v, f = tube(41, 32)
     rv, rf = sd.retile(v, f, 400)

@@ -649,7 +649,7 @@ fn mesh_defects<'py>(py: Python<'py>, vertices: PyReadonlyArray2<f64>, faces: Py
 fn surface_distances<'py>(py: Python<'py>, vertices: PyReadonlyArray2<f64>, faces: PyReadonlyArray2<i64>, points: PyReadonlyArray2<f64>) -> PyResult<Bound<'py, PyArray1<f64>>> {
     let m = mesh(&vertices, &faces)?;
     let q = self::points(&points, "points")?;
-    let d = py.allow_threads(|| sparsedeform::closest_point::ScanSurface::new(&m).map(|s| s.distances(&q))).map_err(to_py)?;
+    let d = py.allow_threads(|| sparsedeform::closest_point::ScanSurface::new(&m).and_then(|s| s.distances(&q))).map_err(to_py)?;
     Ok(d.into_pyarray(py))
 }
 

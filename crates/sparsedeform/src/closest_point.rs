@@ -144,9 +144,13 @@ impl ScanSurface {
 
     /// The distance of every point of `qs` to the surface (in parallel): e.g. how far a
     /// known true pose lies from a simulated scan of it, the floor of a fit's distance.
-    pub fn distances(&self, qs: &[Vec3]) -> Vec<f64> {
+    /// A non-finite point is an error.
+    pub fn distances(&self, qs: &[Vec3]) -> Result<Vec<f64>> {
         use rayon::prelude::*;
-        qs.par_iter().with_min_len(256).map(|&q| self.closest_point(q).distance).collect()
+        if let Some(index) = qs.iter().position(|q| q.iter().any(|c| !c.is_finite())) {
+            return Err(Error::NonFinite { what: "query point", index });
+        }
+        Ok(qs.par_iter().with_min_len(256).map(|&q| self.closest_point(q).distance).collect())
     }
 
     /// The barycentre of triangle `f`, for tests and diagnostics.
@@ -199,6 +203,18 @@ mod tests {
         let o = ScanSurface::new(&octahedron()).unwrap();
         assert!(!o.closest_point([3.0, 0.0, 0.0]).on_boundary);
         assert!((o.closest_point([3.0, 0.0, 0.0]).distance - 2.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn distances_of_many_points() {
+        let s = ScanSurface::new(&grid(4)).unwrap();
+        let q = vec![[1.3, 2.6, 0.7], [5.0, 2.5, 0.0], [-3.0, -4.0, 0.0], [2.0, 2.0, -1.5]];
+        let d = s.distances(&q).unwrap();
+        for (got, want) in d.iter().zip([0.7, 1.0, 5.0, 1.5]) {
+            assert!((got - want).abs() < 1e-12, "{got} vs {want}");
+        }
+        let bad = vec![[0.0, 0.0, 0.0], [f64::NAN, 0.0, 0.0]];
+        assert!(matches!(s.distances(&bad), Err(Error::NonFinite { what: "query point", index: 1 })));
     }
 
     #[test]
