@@ -190,6 +190,21 @@ def test_a_hole_and_a_wrong_marker_stay_local():
         assert rms(got[~far], v[~far], side) < 0.05
 
 
+def test_surface_distances_of_points_to_a_mesh():
+    from sparsedeform import _core
+    from sparsedeform.errors import InputError
+
+    v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    f = np.array([[0, 1, 2]])
+    # Above the interior, beyond an edge's end (nearest: a vertex), beside the hypotenuse.
+    q = np.array([[0.2, 0.2, 0.5], [2.0, 0, 0], [-1.0, -1, 0], [1.0, 1, 0]])
+    np.testing.assert_allclose(_core.surface_distances(v, f, q), [0.5, 1.0, np.sqrt(2), np.sqrt(0.5)], atol=1e-12)
+    bad = q.copy()
+    bad[2, 1] = np.nan
+    with pytest.raises(InputError, match="query point"):
+        _core.surface_distances(v, f, bad)
+
+
 def test_retiling_gives_a_smooth_manifold_low_res_template():
     v, f = tube(41, 32)
     rv, rf = sd.retile(v, f, 400)
@@ -264,3 +279,18 @@ def test_simulated_horse_scans_register_close_to_the_truth():
         # Far below the best rigid fit of frame 0 and within 1% of the bbox (measured 0.72%, 0.64%).
         assert pose["rms"] < 0.15 * sd.rms_error(rigid, truth, v0)
         assert pose["rms"] < 0.01
+        # The floor (true vertices to their simulated scan: the jitter) is far below the error:
+        # what is left is sliding along the surface, not distance to it.
+        assert 0.0 < pose["floor"] < 0.2 * pose["rms"]
+
+
+@pytest.mark.skipif(not (SHARED / "horse-poses.npz").exists(), reason="shared data absent")
+def test_exact_scans_isolate_the_fitting_error():
+    from sparsedeform.registration_eval import evaluate_set
+
+    ex = sd.load_examples(SHARED / "horse-poses.npz")
+    r = evaluate_set(ex, n_markers=60, frames=[1], crossval=False, robustness=False, exact=True, log=lambda *_: None)
+    pose = r["poses"][0]
+    # The true pose is its own scan: no floor, and the registration slides as much as on the simulated scan (measured 0.72%, 0.72% there).
+    assert r["exact"] and pose["floor"] < 1e-6 and pose["scan_vertices"] == ex.n_vertices
+    assert 0.001 < pose["rms"] < 0.01
