@@ -151,3 +151,22 @@ def test_samba_predicted_details_beat_static_and_none():
     plain = {m: float(np.mean(e["normal_angle"])) for m, e in r.modes.items()}
     assert local["predicted"] < local["static"] and local["predicted"] < local["none"], local
     assert plain["predicted"] < plain["none"], plain
+
+
+def test_oracle_bounds_what_detail_models_can_gain(hand_dir):
+    """The truth's own displacements on the predicted base beat every detail mode on the local
+    angle and no details on the plain angle; it is absent when the truth lacks the detailed
+    topology (``smooth`` with a Loop level)."""
+    from sparsedeform.detail_evaluation import crossval_details
+
+    ex = sd.load_examples(hand_dir / "examples.npz")
+    train = [0, 2, 4, 6, 8, 10, 12]
+    r = crossval_details(ex, details=hand_dir / "details.npz", bones=BONES, train_frames=train)
+    assert r.oracle is not None and len(r.oracle["normal_angle"]) == 7
+    local = {m: float(np.mean(e["local_normal_angle"])) for m, e in r.modes.items()}
+    oracle_local = float(np.mean(r.oracle["local_normal_angle"]))
+    assert oracle_local < min(local.values()), (oracle_local, local)
+    assert float(np.mean(r.oracle["normal_angle"])) < float(np.mean(r.modes["none"]["normal_angle"]))
+    assert r.report()["details"]["oracle"]["mean_local_normal_angle"] == pytest.approx(oracle_local)
+    r1 = crossval_details(ex, details="smooth", subdivisions=1, bones=BONES, train_frames=train)
+    assert r1.oracle is None and r1.report()["details"]["oracle"] is None

@@ -443,6 +443,10 @@ def _print_detail_modes(results) -> None:
         for mode, e in r.modes.items():
             print(f"{r.method:<16} {mode:<10} {float(np.mean(e['rms'])):9.5f} {float(np.mean(e['normal_angle'])):7.3f} "
                   f"{float(np.mean(e['local_normal_angle'])):7.3f}")
+        e = getattr(r, "oracle", None)
+        if e is not None:
+            print(f"{r.method:<16} {'(oracle)':<10} {float(np.mean(e['rms'])):9.5f} {float(np.mean(e['normal_angle'])):7.3f} "
+                  f"{float(np.mean(e['local_normal_angle'])):7.3f}  (the truth's own displacements on the predicted base)")
 
 
 def _bench(args: argparse.Namespace) -> None:

@@ -20,6 +20,13 @@ the plain angle is dominated by the large-scale error when that is large (the fa
 
 Every mode of :data:`~sparsedeform.details.DETAIL_MODES` is measured from the same trained
 models (``cascaded`` only for bone methods), so one run gives the whole comparison table.
+
+``oracle`` (not a detail mode: it needs the truth) adds the held-out truth's own
+displacements to the predicted base: ``h = (truth − truth base)·n`` per detailed vertex, along
+the area-weighted normals as the layer does, added along the predicted base's normals. It is the
+best any displacement predictor could do on this base, so it bounds what a better detail model
+can gain over ``none``. It needs a truth of the detailed topology (``smooth`` with 0 levels, or
+high-res meshes); otherwise it is absent.
 The low-res (``base``) RMS against the low-res truth (the original examples) is reported too.
 """
 
@@ -51,6 +58,7 @@ class DetailCrossvalResult:
     faces           : the detailed mesh's triangles (T', 3)
     base_rms        : Table 2 error of the base against the low-res truth (H,)
     modes           : {mode: {"rms": (H,), "normal_angle": (H,) mean degrees}}
+    oracle          : the same for the truth's own displacements on the predicted base, or None
     """
 
     method: str
@@ -66,6 +74,7 @@ class DetailCrossvalResult:
     synth_ms: list[float] = field(default_factory=list)
     n_bones: int = 0
     options: dict = field(default_factory=dict)
+    oracle: Optional[dict] = None
 
     @property
     def rms(self) -> np.ndarray:
@@ -99,6 +108,13 @@ class DetailCrossvalResult:
                               "rms": [float(e) for e in v["rms"]], "normal_angle": [float(e) for e in v["normal_angle"]],
                               "local_normal_angle": [float(e) for e in v["local_normal_angle"]]}
                           for m, v in self.modes.items()},
+                "oracle": None if self.oracle is None else {
+                    "mean_rms": float(np.mean(self.oracle["rms"])),
+                    "mean_normal_angle": float(np.mean(self.oracle["normal_angle"])),
+                    "mean_local_normal_angle": float(np.mean(self.oracle["local_normal_angle"])),
+                    "rms": [float(e) for e in self.oracle["rms"]],
+                    "normal_angle": [float(e) for e in self.oracle["normal_angle"]],
+                    "local_normal_angle": [float(e) for e in self.oracle["local_normal_angle"]]},
             },
             "bones": self.n_bones,
             "train_seconds": {"mean": float(np.mean(self.train_seconds)), "total": float(np.sum(self.train_seconds)),
@@ -137,6 +153,7 @@ def crossval_details(examples: ExampleSet, controls=None, *, details, detail_fac
     reference = aligned[0]
     frames, preds, base_rms, train_s, synth_ms = [], [], [], [], []
     per_mode: dict[str, dict[str, list]] = {}
+    oracle: dict[str, list] = {"rms": [], "normal_angle": [], "local_normal_angle": []}
     model = None
     compared = 0
     for k, (train, held) in enumerate(folds):
@@ -180,7 +197,20 @@ def crossval_details(examples: ExampleSet, controls=None, *, details, detail_fac
 
                 sub, sub_faces = loop_subdivide(aligned[h], ex.faces, model.detail_levels)
                 tbn = _core_normals(sub, sub_faces)[:n_cmp]
+                truth_base = sub
             pbn = _core_normals(outputs["none"][1], faces_d)[:n_cmp]
+            if oracle is not None and truth.shape[0] == len(outputs["none"][1]):
+                # The truth's own displacements over its own base, added to the predicted base.
+                tba = _core_normals(truth_base, truth_faces, "area")
+                hs = np.einsum("ij,ij->i", truth - truth_base, tba)
+                pb = outputs["none"][1]
+                o = pb + hs[:, None] * _core_normals(pb, faces_d, "area")
+                on = _core_normals(o, faces_d)[:n_cmp]
+                oracle["rms"].append(rms_error(o[:n_cmp], truth[:n_cmp], reference))
+                oracle["normal_angle"].append(float(np.mean(_angles(on, tn))))
+                oracle["local_normal_angle"].append(float(np.mean(local_normal_angles(on, pbn, tn, tbn))))
+            else:
+                oracle = None
             for m in modes:
                 base, p = outputs[m]
                 if m == mode:
@@ -188,7 +218,7 @@ def crossval_details(examples: ExampleSet, controls=None, *, details, detail_fac
                     base_rms.append(rms_error(base, aligned[h], reference))
                 # Angles: the prediction's normals on its own (detailed) mesh, the truth's on its own.
                 pn = _core_normals(p, faces_d)[:n_cmp]
-                ang = np.degrees(np.arctan2(np.linalg.norm(np.cross(pn, tn), axis=1), np.einsum("ij,ij->i", pn, tn)))
+                ang = _angles(pn, tn)
                 e = per_mode.setdefault(m, {"rms": [], "normal_angle": [], "local_normal_angle": []})
                 e["rms"].append(rms_error(p[:n_cmp], truth[:n_cmp], reference))
                 e["normal_angle"].append(float(np.mean(ang)))
@@ -217,4 +247,10 @@ def crossval_details(examples: ExampleSet, controls=None, *, details, detail_fac
         synth_ms=synth_ms,
         n_bones=model.n_bones,
         options=dict(model.options, beta=model.beta),
+        oracle=None if oracle is None else {k: np.asarray(v)[order] for k, v in oracle.items()},
     )
+
+
+def _angles(a, b) -> np.ndarray:
+    """Degrees between the rows of two unit-normal arrays (atan2: accurate near 0°)."""
+    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.einsum("ij,ij->i", a, b)))

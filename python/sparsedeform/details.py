@@ -107,10 +107,10 @@ def normal_angles(predicted, truth, faces) -> np.ndarray:
     return angles
 
 
-def _core_normals(vertices, faces) -> np.ndarray:
-    """Angle-weighted unit vertex normals (V, 3)."""
+def _core_normals(vertices, faces, weighting: str = "angle") -> np.ndarray:
+    """Unit vertex normals (V, 3), angle-weighted unless ``weighting="area"``."""
     return _core.vertex_normals(np.ascontiguousarray(vertices, dtype=np.float64),
-                                np.ascontiguousarray(faces, dtype=np.int64), "angle")
+                                np.ascontiguousarray(faces, dtype=np.int64), weighting)
 
 
 def mean_normal_angle(predicted, truth, faces, vertices: Optional[np.ndarray] = None) -> float:

@@ -16,7 +16,14 @@
 //! The umbrella vector of an irregular triangulation has a large tangential part that only
 //! re-meshes the surface; dropped, the smoothed vertex stays over its original, so the detail
 //! it removed is (nearly) a displacement along the normal, which is what the fine-scale layer
-//! can store (§5).
+//! can store (§5). The normal-only variant also weighs each neighbour by its inverse edge
+//! length in the input mesh (the scale-dependent umbrella of Fujiwara 1995 and Desbrun et
+//! al. 1999, normalised to sum to one; fixed for all iterations, so the filter stays linear):
+//! with uniform weights a vertex of a long sliver triangle is pulled halfway to its far
+//! neighbours in one step (the face set's 1.4-long triangles along the mouth line beside 0.015
+//! edges: up to 0.45 per iteration), which corrupts the smooth base there; inverse lengths make
+//! the far neighbours count as little as their distance says. On a regular mesh both weightings
+//! agree.
 
 use crate::mesh::{sorted_edge, validate_faces, validate_points};
 use crate::{Error, Result, Vec3};
@@ -31,8 +38,9 @@ pub struct TaubinOptions {
     pub lambda: f64,
     /// The inflating step μ, negative with `|μ| > λ` (default −0.53).
     pub mu: f64,
-    /// Move interior vertices along their normals only and keep the boundary fixed
-    /// (default true); false: the classic umbrella steps.
+    /// Move interior vertices along their normals only, weigh neighbours by inverse edge
+    /// length and keep the boundary fixed (default true); false: the classic (uniform)
+    /// umbrella steps.
     pub normal_only: bool,
 }
 
@@ -55,10 +63,12 @@ impl TaubinOptions {
     }
 }
 
-/// The neighbours used by the smoothing step of each vertex, as CSR.
+/// The neighbours used by the smoothing step of each vertex, as CSR, with their weights
+/// (each row sums to one).
 struct Umbrella {
     offsets: Vec<usize>,
     neighbours: Vec<usize>,
+    weights: Vec<f64>,
 }
 
 impl Umbrella {
@@ -87,42 +97,67 @@ impl Umbrella {
             }
             offsets.push(neighbours.len());
         }
-        Self { offsets, neighbours }
+        let mut u = Self { offsets, neighbours, weights: Vec::new() };
+        u.weigh(|_, _| 1.0);
+        u
+    }
+
+    /// Sets every neighbour's weight to `w(i, j)`, normalised per row.
+    fn weigh(&mut self, w: impl Fn(usize, usize) -> f64) {
+        self.weights = vec![0.0; self.neighbours.len()];
+        for i in 0..self.offsets.len() - 1 {
+            let r = self.offsets[i]..self.offsets[i + 1];
+            let raw: Vec<f64> = self.neighbours[r.clone()].iter().map(|&j| w(i, j)).collect();
+            let sum: f64 = raw.iter().sum();
+            for (out, x) in self.weights[r].iter_mut().zip(raw) {
+                *out = x / sum;
+            }
+        }
+    }
+
+    /// Inverse edge-length weights from `vertices` (coincident neighbours: a tiny floor).
+    fn scale_dependent(&mut self, vertices: &[Vec3]) {
+        self.weigh(|i, j| {
+            let l = (0..3).map(|k| (vertices[i][k] - vertices[j][k]).powi(2)).sum::<f64>().sqrt();
+            1.0 / l.max(1e-150)
+        });
     }
 
     /// Removes the neighbours of every pinned vertex, so it stays put.
     fn pin(&mut self, pinned: &[bool]) {
         let mut offsets = vec![0];
         let mut neighbours = Vec::with_capacity(self.neighbours.len());
+        let mut weights = Vec::with_capacity(self.weights.len());
         for i in 0..pinned.len() {
             if !pinned[i] {
                 neighbours.extend_from_slice(&self.neighbours[self.offsets[i]..self.offsets[i + 1]]);
+                weights.extend_from_slice(&self.weights[self.offsets[i]..self.offsets[i + 1]]);
             }
             offsets.push(neighbours.len());
         }
         self.offsets = offsets;
         self.neighbours = neighbours;
+        self.weights = weights;
     }
 
     /// One umbrella step from `from` into `to`; with `normals`, only its normal part.
     fn step(&self, from: &[Vec3], to: &mut [Vec3], factor: f64, normals: Option<&[Vec3]>) {
         to.par_iter_mut().enumerate().with_min_len(2048).for_each(|(i, out)| {
-            let nb = &self.neighbours[self.offsets[i]..self.offsets[i + 1]];
+            let r = self.offsets[i]..self.offsets[i + 1];
             let v = from[i];
-            if nb.is_empty() {
+            if r.is_empty() {
                 *out = v;
                 return;
             }
             let mut m = [0.0; 3];
-            for &j in nb {
+            for (&j, &w) in self.neighbours[r.clone()].iter().zip(&self.weights[r]) {
                 for k in 0..3 {
-                    m[k] += from[j][k];
+                    m[k] += w * from[j][k];
                 }
             }
-            let inv = 1.0 / nb.len() as f64;
             let mut d = [0.0; 3];
             for k in 0..3 {
-                d[k] = factor * (m[k] * inv - v[k]);
+                d[k] = factor * (m[k] - v[k]);
             }
             if let Some(nrm) = normals {
                 let n = nrm[i];
@@ -144,6 +179,9 @@ pub fn taubin_smoothing(vertices: &[Vec3], faces: &[[usize; 3]], fixed: &[usize]
     validate_points("vertex", vertices)?;
     options.validate()?;
     let mut umbrella = Umbrella::new(faces, vertices.len(), options.normal_only);
+    if options.normal_only {
+        umbrella.scale_dependent(vertices);
+    }
     let mut pinned = vec![false; vertices.len()];
     for &i in fixed {
         if i >= vertices.len() {
@@ -274,5 +312,23 @@ mod tests {
             moved = moved.max((a[2] - b[2]).abs());
         }
         assert!(moved > 0.005, "the bumps are smoothed: {moved}");
+    }
+
+    #[test]
+    fn far_neighbours_of_a_sliver_fan_barely_pull() {
+        // A fan around a vertex 0.005 above the plane of its four near neighbours (0.01 away),
+        // with four far neighbours (1 away) up on a cone at z = 0.5. Uniform weights would pull
+        // the centre a quarter of the way up the cone (λ · 0.245 ≈ 0.12 in one step); inverse
+        // edge lengths keep it near the plane its near neighbours define.
+        let mut v: Vec<Vec3> = vec![[0.0, 0.0, 0.005]];
+        for k in 0..8 {
+            let a = k as f64 * std::f64::consts::PI / 4.0;
+            let (r, z) = if k % 2 == 0 { (0.01, 0.0) } else { (1.0, 0.5) };
+            v.push([r * a.cos(), r * a.sin(), z]);
+        }
+        let f: Vec<[usize; 3]> = (0..8).map(|k| [0, 1 + k, 1 + (k + 1) % 8]).collect();
+        let s = taubin_smoothing(&v, &f, &[], &TaubinOptions { iterations: 1, ..Default::default() }).unwrap();
+        assert!((s[0][2] - v[0][2]).abs() < 0.01, "centre moved to {:?}", s[0]);
+        assert_eq!(&s[1..], &v[1..], "the boundary stays");
     }
 }
