@@ -23,11 +23,18 @@
 //! neighbours in one step (the face set's 1.4-long triangles along the mouth line beside 0.015
 //! edges: up to 0.45 per iteration), which corrupts the smooth base there; inverse lengths make
 //! the far neighbours count as little as their distance says. On a regular mesh both weightings
-//! agree.
+//! agree. A vertex with an edge longer than [`LONG_EDGE_FACTOR`] times the median edge stays
+//! put, like the boundary: the normal of a sliver's vertex is the sliver's, not the surface's,
+//! so moving along it only folds the sliver (the face set: 398 such vertices, none on samba,
+//! the horse or the demo hand).
 
 use crate::mesh::{sorted_edge, validate_faces, validate_points};
 use crate::{Error, Result, Vec3};
 use rayon::prelude::*;
+
+/// In the normal-only variant, vertices with an edge longer than this many median edge
+/// lengths (of the input mesh) are kept fixed.
+pub const LONG_EDGE_FACTOR: f64 = 10.0;
 
 /// Options of [`taubin_smoothing`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -39,8 +46,9 @@ pub struct TaubinOptions {
     /// The inflating step μ, negative with `|μ| > λ` (default −0.53).
     pub mu: f64,
     /// Move interior vertices along their normals only, weigh neighbours by inverse edge
-    /// length and keep the boundary fixed (default true); false: the classic (uniform)
-    /// umbrella steps.
+    /// length and keep the boundary and the vertices of very long edges
+    /// ([`LONG_EDGE_FACTOR`]) fixed (default true); false: the classic (uniform) umbrella
+    /// steps.
     pub normal_only: bool,
 }
 
@@ -171,6 +179,19 @@ impl Umbrella {
     }
 }
 
+/// The edges longer than [`LONG_EDGE_FACTOR`] times the median edge length.
+fn long_edges(vertices: &[Vec3], faces: &[[usize; 3]]) -> Vec<[usize; 2]> {
+    let edges = crate::mesh::edges(faces);
+    let len = |e: &[usize; 2]| (0..3).map(|k| (vertices[e[0]][k] - vertices[e[1]][k]).powi(2)).sum::<f64>().sqrt();
+    let mut l: Vec<f64> = edges.iter().map(len).collect();
+    if l.is_empty() {
+        return Vec::new();
+    }
+    let mid = l.len() / 2;
+    let median = *l.select_nth_unstable_by(mid, f64::total_cmp).1;
+    edges.into_iter().filter(|e| len(e) > LONG_EDGE_FACTOR * median).collect()
+}
+
 /// `vertices` (#V) of the mesh `faces` (#T) after `options.iterations` λ|μ iterations;
 /// the vertices listed in `fixed` stay where they are (the fine-scale layer pins the control
 /// points, so a smoothed base still passes through the captured control positions).
@@ -188,6 +209,12 @@ pub fn taubin_smoothing(vertices: &[Vec3], faces: &[[usize; 3]], fixed: &[usize]
             return Err(Error::IndexOutOfRange { what: "fixed vertex", index: i, len: vertices.len() });
         }
         pinned[i] = true;
+    }
+    if options.normal_only {
+        for [a, b] in long_edges(vertices, faces) {
+            pinned[a] = true;
+            pinned[b] = true;
+        }
     }
     umbrella.pin(&pinned);
     let mut a = vertices.to_vec();
@@ -330,5 +357,28 @@ mod tests {
         let s = taubin_smoothing(&v, &f, &[], &TaubinOptions { iterations: 1, ..Default::default() }).unwrap();
         assert!((s[0][2] - v[0][2]).abs() < 0.01, "centre moved to {:?}", s[0]);
         assert_eq!(&s[1..], &v[1..], "the boundary stays");
+    }
+
+    #[test]
+    fn vertices_of_very_long_edges_stay_put() {
+        // A closed bumpy sphere with one vertex pulled far out: its edges are far longer than
+        // the median, so it and its neighbours stay, while the rest is smoothed.
+        let (mut v, f) = sphere(3);
+        for (i, q) in v.iter_mut().enumerate() {
+            let r = 1.0 + 0.02 * ((i * 7919) % 13) as f64 / 13.0;
+            *q = [q[0] * r, q[1] * r, q[2] * r];
+        }
+        v[0] = [v[0][0] * 20.0, v[0][1] * 20.0, v[0][2] * 20.0];
+        let s = taubin_smoothing(&v, &f, &[], &TaubinOptions::default()).unwrap();
+        let ring: Vec<usize> = crate::mesh::edges(&f).into_iter().filter(|e| e.contains(&0)).map(|e| if e[0] == 0 { e[1] } else { e[0] }).collect();
+        assert!(!ring.is_empty());
+        for &i in std::iter::once(&0).chain(&ring) {
+            assert_eq!(s[i], v[i], "vertex {i} of a long edge moved");
+        }
+        let moved = s.iter().zip(&v).filter(|(a, b)| a != b).count();
+        assert!(moved > v.len() / 2, "the rest is smoothed: {moved} of {} moved", v.len());
+        // The classic variant keeps no such rule.
+        let c = taubin_smoothing(&v, &f, &[], &TaubinOptions { normal_only: false, ..Default::default() }).unwrap();
+        assert_ne!(c[0], v[0]);
     }
 }
