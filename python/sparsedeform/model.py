@@ -107,8 +107,10 @@ class Model:
         smoothing, smoothing_lambda, smoothing_mu
             Taubin λ|μ iterations (the strength) and steps of the ``"smooth"`` source.
         smoothing_normal_only
-            Smooth along the vertex normals only, boundary fixed (default), so the detail the
-            smoothing removes is a normal displacement; False: classic Taubin steps.
+            Smooth along the vertex normals only, neighbours weighted by inverse edge length,
+            the boundary and the vertices of edges over 10 median edge lengths fixed (default),
+            so the detail the smoothing removes is a normal displacement; False: classic
+            Taubin steps.
         detail_kcca_regularization, detail_kcca_width
             Kernel CCA options of the per-vertex displacement models.
         max_ray_distance
