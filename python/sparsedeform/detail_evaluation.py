@@ -153,7 +153,7 @@ def crossval_details(examples: ExampleSet, controls=None, *, details, detail_fac
     reference = aligned[0]
     frames, preds, base_rms, train_s, synth_ms = [], [], [], [], []
     per_mode: dict[str, dict[str, list]] = {}
-    oracle: dict[str, list] = {"rms": [], "normal_angle": [], "local_normal_angle": []}
+    oracle: Optional[dict[str, list]] = {"rms": [], "normal_angle": [], "local_normal_angle": []}
     model = None
     compared = 0
     for k, (train, held) in enumerate(folds):
