@@ -16,11 +16,25 @@
 //! The umbrella vector of an irregular triangulation has a large tangential part that only
 //! re-meshes the surface; dropped, the smoothed vertex stays over its original, so the detail
 //! it removed is (nearly) a displacement along the normal, which is what the fine-scale layer
-//! can store (§5).
+//! can store (§5). The normal-only variant also weighs each neighbour by its inverse edge
+//! length in the input mesh (the scale-dependent umbrella of Fujiwara 1995 and Desbrun et
+//! al. 1999, normalised to sum to one; fixed for all iterations, so the filter stays linear):
+//! with uniform weights a vertex of a long sliver triangle is pulled halfway to its far
+//! neighbours in one step (the face set's 1.4-long triangles along the mouth line beside 0.015
+//! edges: up to 0.45 per iteration), which corrupts the smooth base there; inverse lengths make
+//! the far neighbours count as little as their distance says. On a regular mesh both weightings
+//! agree. A vertex with an edge longer than [`LONG_EDGE_FACTOR`] times the median edge stays
+//! put, like the boundary: the normal of a sliver's vertex is the sliver's, not the surface's,
+//! so moving along it only folds the sliver (the face set: 398 such vertices, none on samba,
+//! the horse or the demo hand).
 
 use crate::mesh::{sorted_edge, validate_faces, validate_points};
 use crate::{Error, Result, Vec3};
 use rayon::prelude::*;
+
+/// In the normal-only variant, vertices with an edge longer than this many median edge
+/// lengths (of the input mesh) are kept fixed.
+pub const LONG_EDGE_FACTOR: f64 = 10.0;
 
 /// Options of [`taubin_smoothing`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -31,8 +45,10 @@ pub struct TaubinOptions {
     pub lambda: f64,
     /// The inflating step μ, negative with `|μ| > λ` (default −0.53).
     pub mu: f64,
-    /// Move interior vertices along their normals only and keep the boundary fixed
-    /// (default true); false: the classic umbrella steps.
+    /// Move interior vertices along their normals only, weigh neighbours by inverse edge
+    /// length and keep the boundary and the vertices of very long edges
+    /// ([`LONG_EDGE_FACTOR`]) fixed (default true); false: the classic (uniform) umbrella
+    /// steps.
     pub normal_only: bool,
 }
 
@@ -55,10 +71,12 @@ impl TaubinOptions {
     }
 }
 
-/// The neighbours used by the smoothing step of each vertex, as CSR.
+/// The neighbours used by the smoothing step of each vertex, as CSR, with their weights
+/// (each row sums to one).
 struct Umbrella {
     offsets: Vec<usize>,
     neighbours: Vec<usize>,
+    weights: Vec<f64>,
 }
 
 impl Umbrella {
@@ -87,42 +105,67 @@ impl Umbrella {
             }
             offsets.push(neighbours.len());
         }
-        Self { offsets, neighbours }
+        let mut u = Self { offsets, neighbours, weights: Vec::new() };
+        u.weigh(|_, _| 1.0);
+        u
+    }
+
+    /// Sets every neighbour's weight to `w(i, j)`, normalised per row.
+    fn weigh(&mut self, w: impl Fn(usize, usize) -> f64) {
+        self.weights = vec![0.0; self.neighbours.len()];
+        for i in 0..self.offsets.len() - 1 {
+            let r = self.offsets[i]..self.offsets[i + 1];
+            let raw: Vec<f64> = self.neighbours[r.clone()].iter().map(|&j| w(i, j)).collect();
+            let sum: f64 = raw.iter().sum();
+            for (out, x) in self.weights[r].iter_mut().zip(raw) {
+                *out = x / sum;
+            }
+        }
+    }
+
+    /// Inverse edge-length weights from `vertices` (coincident neighbours: a tiny floor).
+    fn scale_dependent(&mut self, vertices: &[Vec3]) {
+        self.weigh(|i, j| {
+            let l = (0..3).map(|k| (vertices[i][k] - vertices[j][k]).powi(2)).sum::<f64>().sqrt();
+            1.0 / l.max(1e-150)
+        });
     }
 
     /// Removes the neighbours of every pinned vertex, so it stays put.
     fn pin(&mut self, pinned: &[bool]) {
         let mut offsets = vec![0];
         let mut neighbours = Vec::with_capacity(self.neighbours.len());
+        let mut weights = Vec::with_capacity(self.weights.len());
         for i in 0..pinned.len() {
             if !pinned[i] {
                 neighbours.extend_from_slice(&self.neighbours[self.offsets[i]..self.offsets[i + 1]]);
+                weights.extend_from_slice(&self.weights[self.offsets[i]..self.offsets[i + 1]]);
             }
             offsets.push(neighbours.len());
         }
         self.offsets = offsets;
         self.neighbours = neighbours;
+        self.weights = weights;
     }
 
     /// One umbrella step from `from` into `to`; with `normals`, only its normal part.
     fn step(&self, from: &[Vec3], to: &mut [Vec3], factor: f64, normals: Option<&[Vec3]>) {
         to.par_iter_mut().enumerate().with_min_len(2048).for_each(|(i, out)| {
-            let nb = &self.neighbours[self.offsets[i]..self.offsets[i + 1]];
+            let r = self.offsets[i]..self.offsets[i + 1];
             let v = from[i];
-            if nb.is_empty() {
+            if r.is_empty() {
                 *out = v;
                 return;
             }
             let mut m = [0.0; 3];
-            for &j in nb {
+            for (&j, &w) in self.neighbours[r.clone()].iter().zip(&self.weights[r]) {
                 for k in 0..3 {
-                    m[k] += from[j][k];
+                    m[k] += w * from[j][k];
                 }
             }
-            let inv = 1.0 / nb.len() as f64;
             let mut d = [0.0; 3];
             for k in 0..3 {
-                d[k] = factor * (m[k] * inv - v[k]);
+                d[k] = factor * (m[k] - v[k]);
             }
             if let Some(nrm) = normals {
                 let n = nrm[i];
@@ -136,6 +179,19 @@ impl Umbrella {
     }
 }
 
+/// The edges longer than [`LONG_EDGE_FACTOR`] times the median edge length.
+fn long_edges(vertices: &[Vec3], faces: &[[usize; 3]]) -> Vec<[usize; 2]> {
+    let edges = crate::mesh::edges(faces);
+    let len = |e: &[usize; 2]| (0..3).map(|k| (vertices[e[0]][k] - vertices[e[1]][k]).powi(2)).sum::<f64>().sqrt();
+    let mut l: Vec<f64> = edges.iter().map(len).collect();
+    if l.is_empty() {
+        return Vec::new();
+    }
+    let mid = l.len() / 2;
+    let median = *l.select_nth_unstable_by(mid, f64::total_cmp).1;
+    edges.into_iter().filter(|e| len(e) > LONG_EDGE_FACTOR * median).collect()
+}
+
 /// `vertices` (#V) of the mesh `faces` (#T) after `options.iterations` λ|μ iterations;
 /// the vertices listed in `fixed` stay where they are (the fine-scale layer pins the control
 /// points, so a smoothed base still passes through the captured control positions).
@@ -144,12 +200,21 @@ pub fn taubin_smoothing(vertices: &[Vec3], faces: &[[usize; 3]], fixed: &[usize]
     validate_points("vertex", vertices)?;
     options.validate()?;
     let mut umbrella = Umbrella::new(faces, vertices.len(), options.normal_only);
+    if options.normal_only {
+        umbrella.scale_dependent(vertices);
+    }
     let mut pinned = vec![false; vertices.len()];
     for &i in fixed {
         if i >= vertices.len() {
             return Err(Error::IndexOutOfRange { what: "fixed vertex", index: i, len: vertices.len() });
         }
         pinned[i] = true;
+    }
+    if options.normal_only {
+        for [a, b] in long_edges(vertices, faces) {
+            pinned[a] = true;
+            pinned[b] = true;
+        }
     }
     umbrella.pin(&pinned);
     let mut a = vertices.to_vec();
@@ -274,5 +339,46 @@ mod tests {
             moved = moved.max((a[2] - b[2]).abs());
         }
         assert!(moved > 0.005, "the bumps are smoothed: {moved}");
+    }
+
+    #[test]
+    fn far_neighbours_of_a_sliver_fan_barely_pull() {
+        // A fan around a vertex 0.005 above the plane of its four near neighbours (0.01 away),
+        // with four far neighbours (1 away) up on a cone at z = 0.5. Uniform weights would pull
+        // the centre a quarter of the way up the cone (λ · 0.245 ≈ 0.12 in one step); inverse
+        // edge lengths keep it near the plane its near neighbours define.
+        let mut v: Vec<Vec3> = vec![[0.0, 0.0, 0.005]];
+        for k in 0..8 {
+            let a = k as f64 * std::f64::consts::PI / 4.0;
+            let (r, z) = if k % 2 == 0 { (0.01, 0.0) } else { (1.0, 0.5) };
+            v.push([r * a.cos(), r * a.sin(), z]);
+        }
+        let f: Vec<[usize; 3]> = (0..8).map(|k| [0, 1 + k, 1 + (k + 1) % 8]).collect();
+        let s = taubin_smoothing(&v, &f, &[], &TaubinOptions { iterations: 1, ..Default::default() }).unwrap();
+        assert!((s[0][2] - v[0][2]).abs() < 0.01, "centre moved to {:?}", s[0]);
+        assert_eq!(&s[1..], &v[1..], "the boundary stays");
+    }
+
+    #[test]
+    fn vertices_of_very_long_edges_stay_put() {
+        // A closed bumpy sphere with one vertex pulled far out: its edges are far longer than
+        // the median, so it and its neighbours stay, while the rest is smoothed.
+        let (mut v, f) = sphere(3);
+        for (i, q) in v.iter_mut().enumerate() {
+            let r = 1.0 + 0.02 * ((i * 7919) % 13) as f64 / 13.0;
+            *q = [q[0] * r, q[1] * r, q[2] * r];
+        }
+        v[0] = [v[0][0] * 20.0, v[0][1] * 20.0, v[0][2] * 20.0];
+        let s = taubin_smoothing(&v, &f, &[], &TaubinOptions::default()).unwrap();
+        let ring: Vec<usize> = crate::mesh::edges(&f).into_iter().filter(|e| e.contains(&0)).map(|e| if e[0] == 0 { e[1] } else { e[0] }).collect();
+        assert!(!ring.is_empty());
+        for &i in std::iter::once(&0).chain(&ring) {
+            assert_eq!(s[i], v[i], "vertex {i} of a long edge moved");
+        }
+        let moved = s.iter().zip(&v).filter(|(a, b)| a != b).count();
+        assert!(moved > v.len() / 2, "the rest is smoothed: {moved} of {} moved", v.len());
+        // The classic variant keeps no such rule.
+        let c = taubin_smoothing(&v, &f, &[], &TaubinOptions { normal_only: false, ..Default::default() }).unwrap();
+        assert_ne!(c[0], v[0]);
     }
 }
