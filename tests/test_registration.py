@@ -190,6 +190,28 @@ def test_a_hole_and_a_wrong_marker_stay_local():
         assert rms(got[~far], v[~far], side) < 0.05
 
 
+def test_a_marker_thrown_far_off_is_dropped_and_reported():
+    v, f = tube(41, 24, length=8.0)
+    fine_v, fine_f = tube(61, 30, length=8.0)
+    truth, fine_truth = bend(v, length=8.0), bend(fine_v, length=8.0)
+    side = float(np.ptp(v, axis=0).max())
+    idx = np.linspace(0, len(v) - 3, 30).astype(np.int64)
+    pts = truth[idx].copy()
+    k = 11
+    pts[k] = truth.min(0) + truth.max(0) - pts[k]
+    reg = sd.register((v, f), [(fine_truth, fine_f)], [(idx, pts)], include_template=False)
+    assert reg.errors[0]["rejected_markers"] == [int(idx[k])]
+    kept = sd.register((v, f), [(fine_truth, fine_f)], [(idx, pts)], include_template=False, wrong_marker_factor=0.0)
+    assert kept.errors[0]["rejected_markers"] == []
+    got = reg.transforms[0].inverse().apply(reg.examples.vertices[0])
+    bad = kept.transforms[0].inverse().apply(kept.examples.vertices[0])
+    assert rms(got, truth, side) < 0.5 * rms(bad, truth, side)
+    clean = sd.register((v, f), [(fine_truth, fine_f)], [(idx, truth[idx])], include_template=False)
+    assert clean.errors[0]["rejected_markers"] == []
+    with pytest.raises(sd.InputError, match="wrong-marker factor"):
+        sd.register((v, f), [(fine_truth, fine_f)], [(idx, pts)], include_template=False, wrong_marker_factor=-1.0)
+
+
 def test_surface_distances_of_points_to_a_mesh():
     from sparsedeform import _core
     from sparsedeform.errors import InputError

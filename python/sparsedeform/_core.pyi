@@ -128,7 +128,8 @@ def register_scan(template_vertices: npt.NDArray[np.float64], template_faces: np
                   marker_vertices: list[int], marker_points: npt.NDArray[np.float64], with_scale: bool,
                   stiffness: list[float], marker_weight: float, marker_rings: int, marker_iterations: int,
                   iterations: int, tolerance: float, max_normal_angle: float, distance_rejection: float,
-                  reject_boundary: bool, point_to_plane: float, marker_outlier: float) -> dict[str, Any]: ...
+                  reject_boundary: bool, point_to_plane: float, marker_outlier: float,
+                  wrong_marker_factor: float) -> dict[str, Any]: ...
     # ---- the fine-scale layer (§6.2)
     @staticmethod
     def fit_detailed(

@@ -322,7 +322,10 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
     fit_options
         Overrides of :data:`FIT_DEFAULTS` (``stiffness``, ``marker_weight``,
         ``marker_rings``, ``marker_iterations``, ``iterations``, ``tolerance``, ``max_normal_angle`` in degrees,
-        ``distance_rejection``, ``reject_boundary``, ``point_to_plane``, ``marker_outlier``).
+        ``distance_rejection``, ``reject_boundary``, ``point_to_plane``, ``marker_outlier``,
+        ``wrong_marker_factor``: a marker whose leave-one-out 3D thin-plate prediction from
+        the others misses it by more than this many times the median miss and 5% of the
+        template's size is dropped before the fit, default 15; 0 keeps every marker).
     """
     unknown = sorted(set(fit_options) - set(FIT_DEFAULTS))
     if unknown:
@@ -399,7 +402,7 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
                 opts["stiffness"], float(opts["marker_weight"]), int(opts["marker_rings"]), int(opts["marker_iterations"]),
                 int(opts["iterations"]), float(opts["tolerance"]), float(opts["max_normal_angle"]),
                 float(opts["distance_rejection"]), bool(opts["reject_boundary"]), float(opts["point_to_plane"]),
-                float(opts["marker_outlier"]))
+                float(opts["marker_outlier"]), float(opts["wrong_marker_factor"]))
         except SparseDeformError as e:
             raise type(e)(f"scan {name}: {e}") from None
         frames.append(r["vertices"])

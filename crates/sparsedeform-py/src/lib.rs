@@ -665,7 +665,7 @@ fn laplacian_smoothing<'py>(py: Python<'py>, vertices: PyReadonlyArray2<f64>, fa
 /// returns a dict: rotation, translation, scale (template_from_scan), aligned_scan, vertices,
 /// distances, matched, rms_distance, marker_rms, iterations.
 #[pyfunction]
-#[pyo3(signature = (template_vertices, template_faces, scan_vertices, scan_faces, marker_vertices, marker_points, with_scale, stiffness, marker_weight, marker_rings, marker_iterations, iterations, tolerance, max_normal_angle, distance_rejection, reject_boundary, point_to_plane, marker_outlier))]
+#[pyo3(signature = (template_vertices, template_faces, scan_vertices, scan_faces, marker_vertices, marker_points, with_scale, stiffness, marker_weight, marker_rings, marker_iterations, iterations, tolerance, max_normal_angle, distance_rejection, reject_boundary, point_to_plane, marker_outlier, wrong_marker_factor))]
 #[allow(clippy::too_many_arguments)]
 fn register_scan<'py>(
     py: Python<'py>,
@@ -687,6 +687,7 @@ fn register_scan<'py>(
     reject_boundary: bool,
     point_to_plane: f64,
     marker_outlier: f64,
+    wrong_marker_factor: f64,
 ) -> PyResult<Bound<'py, PyDict>> {
     let template = mesh(&template_vertices, &template_faces)?;
     let scan = mesh(&scan_vertices, &scan_faces)?;
@@ -696,7 +697,7 @@ fn register_scan<'py>(
     }
     let markers: Vec<Marker> = marker_vertices.iter().zip(&pts).map(|(&vertex, &point)| Marker { vertex, point }).collect();
     let fit = FitOptions { stiffness, marker_weight, marker_rings, marker_iterations, iterations, tolerance, max_normal_angle, distance_rejection, reject_boundary, point_to_plane, marker_outlier };
-    let options = RegisterOptions { with_scale, fit };
+    let options = RegisterOptions { with_scale, wrong_marker_factor, fit };
     let r = py.allow_threads(|| core_register_scan(&template, &scan, &markers, &options)).map_err(to_py)?;
     let d = PyDict::new(py);
     let x = &r.template_from_scan;
@@ -730,6 +731,7 @@ fn fit_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     d.set_item("reject_boundary", o.reject_boundary)?;
     d.set_item("point_to_plane", o.point_to_plane)?;
     d.set_item("marker_outlier", o.marker_outlier)?;
+    d.set_item("wrong_marker_factor", RegisterOptions::default().wrong_marker_factor)?;
     Ok(d)
 }
 
