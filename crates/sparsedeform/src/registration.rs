@@ -94,7 +94,7 @@ pub fn register_scan(template: &TriMesh, scan: &TriMesh, markers: &[Marker], opt
 /// from the prediction of a 3D thin-plate spline (`φ(r) = r`, the biharmonic kernel in 3D,
 /// plus an affine part) interpolating the other markers' displacements, in closed form
 /// (Rippa 1999: `e_k = c_k / (A⁻¹)_kk`, one inverse for all). `None` when the system is
-/// singular (coplanar or repeated markers).
+/// singular or nearly so (markers on one plane or line, repeated markers).
 fn thin_plate_leave_one_out(centres: &[crate::Vec3], targets: &[crate::Vec3]) -> Option<Vec<f64>> {
     use nalgebra::DMatrix;
     let n = centres.len();
@@ -105,6 +105,12 @@ fn thin_plate_leave_one_out(centres: &[crate::Vec3], targets: &[crate::Vec3]) ->
         (false, true) => if i == n { 1.0 } else { centres[j][i - n - 1] },
         (false, false) => 0.0,
     });
+    // Markers (nearly) on one plane leave the affine part undetermined: no test then.
+    let affine = DMatrix::<f64>::from_fn(n, 4, |i, j| if j == 0 { 1.0 } else { centres[i][j - 1] - centres[0][j - 1] });
+    let sv = affine.singular_values();
+    if !(sv.min() > 1e-6 * sv.max()) {
+        return None;
+    }
     let inv = a.try_inverse()?;
     let rhs = DMatrix::<f64>::from_fn(n + 4, 3, |i, c| if i < n { targets[i][c] - centres[i][c] } else { 0.0 });
     let coef = &inv * rhs;
@@ -212,5 +218,16 @@ mod tests {
             register_scan(&template, &scan, &markers, &RegisterOptions { wrong_marker_factor: f64::NAN, ..Default::default() }),
             Err(Error::InvalidInput(_))
         ));
+    }
+
+    #[test]
+    fn the_leave_one_out_test_declines_coplanar_markers_and_is_exact_on_affine_motion() {
+        let flat: Vec<crate::Vec3> = (0..20).map(|i| [(i % 5) as f64, (i / 5) as f64, 0.0]).collect();
+        assert!(thin_plate_leave_one_out(&flat, &flat).is_none());
+        let solid: Vec<crate::Vec3> = (0..20).map(|i| [(i % 5) as f64, (i / 5 % 2) as f64, (i / 10) as f64 + 0.1 * (i % 3) as f64]).collect();
+        // An affine motion is reproduced exactly by the spline's affine part: every miss is 0.
+        let moved: Vec<crate::Vec3> = solid.iter().map(|q| [1.1 * q[0] + 0.2 * q[1] + 3.0, q[1] - 0.3 * q[2], 0.9 * q[2] + 0.1 * q[0]]).collect();
+        let miss = thin_plate_leave_one_out(&solid, &moved).unwrap();
+        assert!(miss.iter().all(|&m| m < 1e-8), "{miss:?}");
     }
 }
