@@ -33,9 +33,9 @@ pub struct EdgeStretch {
     padded: usize,
     /// `s_e^l − d_e` quantised per edge: edge `e`'s component `k` of example `l` is
     /// `scale[e] · quantised[(3e + k)·padded + l]`. Edge- then component-major, so a frame
-    /// streams it once, and each component is a short dot product over the examples. The
-    /// per-frame blend is bound by memory bandwidth: 16 bits hold the stretch, a small
-    /// correction to `d_e`, to 1/65,534 of the edge's largest one.
+    /// streams it once, and each component is a short dot product over the examples. 16 bits
+    /// hold the stretch, a small correction to `d_e`, to 1/65,534 of the edge's largest one,
+    /// at half the bytes a frame streams (and a quarter of the model file) of `f32`/`f64`.
     quantised: Vec<i16>,
     /// Per edge its quantisation step, `max_{l,k} |s_e^l − d_e|_k / 32,767`, #E.
     scale: Vec<f32>,
