@@ -93,6 +93,29 @@ def test_geodesic_on_plane_matches_euclidean():
     assert np.mean(np.abs(d[far] - exact[far]) / exact[far]) < 0.02
 
 
+def test_edge_path_geodesics_bound_the_truth_and_hold_on_uneven_meshes(sphere):
+    v, f = sphere
+    g = sd.Geodesic(v, f)
+    src = int(np.argmax(v[:, 2]))
+    d = g.distance([src], method="edges")
+    exact = np.arccos(np.clip(v @ v[src], -1, 1))
+    # Paths along edges are never shorter than the chord, and close to the great circle.
+    assert d[src] == 0.0 and np.all(d >= np.linalg.norm(v - v[src], axis=1) - 1e-9)
+    assert np.mean(np.abs(d - exact)[exact > 0.1] / exact[exact > 0.1]) < 0.15
+    # Two sources: the distance to the nearer one.
+    other = int(np.argmin(v[:, 2]))
+    both = g.distance([src, other], method="edges")
+    assert np.array_equal(both, np.minimum(d, g.distance([other], method="edges")))
+    # A strip with one long sliver beside short edges: no vertex nearer than its chord.
+    xs = np.concatenate([np.linspace(0, 1, 21), np.linspace(0, 1, 21)])
+    strip = np.stack([xs, np.r_[np.zeros(21), 0.02 * np.ones(21)], np.zeros(42)], 1)
+    tri = [[i, i + 1, 21 + i] for i in range(20)] + [[i + 1, 22 + i, 21 + i] for i in range(20)]
+    e = sd.Geodesic(strip, np.array(tri)).distance([0], method="edges")
+    assert np.all(e >= np.linalg.norm(strip - strip[0], axis=1) - 1e-12)
+    with pytest.raises(sd.InputError, match="geodesic method"):
+        g.distance([src], method="fast")
+
+
 def test_suggest_controls_spreads_over_a_sphere(sphere):
     v, f = sphere
     idx = sd.suggest_controls(v, f, 6)

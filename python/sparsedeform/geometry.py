@@ -200,9 +200,21 @@ class Geodesic:
     def n_vertices(self) -> int:
         return self._g.n_vertices
 
-    def distance(self, sources) -> np.ndarray:
-        """(V,) geodesic distance from the nearest of ``sources`` (vertex indices)."""
-        return self._g.distance([int(i) for i in _index_list(sources, self.n_vertices)])
+    def distance(self, sources, method: str = "heat") -> np.ndarray:
+        """(V,) geodesic distance from the nearest of ``sources`` (vertex indices).
+
+        ``method="heat"``: the heat method (smooth, fast once factorised; on meshes with very
+        uneven triangles its far field breaks down, far vertices coming out nearer than their
+        straight-line distance). ``method="edges"``: shortest paths along the mesh edges
+        (Dijkstra), an upper bound of the geodesic distance that never breaks down (what the
+        control sets use); ``inf`` where unreachable.
+        """
+        idx = [int(i) for i in _index_list(sources, self.n_vertices)]
+        if method == "heat":
+            return self._g.distance(idx)
+        if method == "edges":
+            return self._g.edge_distance(idx)
+        raise InputError(f"unknown geodesic method {method!r}; choose 'heat' or 'edges'")
 
     def farthest_points(self, n: int, start: Optional[int] = None) -> np.ndarray:
         """(n,) int64 farthest-point samples, deterministic."""
