@@ -156,9 +156,11 @@ impl EdgeStretch {
         self.edges_into_portable(first, beta, out)
     }
 
+    /// # Safety
+    /// The running CPU must support AVX2.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    fn edges_into_avx2(&self, first: usize, beta: &[f32], out: &mut [Vector3<f64>]) {
+    unsafe fn edges_into_avx2(&self, first: usize, beta: &[f32], out: &mut [Vector3<f64>]) {
         self.edges_into_portable(first, beta, out)
     }
 
