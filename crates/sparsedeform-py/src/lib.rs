@@ -8,7 +8,7 @@ use numpy::{IntoPyArray, PyArray1, PyArray2, PyArray3, PyReadonlyArray1, PyReado
 use pyo3::types::{PyBytes, PyDict};
 use pyo3::prelude::*;
 use sparsedeform::farthest_point::farthest_points;
-use sparsedeform::local_controls::edge_path_distances;
+use sparsedeform::local_controls::nearest_edge_path_distance;
 use sparsedeform::geodesic::{HeatGeodesic, HeatOptions};
 use sparsedeform::loop_subdivision::LoopSubdivision;
 use sparsedeform::normals::{vertex_normals as core_vertex_normals, NormalWeighting};
@@ -201,11 +201,7 @@ impl Geodesic {
     /// vertex, (V,) (`+inf` where unreachable): an upper bound of the geodesic distance that,
     /// unlike the heat method, holds far from the sources on very uneven meshes.
     fn edge_distance<'py>(&self, py: Python<'py>, sources: Vec<usize>) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        if sources.is_empty() {
-            return Err(InputError::new_err("edge distances need at least one source vertex"));
-        }
-        let per = py.allow_threads(|| edge_path_distances(self.inner.mesh(), &sources)).map_err(to_py)?;
-        let d: Vec<f64> = (0..self.inner.mesh().n_vertices()).map(|v| per.iter().map(|row| row[v]).fold(f64::INFINITY, f64::min)).collect();
+        let d = py.allow_threads(|| nearest_edge_path_distance(self.inner.mesh(), &sources)).map_err(to_py)?;
         Ok(d.into_pyarray(py))
     }
 

@@ -177,9 +177,10 @@ impl EdgeStretch {
     pub(crate) fn write(&self, w: &mut Writer) {
         self.blend.write(w);
         w.f64s(b"ESRE", &self.rest.iter().flat_map(|v| v.data.0[0]).collect::<Vec<_>>());
-        w.u64(b"ESPD", self.padded as u64);
         w.f32s(b"ESSC", &self.scale);
-        w.i16s(b"ESDQ", &self.quantised);
+        // Without the lane padding: the file does not depend on `LANES`.
+        let n = self.blend.output_dim();
+        w.i16s(b"ESDQ", &self.quantised.chunks_exact(self.padded).flat_map(|row| &row[..n]).copied().collect::<Vec<_>>());
     }
 
     /// Reads [`Self::write`]'s fields; also the first model files' unquantised `f64` deltas
@@ -207,18 +208,15 @@ impl EdgeStretch {
             }
             return Ok(Self::quantise(blend, rest, &delta, n_examples));
         }
-        let padded = r.usize(b"ESPD")?;
         let scale = r.f32s(b"ESSC")?;
-        let quantised = r.i16s(b"ESDQ")?;
-        let padding_is_zero = || quantised.chunks_exact(padded).all(|row| row[n_examples..].iter().all(|&q| q == 0));
-        if padded == 0
-            || padded != n_examples.div_ceil(LANES) * LANES
-            || scale.len() != n_edges
-            || scale.iter().any(|h| !(h.is_finite() && *h >= 0.0))
-            || quantised.len() != 3 * n_edges * padded
-            || !padding_is_zero()
-        {
+        let stored = r.i16s(b"ESDQ")?;
+        if n_examples == 0 || scale.len() != n_edges || scale.iter().any(|h| !(h.is_finite() && *h >= 0.0)) || stored.len() != 3 * n_edges * n_examples {
             return Err(bad());
+        }
+        let padded = n_examples.div_ceil(LANES) * LANES;
+        let mut quantised = vec![0i16; 3 * n_edges * padded];
+        for (row, q) in quantised.chunks_exact_mut(padded).zip(stored.chunks_exact(n_examples)) {
+            row[..n_examples].copy_from_slice(q);
         }
         Ok(Self { blend, rest, padded, quantised, scale })
     }

@@ -54,11 +54,24 @@ pub fn bone_centre_vertices(mesh: &TriMesh, face_bone: &[usize], n_bones: usize)
 /// heat at `t = h²` cannot cross them): far vertices come out nearer than their Euclidean
 /// distance, which scrambles the nearest-control sets. Unreachable vertices get `+∞`.
 pub fn edge_path_distances(mesh: &TriMesh, controls: &[usize]) -> Result<Vec<Vec<f64>>> {
-    use std::cmp::Reverse;
-    use std::collections::BinaryHeap;
+    let adj = edge_graph(mesh, controls, "control vertex")?;
+    Ok(controls.par_iter().map(|&s| dijkstra(&adj, &[s])).collect())
+}
+
+/// The shortest-path distance along the mesh edges from the nearest of `sources` to every
+/// vertex, #V (one multi-source Dijkstra; `+∞` where unreachable). See [`edge_path_distances`].
+pub fn nearest_edge_path_distance(mesh: &TriMesh, sources: &[usize]) -> Result<Vec<f64>> {
+    if sources.is_empty() {
+        return Err(Error::InvalidInput("edge-path distances need at least one source vertex".into()));
+    }
+    Ok(dijkstra(&edge_graph(mesh, sources, "source vertex")?, sources))
+}
+
+/// The mesh's edges as weighted adjacency lists, after checking `sources` index vertices.
+fn edge_graph(mesh: &TriMesh, sources: &[usize], what: &'static str) -> Result<Vec<Vec<(usize, f64)>>> {
     let n = mesh.n_vertices();
-    if let Some(&index) = controls.iter().find(|&&c| c >= n) {
-        return Err(Error::IndexOutOfRange { what: "control vertex", index, len: n });
+    if let Some(&index) = sources.iter().find(|&&c| c >= n) {
+        return Err(Error::IndexOutOfRange { what, index, len: n });
     }
     let v = mesh.vertices();
     let mut adj: Vec<Vec<(usize, f64)>> = vec![Vec::new(); n];
@@ -67,29 +80,34 @@ pub fn edge_path_distances(mesh: &TriMesh, controls: &[usize]) -> Result<Vec<Vec
         adj[a].push((b, l));
         adj[b].push((a, l));
     }
-    Ok(controls
-        .par_iter()
-        .map(|&s| {
-            let mut d = vec![f64::INFINITY; n];
-            d[s] = 0.0;
-            // f64 distances are non-negative, so their bit patterns order like the values.
-            let mut heap = BinaryHeap::from([Reverse((0u64, s))]);
-            while let Some(Reverse((bits, u))) = heap.pop() {
-                let du = f64::from_bits(bits);
-                if du > d[u] {
-                    continue;
-                }
-                for &(w, l) in &adj[u] {
-                    let nd = du + l;
-                    if nd < d[w] {
-                        d[w] = nd;
-                        heap.push(Reverse((nd.to_bits(), w)));
-                    }
-                }
+    Ok(adj)
+}
+
+/// Dijkstra over `adj` from every vertex of `sources` at distance 0.
+fn dijkstra(adj: &[Vec<(usize, f64)>], sources: &[usize]) -> Vec<f64> {
+    use std::cmp::Reverse;
+    use std::collections::BinaryHeap;
+    let mut d = vec![f64::INFINITY; adj.len()];
+    // f64 distances are non-negative, so their bit patterns order like the values.
+    let mut heap = BinaryHeap::new();
+    for &s in sources {
+        d[s] = 0.0;
+        heap.push(Reverse((0u64, s)));
+    }
+    while let Some(Reverse((bits, u))) = heap.pop() {
+        let du = f64::from_bits(bits);
+        if du > d[u] {
+            continue;
+        }
+        for &(w, l) in &adj[u] {
+            let nd = du + l;
+            if nd < d[w] {
+                d[w] = nd;
+                heap.push(Reverse((nd.to_bits(), w)));
             }
-            d
-        })
-        .collect())
+        }
+    }
+    d
 }
 
 /// The `kc` control points nearest to each bone centre (indices into `controls`, nearest

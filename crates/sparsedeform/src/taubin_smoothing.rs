@@ -277,14 +277,8 @@ mod tests {
         assert!((vs - v0).abs() < 0.02 * v0, "volume {vs} vs {v0}");
     }
 
-    #[test]
-    fn planes_and_zero_iterations_are_fixed_points() {
-        let (v, f) = sphere(1);
-        let same = taubin_smoothing(&v, &f, &[], &TaubinOptions { iterations: 0, ..Default::default() }).unwrap();
-        assert_eq!(same, v);
-        // A flat grid with a boundary: interior and boundary vertices stay in the plane.
-        let n = 6;
-        let grid: Vec<Vec3> = (0..n * n).map(|i| [(i % n) as f64, (i / n) as f64, 0.3 * (i % n) as f64]).collect();
+    /// The triangles of an `n × n` vertex grid, row-major.
+    fn grid_faces(n: usize) -> Vec<[usize; 3]> {
         let mut faces = Vec::new();
         for y in 0..n - 1 {
             for x in 0..n - 1 {
@@ -293,6 +287,18 @@ mod tests {
                 faces.push([a, a + n + 1, a + n]);
             }
         }
+        faces
+    }
+
+    #[test]
+    fn planes_and_zero_iterations_are_fixed_points() {
+        let (v, f) = sphere(1);
+        let same = taubin_smoothing(&v, &f, &[], &TaubinOptions { iterations: 0, ..Default::default() }).unwrap();
+        assert_eq!(same, v);
+        // A flat grid with a boundary: interior and boundary vertices stay in the plane.
+        let n = 6;
+        let grid: Vec<Vec3> = (0..n * n).map(|i| [(i % n) as f64, (i / n) as f64, 0.3 * (i % n) as f64]).collect();
+        let faces = grid_faces(n);
         let s = taubin_smoothing(&grid, &faces, &[14], &TaubinOptions { normal_only: false, ..Default::default() }).unwrap();
         assert_eq!(s[14], grid[14]);
         for q in &s {
@@ -318,14 +324,7 @@ mod tests {
             let (x, y) = ((i % n) as f64 / 10.0, (i / n) as f64 / 10.0);
             [x + 0.02 * (7.0 * y).sin(), y, 0.02 * (40.0 * x).sin() * (37.0 * y).cos()]
         }).collect();
-        let mut faces = Vec::new();
-        for y in 0..n - 1 {
-            for x in 0..n - 1 {
-                let a = y * n + x;
-                faces.push([a, a + 1, a + n + 1]);
-                faces.push([a, a + n + 1, a + n]);
-            }
-        }
+        let faces = grid_faces(n);
         let s = taubin_smoothing(&grid, &faces, &[], &TaubinOptions::default()).unwrap();
         let mut moved = 0.0f64;
         for (i, (a, b)) in s.iter().zip(&grid).enumerate() {
