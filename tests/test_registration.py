@@ -227,6 +227,26 @@ def test_surface_distances_of_points_to_a_mesh():
         _core.surface_distances(v, f, bad)
 
 
+def test_local_roughness_is_zero_for_affine_maps_and_sees_jitter():
+    from sparsedeform.registration_eval import local_roughness
+
+    v, f = tube(24, 16)
+    side = float(np.max(v.max(0) - v.min(0)))
+    a = rotation(3) @ np.diag([1.5, 0.7, 1.2])
+    assert local_roughness(v, v @ a.T + [3.0, -1.0, 2.0], f) < 1e-12
+    # A smooth bend is second order in the mesh size: a finer tube is much smoother.
+    coarse = local_roughness(v, bend(v), f)
+    vf, ff = tube(48, 32)
+    assert 0.0 < local_roughness(vf, bend(vf), ff) < 0.5 * coarse
+    # One vertex moved by d along the surface: the miss at it is d, at its 2-ring neighbours
+    # a fraction of d; the RMS is between d/sqrt(n) and a few times that.
+    d = 0.05
+    jittered = v.copy()
+    jittered[100, 0] += d
+    r = local_roughness(v, jittered, f)
+    assert d / side / np.sqrt(len(v)) <= r < 4 * d / side / np.sqrt(len(v))
+
+
 def test_retiling_gives_a_smooth_manifold_low_res_template():
     v, f = tube(41, 32)
     rv, rf = sd.retile(v, f, 400)

@@ -133,6 +133,13 @@ class Model:
                 raise InputError(f"{name} must be an integer >= {lo}, got {value!r}")
         if bones is not None and (not isinstance(bones, (int, np.integer)) or bones < 1):
             raise InputError(f"bones must be a positive integer, got {bones!r}")
+        options = {"method": method, "n_bones": None if bones is None else int(bones), "kc": int(kc), "kp": int(kp),
+                   "beta": float(beta), "max_influences": int(max_influences), "refits": int(refits),
+                   "sigma_scale": float(sigma_scale), "translation_prior": float(translation_prior),
+                   "kcca_regularization": float(kcca_regularization), "kcca_width": float(kcca_width)}
+        verts = np.ascontiguousarray(vertices, dtype=np.float64)
+        tris = np.ascontiguousarray(ex.faces, dtype=np.int64)
+        controls = [int(i) for i in idx]
         source = resolve_details(details, ex.n_frames, detail_faces)
         if source is not None:
             if isinstance(subdivisions, bool) or not isinstance(subdivisions, (int, np.integer)) or not 0 <= subdivisions <= 2:
@@ -145,34 +152,15 @@ class Model:
                 meshes_v = [np.ascontiguousarray(t.apply(v) if transforms else v, dtype=np.float64)
                             for t, v in zip(transforms or [None] * len(source), source.vertices)]
                 meshes_f = source.faces
-            core = _core.Model.fit_detailed(
-                np.ascontiguousarray(vertices, dtype=np.float64),
-                np.ascontiguousarray(ex.faces, dtype=np.int64),
-                [int(i) for i in idx], int(reference), method, None if bones is None else int(bones),
-                int(kc), int(kp), float(beta), int(max_influences), int(refits), float(sigma_scale),
-                float(translation_prior), float(kcca_regularization), float(kcca_width),
-                meshes_v, meshes_f, int(subdivisions), int(smoothing), float(smoothing_lambda),
-                float(smoothing_mu), float(detail_kcca_regularization), float(detail_kcca_width),
-                float(max_ray_distance), bool(detail_shrinkage), bool(smoothing_normal_only),
-            )
+            fine = {"levels": int(subdivisions), "smooth_iterations": int(smoothing),
+                    "smooth_lambda": float(smoothing_lambda), "smooth_mu": float(smoothing_mu),
+                    "smooth_normal_only": bool(smoothing_normal_only),
+                    "detail_kcca_regularization": float(detail_kcca_regularization),
+                    "detail_kcca_width": float(detail_kcca_width), "max_ray_distance": float(max_ray_distance),
+                    "shrinkage": bool(detail_shrinkage)}
+            core = _core.Model.fit_detailed(verts, tris, controls, int(reference), options, fine, meshes_v, meshes_f)
             return cls(core)
-        core = _core.Model.fit(
-            np.ascontiguousarray(vertices, dtype=np.float64),
-            np.ascontiguousarray(ex.faces, dtype=np.int64),
-            [int(i) for i in idx],
-            int(reference),
-            method,
-            None if bones is None else int(bones),
-            int(kc),
-            int(kp),
-            float(beta),
-            int(max_influences),
-            int(refits),
-            float(sigma_scale),
-            float(translation_prior),
-            float(kcca_regularization),
-            float(kcca_width),
-        )
+        core = _core.Model.fit(verts, tris, controls, int(reference), options)
         return cls(core)
 
     # ------------------------------------------------------------------ synthesis

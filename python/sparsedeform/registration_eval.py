@@ -38,7 +38,7 @@ from .errors import InputError
 from .formats import ExampleSet, load_examples
 from .geometry import Geodesic, rms_error
 
-__all__ = ["simulate_scan", "spread_vertices", "evaluate_set", "main"]
+__all__ = ["simulate_scan", "spread_vertices", "local_roughness", "evaluate_set", "main"]
 
 
 def simulate_scan(vertices, faces, *, keep: float, jitter: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -83,6 +83,42 @@ def spread_vertices(vertices, n: int, seed: int = 0) -> np.ndarray:
     return np.asarray(idx, dtype=np.int64)
 
 
+def local_roughness(rest, pose, faces) -> float:
+    """How far the map from ``rest`` to ``pose`` (same topology) is from locally affine: the
+    RMS over vertices of the distance between a vertex's pose position and where the
+    least-squares affine map of its 2-ring neighbours (itself left out) from rest to pose puts
+    it, in units of the rest mesh's largest bounding-box side. 0 for any affine (rigid,
+    stretched) map and second order in the mesh size for a smooth one; what remains is the
+    pose's own per-vertex tangential and normal jitter, which a smooth fit cannot follow."""
+    import scipy.sparse as sp
+
+    v0 = np.asarray(rest, dtype=np.float64)
+    v1 = np.asarray(pose, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    n = len(v0)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    a = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    a = a + a.T
+    ring2 = (a @ a + a).tocsr()
+    ring2.setdiag(0)
+    ring2.eliminate_zeros()
+    counts = np.diff(ring2.indptr)
+    k = int(counts.max())
+    # Padded neighbourhoods, weight 0 on the padding: one batched 4 × 4 solve per vertex.
+    pos = np.arange(k)[None, :]
+    valid = pos < counts[:, None]
+    nbr = np.zeros((n, k), dtype=np.int64)
+    nbr[valid] = ring2.indices
+    w = valid.astype(np.float64)
+    x = np.concatenate([v0[nbr] - v0[:, None, :], np.ones((n, k, 1))], axis=2) * w[..., None]
+    y = v1[nbr] * w[..., None]
+    m = np.linalg.pinv(np.einsum("nki,nkj->nij", x, x)) @ np.einsum("nki,nkj->nij", x, y)
+    # The vertex itself sits at offset 0: its predicted position is the affine part's row 3.
+    miss = np.linalg.norm(m[:, 3, :] - v1, axis=1)
+    side = float(np.max(v0.max(0) - v0.min(0)))
+    return float(np.sqrt(np.mean(miss**2))) / side
+
+
 def _cut_hole(v: np.ndarray, f: np.ndarray, centre: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     from .registration import _compact
 
@@ -122,17 +158,21 @@ def evaluate_set(ex: ExampleSet, *, n_markers: int = 60, keep: float = 0.6, jitt
         err = rms_error(p, ex.vertices[f], v0)
         truth = np.asarray(ex.vertices[f], dtype=np.float64)
         floor = float(np.sqrt(np.mean(_core.surface_distances(scans[k][0], np.asarray(scans[k][1], dtype=np.int64), truth) ** 2))) / side
-        per_pose.append({"frame": f, "rms": err, "floor": floor, "scan_vertices": int(len(scans[k][0])),
-                         "fit": reg.errors[k + 1]})
-        log(f"  frame {f}: RMS {err:.5f}, floor {floor:.5f} ({len(scans[k][0])} scan vertices, "
-            f"{reg.errors[k + 1]['seconds']:.1f} s)")
+        motion = rms_error(truth, v0, v0)
+        rough = local_roughness(v0, truth, faces)
+        per_pose.append({"frame": f, "rms": err, "floor": floor, "motion": motion, "roughness": rough,
+                         "scan_vertices": int(len(scans[k][0])), "fit": reg.errors[k + 1]})
+        log(f"  frame {f}: RMS {err:.5f}, floor {floor:.5f}, motion {motion:.4f}, roughness {rough:.5f} "
+            f"({len(scans[k][0])} scan vertices, {reg.errors[k + 1]['seconds']:.1f} s)")
     rms = [p["rms"] for p in per_pose]
     out = {"vertices": ex.n_vertices, "markers": int(n_markers), "keep": keep, "jitter": jitter, "seed": seed,
            "register_seconds": seconds, "poses": per_pose, "mean_rms": float(np.mean(rms)),
            "max_rms": float(np.max(rms)), "bbox_side": side, "exact": bool(exact),
-           "mean_floor": float(np.mean([p["floor"] for p in per_pose]))}
-    log(f"  registration RMS mean {out['mean_rms']:.5f}, max {out['max_rms']:.5f}, floor {out['mean_floor']:.5f} "
-        f"({seconds:.1f} s)")
+           "mean_floor": float(np.mean([p["floor"] for p in per_pose])),
+           "mean_motion": float(np.mean([p["motion"] for p in per_pose])),
+           "mean_roughness": float(np.mean([p["roughness"] for p in per_pose]))}
+    log(f"  registration RMS mean {out['mean_rms']:.5f}, max {out['max_rms']:.5f}, floor {out['mean_floor']:.5f}, "
+        f"motion {out['mean_motion']:.4f}, roughness {out['mean_roughness']:.5f} ({seconds:.1f} s)")
     if crossval and frames is None:
         ctl = ex.controls
         original = run_crossval(ex, ctl)

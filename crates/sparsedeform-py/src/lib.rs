@@ -234,31 +234,13 @@ struct Model {
 
 #[pymethods]
 impl Model {
-    /// Trains on examples (F, V, 3) aligned to `examples[reference]`; see `sparsedeform.Model.fit`.
+    /// Trains on examples (F, V, 3) aligned to `examples[reference]`; `options` is a dict of
+    /// the large-scale options (see [`ModelArgs`] and `sparsedeform.Model.fit`).
     #[staticmethod]
-    #[pyo3(signature = (examples, faces, controls, reference, method, n_bones, kc, kp, beta, max_influences, refits, sigma_scale, translation_prior, kcca_regularization, kcca_width))]
-    #[allow(clippy::too_many_arguments)]
-    fn fit(
-        py: Python<'_>,
-        examples: PyReadonlyArray3<f64>,
-        faces: PyReadonlyArray2<i64>,
-        controls: Vec<usize>,
-        reference: usize,
-        method: &str,
-        n_bones: Option<usize>,
-        kc: usize,
-        kp: usize,
-        beta: f64,
-        max_influences: usize,
-        refits: usize,
-        sigma_scale: f64,
-        translation_prior: f64,
-        kcca_regularization: f64,
-        kcca_width: f64,
-    ) -> PyResult<Self> {
+    fn fit(py: Python<'_>, examples: PyReadonlyArray3<f64>, faces: PyReadonlyArray2<i64>, controls: Vec<usize>, reference: usize, options: ModelArgs) -> PyResult<Self> {
         let ex = frames(&examples, "examples")?;
         let f = triangles(&faces)?;
-        let options = model_options(method, n_bones, kc, kp, beta, max_influences, refits, sigma_scale, translation_prior, kcca_regularization, kcca_width)?;
+        let options = options.to_core()?;
         let inner = py.allow_threads(|| CoreModel::fit(&ex, &f, &controls, reference, &options)).map_err(to_py)?;
         Ok(Self { inner })
     }
@@ -404,11 +386,12 @@ impl Model {
 
     // ---- the fine-scale layer (§6.2): training with details and detailed synthesis ----
 
-    /// Trains with a detail layer; see `sparsedeform.Model.fit(details=...)`. `detail_vertices`
-    /// and `detail_faces` (one per example) for separate high-res meshes, or neither for the
-    /// smooth source (`smooth_iterations`, `smooth_lambda`, `smooth_mu`).
+    /// Trains with a detail layer; see `sparsedeform.Model.fit(details=...)`. `options` as in
+    /// `fit`, `details` a dict of the fine-scale options ([`DetailArgs`]); `detail_vertices` and
+    /// `detail_faces` (one per example) for separate high-res meshes, or neither for the
+    /// smooth source (`details["smooth_*"]`).
     #[staticmethod]
-    #[pyo3(signature = (examples, faces, controls, reference, method, n_bones, kc, kp, beta, max_influences, refits, sigma_scale, translation_prior, kcca_regularization, kcca_width, detail_vertices, detail_faces, levels, smooth_iterations, smooth_lambda, smooth_mu, detail_kcca_regularization, detail_kcca_width, max_ray_distance, shrinkage, smooth_normal_only))]
+    #[pyo3(signature = (examples, faces, controls, reference, options, details, detail_vertices=None, detail_faces=None))]
     #[allow(clippy::too_many_arguments)]
     fn fit_detailed(
         py: Python<'_>,
@@ -416,32 +399,14 @@ impl Model {
         faces: PyReadonlyArray2<i64>,
         controls: Vec<usize>,
         reference: usize,
-        method: &str,
-        n_bones: Option<usize>,
-        kc: usize,
-        kp: usize,
-        beta: f64,
-        max_influences: usize,
-        refits: usize,
-        sigma_scale: f64,
-        translation_prior: f64,
-        kcca_regularization: f64,
-        kcca_width: f64,
+        options: ModelArgs,
+        details: DetailArgs,
         detail_vertices: Option<Vec<PyReadonlyArray2<f64>>>,
         detail_faces: Option<Vec<PyReadonlyArray2<i64>>>,
-        levels: usize,
-        smooth_iterations: usize,
-        smooth_lambda: f64,
-        smooth_mu: f64,
-        detail_kcca_regularization: f64,
-        detail_kcca_width: f64,
-        max_ray_distance: f64,
-        shrinkage: bool,
-        smooth_normal_only: bool,
     ) -> PyResult<Self> {
         let ex = frames(&examples, "examples")?;
         let f = triangles(&faces)?;
-        let options = model_options(method, n_bones, kc, kp, beta, max_influences, refits, sigma_scale, translation_prior, kcca_regularization, kcca_width)?;
+        let options = options.to_core()?;
         let meshes: Option<Vec<(Vec<Vec3>, Vec<[usize; 3]>)>> = match (detail_vertices, detail_faces) {
             (Some(v), Some(t)) => {
                 if v.len() != t.len() {
@@ -453,16 +418,17 @@ impl Model {
             _ => return Err(InputError::new_err("detail vertices and detail faces go together")),
         };
         let detail_options = DetailOptions {
-            levels,
-            kcca: KccaOptions { width_scale: detail_kcca_width, regularization: detail_kcca_regularization, components: None },
-            max_ray_distance,
-            shrinkage,
+            levels: details.levels,
+            kcca: KccaOptions { width_scale: details.detail_kcca_width, regularization: details.detail_kcca_regularization, components: None },
+            max_ray_distance: details.max_ray_distance,
+            shrinkage: details.shrinkage,
         };
+        let smooth = TaubinOptions { iterations: details.smooth_iterations, lambda: details.smooth_lambda, mu: details.smooth_mu, normal_only: details.smooth_normal_only };
         let inner = py
             .allow_threads(|| {
                 let source = match &meshes {
                     Some(m) => DetailSource::Meshes(m.iter().map(|(v, t)| DetailMesh { vertices: v, faces: t }).collect()),
-                    None => DetailSource::Smooth(TaubinOptions { iterations: smooth_iterations, lambda: smooth_lambda, mu: smooth_mu, normal_only: smooth_normal_only }),
+                    None => DetailSource::Smooth(smooth),
                 };
                 CoreModel::fit_detailed(&ex, &f, &controls, reference, &options, &source, &detail_options)
             })
@@ -744,10 +710,12 @@ fn fit_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     Ok(d)
 }
 
-/// The core's training options from the keyword arguments both `fit` bindings take.
-#[allow(clippy::too_many_arguments)]
-fn model_options(
-    method: &str,
+/// The large-scale training options, extracted from the dict `sparsedeform.Model.fit`
+/// passes (every key present; a missing or mistyped one raises a TypeError naming it).
+#[derive(FromPyObject)]
+#[pyo3(from_item_all)]
+struct ModelArgs {
+    method: String,
     n_bones: Option<usize>,
     kc: usize,
     kp: usize,
@@ -758,19 +726,38 @@ fn model_options(
     translation_prior: f64,
     kcca_regularization: f64,
     kcca_width: f64,
-) -> PyResult<ModelOptions> {
-    Ok(ModelOptions {
-        method: Method::parse(method).map_err(to_py)?,
-        n_bones,
-        kc,
-        kp,
-        beta,
-        max_influences,
-        refits,
-        sigma_scale,
-        translation_prior,
-        kcca: KccaOptions { width_scale: kcca_width, regularization: kcca_regularization, components: None },
-    })
+}
+
+impl ModelArgs {
+    fn to_core(&self) -> PyResult<ModelOptions> {
+        Ok(ModelOptions {
+            method: Method::parse(&self.method).map_err(to_py)?,
+            n_bones: self.n_bones,
+            kc: self.kc,
+            kp: self.kp,
+            beta: self.beta,
+            max_influences: self.max_influences,
+            refits: self.refits,
+            sigma_scale: self.sigma_scale,
+            translation_prior: self.translation_prior,
+            kcca: KccaOptions { width_scale: self.kcca_width, regularization: self.kcca_regularization, components: None },
+        })
+    }
+}
+
+/// The fine-scale training options of `fit_detailed`, a dict like [`ModelArgs`].
+#[derive(FromPyObject)]
+#[pyo3(from_item_all)]
+struct DetailArgs {
+    levels: usize,
+    smooth_iterations: usize,
+    smooth_lambda: f64,
+    smooth_mu: f64,
+    smooth_normal_only: bool,
+    detail_kcca_regularization: f64,
+    detail_kcca_width: f64,
+    max_ray_distance: f64,
+    shrinkage: bool,
 }
 
 #[pymodule]
