@@ -1,6 +1,6 @@
 """Type stubs of the Rust extension ``sparsedeform._core`` (thin bindings of the core crate)."""
 
-from typing import Any, Optional, Sequence
+from typing import Any, Optional, Sequence, TypedDict
 
 import numpy as np
 import numpy.typing as npt
@@ -38,24 +38,37 @@ class Geodesic:
 
 METHODS: list[str]
 
+class ModelOptions(TypedDict):
+    """The large-scale training options of :meth:`Model.fit` (see ``sparsedeform.Model.fit``)."""
+    method: str
+    n_bones: Optional[int]
+    kc: int
+    kp: int
+    beta: float
+    max_influences: int
+    refits: int
+    sigma_scale: float
+    translation_prior: float
+    kcca_regularization: float
+    kcca_width: float
+
+class DetailOptions(TypedDict):
+    """The fine-scale training options of :meth:`Model.fit_detailed`."""
+    levels: int
+    smooth_iterations: int
+    smooth_lambda: float
+    smooth_mu: float
+    smooth_normal_only: bool
+    detail_kcca_regularization: float
+    detail_kcca_width: float
+    max_ray_distance: float
+    shrinkage: bool
+
 class Model:
     @staticmethod
     def fit(
-        examples: npt.NDArray[np.float64],
-        faces: npt.NDArray[np.int64],
-        controls: Sequence[int],
-        reference: int,
-        method: str,
-        n_bones: Optional[int],
-        kc: int,
-        kp: int,
-        beta: float,
-        max_influences: int,
-        refits: int,
-        sigma_scale: float,
-        translation_prior: float,
-        kcca_regularization: float,
-        kcca_width: float,
+        examples: npt.NDArray[np.float64], faces: npt.NDArray[np.int64], controls: Sequence[int], reference: int,
+        options: ModelOptions,
     ) -> "Model": ...
     def synthesize(self, controls: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]: ...
     def synthesize_batch(self, controls: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]: ...
@@ -90,6 +103,24 @@ class Model:
     @property
     def example_controls(self) -> Optional[npt.NDArray[np.float64]]: ...
     def with_beta(self, beta: float) -> "Model": ...
+    # ---- the fine-scale layer (§6.2)
+    @staticmethod
+    def fit_detailed(
+        examples: npt.NDArray[np.float64], faces: npt.NDArray[np.int64], controls: list[int], reference: int,
+        options: ModelOptions, details: DetailOptions,
+        detail_vertices: Optional[list[npt.NDArray[np.float64]]] = None,
+        detail_faces: Optional[list[npt.NDArray[np.int64]]] = None,
+    ) -> "Model": ...
+    def synthesize_detailed(self, controls: npt.NDArray[np.float64], mode: str) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]: ...
+    def synthesize_detailed_batch(self, controls: npt.NDArray[np.float64], mode: str) -> npt.NDArray[np.float64]: ...
+    def synthesize_detailed_timed(self, controls: npt.NDArray[np.float64], mode: str) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], dict[str, float]]: ...
+    @property
+    def has_details(self) -> bool: ...
+    @property
+    def detailed_faces(self) -> Optional[npt.NDArray[np.int64]]: ...
+    @property
+    def detail_info(self) -> Optional[dict]: ...
+
 
 class Skeleton:
     def __init__(
@@ -124,33 +155,26 @@ def mesh_defects(vertices: npt.NDArray[np.float64], faces: npt.NDArray[np.int64]
 def laplacian_smoothing(vertices: npt.NDArray[np.float64], faces: npt.NDArray[np.int64], strength: float, steps: int) -> npt.NDArray[np.float64]: ...
 def fit_defaults() -> dict[str, Any]: ...
 def surface_distances(vertices: npt.NDArray[np.float64], faces: npt.NDArray[np.int64], points: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]: ...
+class RegisterOptions(TypedDict):
+    """The options of :func:`register_scan`: the keys of :func:`fit_defaults` and ``with_scale``."""
+    with_scale: bool
+    stiffness: list[float]
+    marker_weight: float
+    marker_rings: int
+    marker_iterations: int
+    iterations: int
+    tolerance: float
+    max_normal_angle: float
+    distance_rejection: float
+    reject_boundary: bool
+    point_to_plane: float
+    marker_outlier: float
+    wrong_marker_factor: float
+
 def register_scan(template_vertices: npt.NDArray[np.float64], template_faces: npt.NDArray[np.int64],
                   scan_vertices: npt.NDArray[np.float64], scan_faces: npt.NDArray[np.int64],
-                  marker_vertices: list[int], marker_points: npt.NDArray[np.float64], with_scale: bool,
-                  stiffness: list[float], marker_weight: float, marker_rings: int, marker_iterations: int,
-                  iterations: int, tolerance: float, max_normal_angle: float, distance_rejection: float,
-                  reject_boundary: bool, point_to_plane: float, marker_outlier: float,
-                  wrong_marker_factor: float) -> dict[str, Any]: ...
-    # ---- the fine-scale layer (§6.2)
-    @staticmethod
-    def fit_detailed(
-        examples: npt.NDArray[np.float64], faces: npt.NDArray[np.int64], controls: list[int], reference: int,
-        method: str, n_bones: Optional[int], kc: int, kp: int, beta: float, max_influences: int, refits: int,
-        sigma_scale: float, translation_prior: float, kcca_regularization: float, kcca_width: float,
-        detail_vertices: Optional[list[npt.NDArray[np.float64]]], detail_faces: Optional[list[npt.NDArray[np.int64]]],
-        levels: int, smooth_iterations: int, smooth_lambda: float, smooth_mu: float,
-        detail_kcca_regularization: float, detail_kcca_width: float, max_ray_distance: float,
-        shrinkage: bool, smooth_normal_only: bool,
-    ) -> "Model": ...
-    def synthesize_detailed(self, controls: npt.NDArray[np.float64], mode: str) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]: ...
-    def synthesize_detailed_batch(self, controls: npt.NDArray[np.float64], mode: str) -> npt.NDArray[np.float64]: ...
-    def synthesize_detailed_timed(self, controls: npt.NDArray[np.float64], mode: str) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], dict[str, float]]: ...
-    @property
-    def has_details(self) -> bool: ...
-    @property
-    def detailed_faces(self) -> Optional[npt.NDArray[np.int64]]: ...
-    @property
-    def detail_info(self) -> Optional[dict]: ...
+                  marker_vertices: list[int], marker_points: npt.NDArray[np.float64],
+                  options: RegisterOptions) -> dict[str, Any]: ...
 
 DETAIL_MODES: list[str]
 def taubin_smooth(vertices: npt.NDArray[np.float64], faces: npt.NDArray[np.int64], fixed: list[int], iterations: int,

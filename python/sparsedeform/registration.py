@@ -332,6 +332,11 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
         raise InputError(f"unknown fitting option(s): {', '.join(unknown)} (known: {', '.join(FIT_DEFAULTS)})")
     opts = {**FIT_DEFAULTS, **fit_options}
     opts["stiffness"] = [float(s) for s in opts["stiffness"]]
+    # The core's option types: the counts as int, flags as bool, the rest as float.
+    counts, flags = ("marker_rings", "marker_iterations", "iterations"), ("reject_boundary",)
+    core_options = {k: (v if k == "stiffness" else int(v) if k in counts else bool(v) if k in flags else float(v))
+                    for k, v in opts.items()}
+    core_options["with_scale"] = bool(with_scale)
 
     tv, tf, tname = _as_mesh(template, "template")
     if isinstance(template, (str, os.PathLike)):
@@ -397,12 +402,8 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
     for name, sv, sf, idx, pts in jobs:
         t0 = time.perf_counter()
         try:
-            r = _core.register_scan(
-                template_mesh.vertices, template_mesh.faces, sv, sf, [int(i) for i in idx], pts, bool(with_scale),
-                opts["stiffness"], float(opts["marker_weight"]), int(opts["marker_rings"]), int(opts["marker_iterations"]),
-                int(opts["iterations"]), float(opts["tolerance"]), float(opts["max_normal_angle"]),
-                float(opts["distance_rejection"]), bool(opts["reject_boundary"]), float(opts["point_to_plane"]),
-                float(opts["marker_outlier"]), float(opts["wrong_marker_factor"]))
+            r = _core.register_scan(template_mesh.vertices, template_mesh.faces, sv, sf, [int(i) for i in idx], pts,
+                                    core_options)
         except SparseDeformError as e:
             raise type(e)(f"scan {name}: {e}") from None
         frames.append(r["vertices"])

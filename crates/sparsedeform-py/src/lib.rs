@@ -2,7 +2,10 @@
 //!
 //! Only conversions live here: numpy arrays in and out, the GIL released around work that
 //! takes time, and the core's `Error` mapped one-to-one onto `sparsedeform.errors`. The
-//! Python package coerces dtypes and layouts before calling in.
+//! Python package coerces dtypes and layouts before calling in. Long option lists travel as
+//! dicts extracted into structs (`ModelArgs`, `DetailArgs`, `RegisterArgs`) whose keys are the
+//! field names. Tuples of arrays are the Python return values, hence the allowance below.
+#![allow(clippy::type_complexity)]
 
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3};
 use pyo3::types::{PyBytes, PyDict};
@@ -638,9 +641,9 @@ fn laplacian_smoothing<'py>(py: Python<'py>, vertices: PyReadonlyArray2<f64>, fa
 
 /// Registers one scan to the template from markers (template vertex, point on the scan);
 /// returns a dict: rotation, translation, scale (template_from_scan), aligned_scan, vertices,
-/// distances, matched, rms_distance, marker_rms, iterations.
+/// distances, matched, rms_distance, marker_rms, iterations, rejected_markers. `options` is a
+/// dict ([`RegisterArgs`]).
 #[pyfunction]
-#[pyo3(signature = (template_vertices, template_faces, scan_vertices, scan_faces, marker_vertices, marker_points, with_scale, stiffness, marker_weight, marker_rings, marker_iterations, iterations, tolerance, max_normal_angle, distance_rejection, reject_boundary, point_to_plane, marker_outlier, wrong_marker_factor))]
 #[allow(clippy::too_many_arguments)]
 fn register_scan<'py>(
     py: Python<'py>,
@@ -650,19 +653,7 @@ fn register_scan<'py>(
     scan_faces: PyReadonlyArray2<i64>,
     marker_vertices: Vec<usize>,
     marker_points: PyReadonlyArray2<f64>,
-    with_scale: bool,
-    stiffness: Vec<f64>,
-    marker_weight: f64,
-    marker_rings: usize,
-    marker_iterations: usize,
-    iterations: usize,
-    tolerance: f64,
-    max_normal_angle: f64,
-    distance_rejection: f64,
-    reject_boundary: bool,
-    point_to_plane: f64,
-    marker_outlier: f64,
-    wrong_marker_factor: f64,
+    options: RegisterArgs,
 ) -> PyResult<Bound<'py, PyDict>> {
     let template = mesh(&template_vertices, &template_faces)?;
     let scan = mesh(&scan_vertices, &scan_faces)?;
@@ -671,8 +662,21 @@ fn register_scan<'py>(
         return Err(InputError::new_err(format!("{} marker vertices but {} marker points", marker_vertices.len(), pts.len())));
     }
     let markers: Vec<Marker> = marker_vertices.iter().zip(&pts).map(|(&vertex, &point)| Marker { vertex, point }).collect();
-    let fit = FitOptions { stiffness, marker_weight, marker_rings, marker_iterations, iterations, tolerance, max_normal_angle, distance_rejection, reject_boundary, point_to_plane, marker_outlier };
-    let options = RegisterOptions { with_scale, wrong_marker_factor, fit };
+    let o = options;
+    let fit = FitOptions {
+        stiffness: o.stiffness,
+        marker_weight: o.marker_weight,
+        marker_rings: o.marker_rings,
+        marker_iterations: o.marker_iterations,
+        iterations: o.iterations,
+        tolerance: o.tolerance,
+        max_normal_angle: o.max_normal_angle,
+        distance_rejection: o.distance_rejection,
+        reject_boundary: o.reject_boundary,
+        point_to_plane: o.point_to_plane,
+        marker_outlier: o.marker_outlier,
+    };
+    let options = RegisterOptions { with_scale: o.with_scale, wrong_marker_factor: o.wrong_marker_factor, fit };
     let r = py.allow_threads(|| core_register_scan(&template, &scan, &markers, &options)).map_err(to_py)?;
     let d = PyDict::new(py);
     let x = &r.template_from_scan;
@@ -708,6 +712,26 @@ fn fit_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     d.set_item("marker_outlier", o.marker_outlier)?;
     d.set_item("wrong_marker_factor", RegisterOptions::default().wrong_marker_factor)?;
     Ok(d)
+}
+
+/// The options of `register_scan`: the keys of `fit_defaults` and `with_scale`, a dict like
+/// [`ModelArgs`].
+#[derive(FromPyObject)]
+#[pyo3(from_item_all)]
+struct RegisterArgs {
+    with_scale: bool,
+    stiffness: Vec<f64>,
+    marker_weight: f64,
+    marker_rings: usize,
+    marker_iterations: usize,
+    iterations: usize,
+    tolerance: f64,
+    max_normal_angle: f64,
+    distance_rejection: f64,
+    reject_boundary: bool,
+    point_to_plane: f64,
+    marker_outlier: f64,
+    wrong_marker_factor: f64,
 }
 
 /// The large-scale training options, extracted from the dict `sparsedeform.Model.fit`
