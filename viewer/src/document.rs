@@ -112,9 +112,10 @@ impl Document {
 /// later one, else the rest position) and marks it visible.
 fn hold_gaps(track: &mut Track, rest: &[Vec3]) {
     let f = track.n_frames();
-    for k in 0..track.n_points() {
+    assert_eq!(rest.len(), track.n_points(), "one rest position per track point");
+    for (k, &rest_k) in rest.iter().enumerate() {
         let first = (0..f).find(|&i| track.visible[i][k]);
-        let mut last = first.map_or(rest[k], |i| track.positions[i][k]);
+        let mut last = first.map_or(rest_k, |i| track.positions[i][k]);
         for i in 0..f {
             if track.visible[i][k] {
                 last = track.positions[i][k];

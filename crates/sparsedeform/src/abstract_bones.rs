@@ -123,7 +123,7 @@ pub fn bone_transforms(
             entries.push((b, v, a / 3.0));
         }
     }
-    entries.sort_unstable_by(|x, y| (x.0, x.1).cmp(&(y.0, y.1)));
+    entries.sort_unstable_by_key(|x| (x.0, x.1));
     let mut members: Vec<(Vec<usize>, Vec<f64>)> = vec![(Vec::new(), Vec::new()); n_bones];
     for group in entries.chunk_by(|x, y| x.0 == y.0 && x.1 == y.1) {
         let (b, v) = (group[0].0, group[0].1);

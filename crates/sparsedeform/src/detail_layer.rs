@@ -115,7 +115,7 @@ impl DetailOptions {
         if self.levels > MAX_DETAIL_LEVELS {
             return Err(Error::InvalidInput(format!("detail subdivision levels must be in 0..={MAX_DETAIL_LEVELS}, got {}", self.levels)));
         }
-        if !(self.kcca.width_scale > 0.0 && self.kcca.width_scale.is_finite()) || !(self.kcca.regularization >= 0.0 && self.kcca.regularization.is_finite()) {
+        if !(self.kcca.width_scale > 0.0 && self.kcca.width_scale.is_finite() && self.kcca.regularization >= 0.0 && self.kcca.regularization.is_finite()) {
             return Err(Error::InvalidInput("the detail KCCA width must be positive and its regularisation non-negative".into()));
         }
         if !(self.max_ray_distance > 0.0 && self.max_ray_distance.is_finite()) {
@@ -171,6 +171,9 @@ pub struct DetailLayer {
     /// not page-fault fresh megabytes; a concurrent call finds it taken and allocates its own.
     scratch: std::sync::Mutex<(Vec<Vec3>, Vec<Vec3>)>,
 }
+
+/// A frame's weights over the training examples and the per-vertex gains (None: gain 1).
+type FrameWeights<'a> = (Vec<f64>, Option<&'a [f32]>);
 
 impl DetailLayer {
     /// Trains the layer.
@@ -323,7 +326,7 @@ impl DetailLayer {
 
     /// The shared per-frame part of `mode`'s displacements: weights over the training
     /// examples (`n`) and the per-vertex gains (None: static, gain 1). `None` for no detail.
-    fn frame_weights(&self, mode: DetailMode, control_x: &[f64], bone_x: Option<&[f64]>) -> Result<Option<(Vec<f64>, Option<&[f32]>)>> {
+    fn frame_weights(&self, mode: DetailMode, control_x: &[f64], bone_x: Option<&[f64]>) -> Result<Option<FrameWeights<'_>>> {
         let n = self.n_examples;
         Ok(match mode {
             DetailMode::None => None,

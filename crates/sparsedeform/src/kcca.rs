@@ -296,7 +296,7 @@ impl KccaRegressor {
             correlations: r.f64s(b"KCco")?,
             sigma: r.f64(b"KCsg")?,
         };
-        let n = if dx == 0 { 0 } else { m.centres.len() / dx };
+        let n = m.centres.len().checked_div(dx).unwrap_or(0);
         if dx == 0 || dy == 0 || m.centres.len() != n * dx || m.projection.len() != n * dy || m.offset.len() != dy || m.row_sum_term.len() != dy {
             return Err(Error::Format("model file: a kernel CCA regressor has inconsistent shapes".into()));
         }

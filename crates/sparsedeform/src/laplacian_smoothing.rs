@@ -33,11 +33,11 @@ pub fn laplacian_smoothing(mesh: &TriMesh, strength: f64, steps: usize) -> Resul
     let h = mesh.mean_edge_length();
     let t = strength * h * h;
     let mut trip: Vec<Triplet<usize, usize, f64>> = Vec::with_capacity(lap.compute_nnz() + n);
-    for j in 0..n {
+    for (j, &m) in mass.iter().enumerate() {
         for (i, val) in lap.row_idx_of_col(j).zip(lap.val_of_col(j)) {
             trip.push(Triplet::new(i, j, t * val));
         }
-        trip.push(Triplet::new(j, j, mass[j]));
+        trip.push(Triplet::new(j, j, m));
     }
     let a = SparseColMat::try_new_from_triplets(n, n, &trip).map_err(|e| Error::Numerical(format!("smoothing assembly: {e:?}")))?;
     let llt = Llt::try_new_with_symbolic(

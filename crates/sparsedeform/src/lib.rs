@@ -5,6 +5,10 @@
 //! regression, Poisson solve and synthesis. Pure Rust: no UI, no Python, no file I/O
 //! beyond the model format. Index letters used throughout: `V` vertices, `T` triangles,
 //! `E` edges, `K` control points, `F` frames.
+//!
+//! Input checks are written `!(x > 0.0)` on purpose: the negated comparison is also true for
+//! NaN, so one test rejects both, hence the clippy allowance.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod abstract_bones;
 pub mod closest_point;

@@ -114,8 +114,11 @@ impl LoopSubdivision {
     }
 }
 
+/// Each new vertex as weights of the current ones.
+type Stencils = Vec<Vec<(usize, f64)>>;
+
 /// One round: the stencil of each new vertex in terms of the current ones, and new faces.
-fn one_level(faces: &[[usize; 3]], n: usize) -> (Vec<Vec<(usize, f64)>>, Vec<[usize; 3]>) {
+fn one_level(faces: &[[usize; 3]], n: usize) -> (Stencils, Vec<[usize; 3]>) {
     // (edge, opposite vertex) for every face corner, grouped by edge.
     let mut corners: Vec<([usize; 2], usize)> = Vec::with_capacity(3 * faces.len());
     for t in faces {

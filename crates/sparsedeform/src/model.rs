@@ -199,6 +199,8 @@ pub struct Model {
     details: Option<DetailLayer>,
 }
 
+// One predictor per model, so the size difference of the variants costs nothing.
+#[allow(clippy::large_enum_variant)]
 enum Predictor {
     Bones(BoneRig),
     /// Baselines: a regressor from the control vector (3K) to blend coefficients of the
@@ -857,7 +859,8 @@ impl BoneRig {
     /// translation prior the predicted translations.
     fn predict(&self, c: &[Vec3], kp: usize, pose_local: bool) -> (Vec<Matrix3<f64>>, Option<Vec<Vector3<f64>>>) {
         let mut both: Vec<(Matrix3<f64>, Option<Vector3<f64>>)> = vec![(Matrix3::identity(), None); self.bones.len()];
-        let per_group: Vec<Vec<(usize, (UnitQuaternion<f64>, Option<Vector3<f64>>))>> = self
+        type Prediction = (UnitQuaternion<f64>, Option<Vector3<f64>>);
+        let per_group: Vec<Vec<(usize, Prediction)>> = self
             .groups
             .par_iter()
             .map(|members| {

@@ -183,7 +183,7 @@ impl RbfRegressor {
         let dx = r.usize(b"RBdx")?;
         let dy = r.usize(b"RBdy")?;
         let m = Self { dx, dy, centres: r.f64s(b"RBce")?, inv_two_sigma2: r.f64(b"RBis")?, coefficients: r.f64s(b"RBco")?, mean: r.f64s(b"RBmn")? };
-        let n = if dx == 0 { 0 } else { m.centres.len() / dx };
+        let n = m.centres.len().checked_div(dx).unwrap_or(0);
         if dx == 0 || dy == 0 || m.centres.len() != n * dx || m.coefficients.len() != n * dy || m.mean.len() != dy {
             return Err(Error::Format("model file: an RBF regressor has inconsistent shapes".into()));
         }

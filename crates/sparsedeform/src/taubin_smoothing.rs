@@ -136,8 +136,8 @@ impl Umbrella {
         let mut offsets = vec![0];
         let mut neighbours = Vec::with_capacity(self.neighbours.len());
         let mut weights = Vec::with_capacity(self.weights.len());
-        for i in 0..pinned.len() {
-            if !pinned[i] {
+        for (i, &fixed) in pinned.iter().enumerate() {
+            if !fixed {
                 neighbours.extend_from_slice(&self.neighbours[self.offsets[i]..self.offsets[i + 1]]);
                 weights.extend_from_slice(&self.weights[self.offsets[i]..self.offsets[i + 1]]);
             }
