@@ -234,6 +234,13 @@ def test_local_roughness_is_zero_for_affine_maps_and_sees_jitter():
     side = float(np.max(v.max(0) - v.min(0)))
     a = rotation(3) @ np.diag([1.5, 0.7, 1.2])
     assert local_roughness(v, v @ a.T + [3.0, -1.0, 2.0], f) < 1e-12
+    # A flat sheet (every neighbourhood planar: the normal column is undetermined), in units
+    # far from 1: still exact.
+    g = np.stack(np.meshgrid(np.arange(12.0), np.arange(9.0)), -1).reshape(-1, 2) * 1e3
+    gv = np.c_[g, np.zeros(len(g))]
+    gf = np.array([[i * 12 + j, i * 12 + j + 1, (i + 1) * 12 + j + 1] for i in range(8) for j in range(11)]
+                  + [[i * 12 + j, (i + 1) * 12 + j + 1, (i + 1) * 12 + j] for i in range(8) for j in range(11)])
+    assert local_roughness(gv, gv @ a.T, gf) < 1e-12
     # A smooth bend is second order in the mesh size: a finer tube is much smoother.
     coarse = local_roughness(v, bend(v), f)
     vf, ff = tube(48, 32)

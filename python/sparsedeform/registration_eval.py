@@ -110,9 +110,12 @@ def local_roughness(rest, pose, faces) -> float:
     nbr = np.zeros((n, k), dtype=np.int64)
     nbr[valid] = ring2.indices
     w = valid.astype(np.float64)
-    x = np.concatenate([v0[nbr] - v0[:, None, :], np.ones((n, k, 1))], axis=2) * w[..., None]
+    # Offsets in mean edge lengths, so that the tangential columns weigh like the constant one
+    # and a flat neighbourhood's undetermined normal column is cut by the pseudo-inverse.
+    h = float(np.mean(np.linalg.norm(v0[e[:, 0]] - v0[e[:, 1]], axis=1)))
+    x = np.concatenate([(v0[nbr] - v0[:, None, :]) / h, np.ones((n, k, 1))], axis=2) * w[..., None]
     y = v1[nbr] * w[..., None]
-    m = np.linalg.pinv(np.einsum("nki,nkj->nij", x, x)) @ np.einsum("nki,nkj->nij", x, y)
+    m = np.linalg.pinv(np.einsum("nki,nkj->nij", x, x), rcond=1e-8) @ np.einsum("nki,nkj->nij", x, y)
     # The vertex itself sits at offset 0: its predicted position is the affine part's row 3.
     miss = np.linalg.norm(m[:, 3, :] - v1, axis=1)
     side = float(np.max(v0.max(0) - v0.min(0)))
