@@ -184,8 +184,8 @@ def _parser() -> argparse.ArgumentParser:
     rg.add_argument("--retile", type=int, metavar="N", help="retile the template to about N vertices and smooth it")
     rg.add_argument("--no-template", action="store_true", help="do not make the template pose the first example")
     rg.add_argument("--scale", action="store_true", help="estimate a uniform scale in the rigid alignment")
-    rg.add_argument("--stiffness", help="comma-separated stiffness schedule, decreasing (default: "
-                                        "the core's, 10,3,1,0.3,0.1,0.03)")
+    rg.add_argument("--stiffness", help="comma-separated stiffness schedule, non-increasing; a value repeated "
+                                        "runs more iterations at it (default: the core's, 10,3,1,0.3,0.1,0.03)")
     rg.set_defaults(run=_register)
     return p
 
