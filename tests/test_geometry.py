@@ -72,7 +72,7 @@ def test_geodesic_on_sphere_matches_great_circles(sphere):
     v, f = sphere
     g = sd.Geodesic(v, f)
     src = int(np.argmax(v[:, 2]))
-    d = g.distance([src])
+    d = g.distance([src], method="heat")
     exact = np.arccos(np.clip(v @ v[src], -1, 1))
     far = exact > 0.1
     assert np.mean(np.abs(d[far] - exact[far]) / exact[far]) < 0.02
@@ -87,7 +87,7 @@ def test_geodesic_on_plane_matches_euclidean():
     a = (i[None, :] + n * i[:, None]).ravel()
     f = np.concatenate([np.stack([a, a + 1, a + n + 1], 1), np.stack([a, a + n + 1, a + n], 1)])
     src = (n // 2) * n + n // 2
-    d = sd.Geodesic(v, f).distance([src])
+    d = sd.Geodesic(v, f).distance([src], method="heat")
     exact = np.linalg.norm(v - v[src], axis=1)
     far = exact > 0.1
     assert np.mean(np.abs(d[far] - exact[far]) / exact[far]) < 0.02
@@ -98,6 +98,7 @@ def test_edge_path_geodesics_bound_the_truth_and_hold_on_uneven_meshes(sphere):
     g = sd.Geodesic(v, f)
     src = int(np.argmax(v[:, 2]))
     d = g.distance([src], method="edges")
+    assert np.array_equal(d, g.distance([src]))  # the default
     exact = np.arccos(np.clip(v @ v[src], -1, 1))
     # Paths along edges are never shorter than the chord, and close to the great circle.
     assert d[src] == 0.0 and np.all(d >= np.linalg.norm(v - v[src], axis=1) - 1e-9)

@@ -188,7 +188,8 @@ def rms_error(predicted, truth, reference) -> float:
 
 
 class Geodesic:
-    """Geodesic distances on one mesh by the heat method (factorised once).
+    """Geodesic distances on one mesh: shortest paths along the edges (default) or the heat
+    method (factorised once).
 
     ``time_factor`` is the heat time in units of the squared mean edge length (default 1).
     """
@@ -200,14 +201,16 @@ class Geodesic:
     def n_vertices(self) -> int:
         return self._g.n_vertices
 
-    def distance(self, sources, method: str = "heat") -> np.ndarray:
+    def distance(self, sources, method: str = "edges") -> np.ndarray:
         """(V,) geodesic distance from the nearest of ``sources`` (vertex indices).
 
-        ``method="heat"``: the heat method (smooth, fast once factorised; on meshes with very
-        uneven triangles its far field breaks down, far vertices coming out nearer than their
-        straight-line distance). ``method="edges"``: shortest paths along the mesh edges
-        (Dijkstra), an upper bound of the geodesic distance that never breaks down (what the
-        control sets use); ``inf`` where unreachable.
+        ``method="edges"`` (default): shortest paths along the mesh edges (Dijkstra), an upper
+        bound of the geodesic distance, a few percent above it on even meshes, that never
+        breaks down (what the control sets use); ``inf`` where unreachable.
+        ``method="heat"``: the heat method, smooth and within 2% on well-shaped meshes
+        (spheres, grids), but it breaks down on meshes with very uneven triangles: on the
+        shared horse, face and samba meshes 7–98% of the vertices come out nearer than their
+        straight-line distance from the source with ``time_factor=1`` (1–28% with 10).
         """
         idx = [int(i) for i in _index_list(sources, self.n_vertices)]
         if method == "heat":

@@ -20,7 +20,8 @@ tangential error, set by the markers and the deformation prior. Then:
 - robustness: one pose registered again with a wrong marker (moved to the opposite side of
   the bounding box) and with a hole cut in the scan (radius ``--radius``/2 of the bbox side
   around the vertex nearest the centroid); the error is reported near the defect
-  (geodesic distance on frame 0 below ``--radius`` of the bbox side) and far from it, next to
+  (edge-path distance on frame 0 below ``--radius`` of the bbox side: the heat method's far
+  field breaks down on these meshes) and far from it, next to
   the clean registration's error on the same vertices.
 """
 
@@ -217,7 +218,7 @@ def _robustness(ex: ExampleSet, idx: np.ndarray, f: int, scan, clean: np.ndarray
     pts[k] = lo + hi - pts[k]
     reg = register((v0, faces), [scan], [(idx, pts)], include_template=False)
     pred = reg.transforms[0].inverse().apply(reg.examples.vertices[0])
-    near = geo.distance([int(idx[k])]) < radius * side
+    near = geo.distance([int(idx[k])], method="edges") < radius * side
     result["wrong_marker"] = {"vertex": int(idx[k]), **split(pred, near)}
     # A hole: scan triangles within radius·side/2 of the template vertex nearest the centroid
     # (the nose of the face, the horse's flank), markers there or not.
@@ -225,7 +226,7 @@ def _robustness(ex: ExampleSet, idx: np.ndarray, f: int, scan, clean: np.ndarray
     sv, sf = _cut_hole(scan[0], scan[1], truth[centre_vertex], 0.5 * radius * side)
     reg = register((v0, faces), [(sv, sf)], [(idx, truth[idx])], include_template=False)
     pred = reg.transforms[0].inverse().apply(reg.examples.vertices[0])
-    near = geo.distance([centre_vertex]) < radius * side
+    near = geo.distance([centre_vertex], method="edges") < radius * side
     result["hole"] = {"vertex": centre_vertex, "removed_faces": int(len(scan[1]) - len(sf)), **split(pred, near)}
     for what in ("wrong_marker", "hole"):
         r = result[what]
