@@ -52,3 +52,12 @@ def test_the_type_stub_parses_and_names_what_the_extension_has():
         assert members == classes[cls] - {"__init__"}, (cls, sorted(members ^ (classes[cls] - {"__init__"})))
     # The registration options dict is the core's defaults plus with_scale.
     assert classes["RegisterOptions"] == set(_core.fit_defaults()) | {"with_scale"}
+    # Each option dict names exactly the fields of the bindings' struct it is extracted into.
+    import re
+
+    source = (ROOT / "crates" / "sparsedeform-py" / "src" / "lib.rs").read_text(encoding="utf-8")
+    for stub, rust in (("ModelOptions", "ModelArgs"), ("DetailOptions", "DetailArgs"), ("RegisterOptions", "RegisterArgs")):
+        body = re.search(r"struct " + rust + r" \{(.*?)\n\}", source, re.S)
+        assert body, rust
+        fields = set(re.findall(r"^\s*(\w+):", body.group(1), re.M))
+        assert fields == classes[stub], (stub, sorted(fields ^ classes[stub]))

@@ -117,6 +117,24 @@ def test_edge_path_geodesics_bound_the_truth_and_hold_on_uneven_meshes(sphere):
         g.distance([src], method="fast")
 
 
+def test_geodesic_heat_is_built_on_first_use_and_its_options_are_checked(sphere):
+    v, f = sphere
+    with pytest.raises(sd.InputError, match="time factor"):
+        sd.Geodesic(v, f, time_factor=0.0)
+    # A degenerate triangle (all three corners at one point) makes a vertex of zero area:
+    # the heat method refuses it when asked, edge paths still answer.
+    vd = np.concatenate([v, [[2.0, 0, 0]] * 3])
+    fd = np.concatenate([f, [[len(v), len(v) + 1, len(v) + 2]]])
+    g = sd.Geodesic(vd, fd)
+    d = g.distance([0])
+    assert np.all(np.isinf(d[len(v):])) and np.all(np.isfinite(d[:len(v)]))
+    with pytest.raises(sd.InputError, match="geodesic distance is undefined"):
+        g.distance([0], method="heat")
+    # Built once: the second heat query on a good mesh gives the same distances.
+    h = sd.Geodesic(v, f)
+    assert np.array_equal(h.distance([0], method="heat"), h.distance([0], method="heat"))
+
+
 def test_suggest_controls_spreads_over_a_sphere(sphere):
     v, f = sphere
     idx = sd.suggest_controls(v, f, 6)

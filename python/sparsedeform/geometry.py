@@ -189,7 +189,7 @@ def rms_error(predicted, truth, reference) -> float:
 
 class Geodesic:
     """Geodesic distances on one mesh: shortest paths along the edges (default) or the heat
-    method (factorised once).
+    method (factorised on its first use, then reused).
 
     ``time_factor`` is the heat time in units of the squared mean edge length (default 1).
     """

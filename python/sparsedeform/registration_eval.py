@@ -37,7 +37,7 @@ import numpy as np
 
 from .errors import InputError
 from .formats import ExampleSet, load_examples
-from .geometry import Geodesic, rms_error
+from .geometry import Geodesic, rigid_align, rms_error
 
 __all__ = ["simulate_scan", "spread_vertices", "local_roughness", "evaluate_set", "main"]
 
@@ -88,9 +88,11 @@ def local_roughness(rest, pose, faces) -> float:
     """How far the map from ``rest`` to ``pose`` (same topology) is from locally affine: the
     RMS over vertices of the distance between a vertex's pose position and where the
     least-squares affine map of its 2-ring neighbours (itself left out) from rest to pose puts
-    it, in units of the rest mesh's largest bounding-box side. 0 for any affine (rigid,
-    stretched) map and second order in the mesh size for a smooth one; what remains is the
-    pose's own per-vertex tangential and normal jitter, which a smooth fit cannot follow."""
+    it, in units of the rest mesh's largest bounding-box side (vertices with fewer than 3
+    such neighbours are left out). 0 for any affine (rigid, stretched) map and second order in
+    the mesh size for a smooth one: it measures the pose's motion at the scale of a vertex's
+    neighbourhood, per-vertex jitter and sharp bending alike, which a fit that is smooth at
+    that scale cannot follow."""
     import scipy.sparse as sp
 
     v0 = np.asarray(rest, dtype=np.float64)
@@ -104,21 +106,30 @@ def local_roughness(rest, pose, faces) -> float:
     ring2.setdiag(0)
     ring2.eliminate_zeros()
     counts = np.diff(ring2.indptr)
-    k = int(counts.max())
-    # Padded neighbourhoods, weight 0 on the padding: one batched 4 × 4 solve per vertex.
-    pos = np.arange(k)[None, :]
-    valid = pos < counts[:, None]
-    nbr = np.zeros((n, k), dtype=np.int64)
-    nbr[valid] = ring2.indices
-    w = valid.astype(np.float64)
     # Offsets in mean edge lengths, so that the tangential columns weigh like the constant one
     # and a flat neighbourhood's undetermined normal column is cut by the pseudo-inverse.
     h = float(np.mean(np.linalg.norm(v0[e[:, 0]] - v0[e[:, 1]], axis=1)))
-    x = np.concatenate([(v0[nbr] - v0[:, None, :]) / h, np.ones((n, k, 1))], axis=2) * w[..., None]
-    y = v1[nbr] * w[..., None]
-    m = np.linalg.pinv(np.einsum("nki,nkj->nij", x, x), rcond=1e-8) @ np.einsum("nki,nkj->nij", x, y)
-    # The vertex itself sits at offset 0: its predicted position is the affine part's row 3.
-    miss = np.linalg.norm(m[:, 3, :] - v1, axis=1)
+    miss = np.full(n, np.nan)
+    # Blocks of vertices padded to the block's largest 2-ring (weight 0 on the padding): one
+    # batched 4 × 4 solve per vertex, memory bounded by the block, not by the worst pole.
+    for lo in range(0, n, 4096):
+        rows = np.arange(lo, min(n, lo + 4096))
+        rows = rows[counts[rows] >= 3]  # fewer neighbours fix no affine map: left out
+        if len(rows) == 0:
+            continue
+        k = int(counts[rows].max())
+        valid = np.arange(k)[None, :] < counts[rows][:, None]
+        nbr = np.zeros((len(rows), k), dtype=np.int64)
+        nbr[valid] = np.concatenate([ring2.indices[ring2.indptr[i]:ring2.indptr[i + 1]] for i in rows])
+        w = valid.astype(np.float64)[..., None]
+        x = np.concatenate([(v0[nbr] - v0[rows, None, :]) / h, np.ones((len(rows), k, 1))], axis=2) * w
+        y = v1[nbr] * w
+        m = np.linalg.pinv(np.einsum("nki,nkj->nij", x, x), rcond=1e-8) @ np.einsum("nki,nkj->nij", x, y)
+        # The vertex itself sits at offset 0: its predicted position is the constant row.
+        miss[rows] = np.linalg.norm(m[:, 3, :] - v1[rows], axis=1)
+    miss = miss[np.isfinite(miss)]
+    if len(miss) == 0:
+        raise InputError("local roughness needs vertices with at least 3 neighbours within two rings")
     side = float(np.max(v0.max(0) - v0.min(0)))
     return float(np.sqrt(np.mean(miss**2))) / side
 
@@ -162,7 +173,8 @@ def evaluate_set(ex: ExampleSet, *, n_markers: int = 60, keep: float = 0.6, jitt
         err = rms_error(p, ex.vertices[f], v0)
         truth = np.asarray(ex.vertices[f], dtype=np.float64)
         floor = float(np.sqrt(np.mean(_core.surface_distances(scans[k][0], np.asarray(scans[k][1], dtype=np.int64), truth) ** 2))) / side
-        motion = rms_error(truth, v0, v0)
+        # How far the template must deform: frame 0 rigidly aligned to the pose, against it.
+        motion = rms_error(rigid_align(v0, truth).apply(v0), truth, v0)
         rough = local_roughness(v0, truth, faces)
         per_pose.append({"frame": f, "rms": err, "floor": floor, "motion": motion, "roughness": rough,
                          "scan_vertices": int(len(scans[k][0])), "fit": reg.errors[k + 1]})

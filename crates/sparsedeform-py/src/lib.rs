@@ -178,25 +178,40 @@ fn rms_error(predicted: PyReadonlyArray2<f64>, truth: PyReadonlyArray2<f64>, ref
         .map_err(to_py)
 }
 
-/// A mesh prepared for geodesic distance queries (heat method, factorised once).
+/// A mesh prepared for geodesic distance queries: edge paths, and the heat method factorised
+/// on its first use (so that meshes it cannot handle still get edge paths).
 #[pyclass(frozen, module = "sparsedeform._core")]
 struct Geodesic {
-    inner: HeatGeodesic,
+    mesh: TriMesh,
+    time_factor: f64,
+    heat: std::sync::OnceLock<HeatGeodesic>,
 }
 
 #[pymethods]
 impl Geodesic {
     #[new]
     #[pyo3(signature = (vertices, faces, time_factor=1.0))]
-    fn new(py: Python<'_>, vertices: PyReadonlyArray2<f64>, faces: PyReadonlyArray2<i64>, time_factor: f64) -> PyResult<Self> {
-        let m = mesh(&vertices, &faces)?;
-        let inner = py.allow_threads(|| HeatGeodesic::new(&m, HeatOptions { time_factor })).map_err(to_py)?;
-        Ok(Self { inner })
+    fn new(vertices: PyReadonlyArray2<f64>, faces: PyReadonlyArray2<i64>, time_factor: f64) -> PyResult<Self> {
+        if !(time_factor > 0.0 && time_factor.is_finite()) {
+            return Err(InputError::new_err(format!("heat time factor must be positive, got {time_factor}")));
+        }
+        Ok(Self { mesh: mesh(&vertices, &faces)?, time_factor, heat: std::sync::OnceLock::new() })
     }
 
-    /// Distance from the nearest source vertex to every vertex, (V,).
+    /// Heat-method distance from the nearest source vertex to every vertex, (V,).
     fn distance<'py>(&self, py: Python<'py>, sources: Vec<usize>) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        let d = py.allow_threads(|| self.inner.distance(&sources)).map_err(to_py)?;
+        let d = py
+            .allow_threads(|| {
+                let heat = match self.heat.get() {
+                    Some(h) => h,
+                    None => {
+                        let h = HeatGeodesic::new(&self.mesh, HeatOptions { time_factor: self.time_factor })?;
+                        self.heat.get_or_init(|| h)
+                    }
+                };
+                heat.distance(&sources)
+            })
+            .map_err(to_py)?;
         Ok(d.into_pyarray(py))
     }
 
@@ -204,20 +219,20 @@ impl Geodesic {
     /// vertex, (V,) (`+inf` where unreachable): an upper bound of the geodesic distance that,
     /// unlike the heat method, holds far from the sources on very uneven meshes.
     fn edge_distance<'py>(&self, py: Python<'py>, sources: Vec<usize>) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        let d = py.allow_threads(|| nearest_edge_path_distance(self.inner.mesh(), &sources)).map_err(to_py)?;
+        let d = py.allow_threads(|| nearest_edge_path_distance(&self.mesh, &sources)).map_err(to_py)?;
         Ok(d.into_pyarray(py))
     }
 
     /// `n` farthest-point samples (vertex indices), first the one farthest from `start`.
     #[pyo3(signature = (n, start=None))]
     fn farthest_points<'py>(&self, py: Python<'py>, n: usize, start: Option<usize>) -> PyResult<Bound<'py, PyArray1<i64>>> {
-        let idx = py.allow_threads(|| farthest_points(&self.inner, n, start)).map_err(to_py)?;
+        let idx = py.allow_threads(|| farthest_points(&self.mesh, n, start)).map_err(to_py)?;
         Ok(idx.into_iter().map(|i| i as i64).collect::<Vec<_>>().into_pyarray(py))
     }
 
     #[getter]
     fn n_vertices(&self) -> usize {
-        self.inner.mesh().n_vertices()
+        self.mesh.n_vertices()
     }
 }
 

@@ -1,17 +1,15 @@
 //! Farthest-point sampling by geodesic distance: a suggestion of control points.
 
-use crate::geodesic::HeatGeodesic;
 use crate::local_controls::edge_path_distances;
-use crate::{Error, Result};
+use crate::{Error, Result, TriMesh};
 
 /// `n` vertex indices spread over the surface, each the vertex geodesically farthest from
-/// those before it (Eldar et al. 1997), by shortest paths along the edges of the geodesic's
-/// mesh ([`edge_path_distances`]: the heat method's far field breaks down on meshes with very
+/// those before it (Eldar et al. 1997), by shortest paths along the mesh's edges
+/// ([`edge_path_distances`]: the heat method's far field breaks down on meshes with very
 /// uneven triangles, which clustered the samples on the horse). Deterministic: the first sample is the vertex
 /// farthest from `start` (default: the vertex nearest the centroid), so extremities come
 /// first; ties go to the lowest index.
-pub fn farthest_points(geodesic: &HeatGeodesic, n: usize, start: Option<usize>) -> Result<Vec<usize>> {
-    let mesh = geodesic.mesh();
+pub fn farthest_points(mesh: &TriMesh, n: usize, start: Option<usize>) -> Result<Vec<usize>> {
     let nv = mesh.n_vertices();
     if n == 0 || n > nv {
         return Err(Error::InvalidInput(format!("cannot choose {n} control points on a mesh of {nv} vertices")));
@@ -68,20 +66,20 @@ fn argmax(values: &[f64], exclude: &[usize]) -> usize {
 mod tests {
     use super::*;
     use crate::geodesic::tests::{grid, sphere};
-    use crate::geodesic::HeatOptions;
+    use crate::geodesic::{HeatGeodesic, HeatOptions};
 
     #[test]
     fn plane_corners_come_first() {
         let n = 21;
-        let g = HeatGeodesic::new(&grid(n), HeatOptions::default()).unwrap();
-        let pts = farthest_points(&g, 4, None).unwrap();
+        let m = grid(n);
+        let pts = farthest_points(&m, 4, None).unwrap();
         let mut got = pts.clone();
         got.sort();
         assert_eq!(got, vec![0, n - 1, n * (n - 1), n * n - 1]);
         // The fifth is the centre region, not another corner-ish point.
-        let five = farthest_points(&g, 5, None).unwrap();
+        let five = farthest_points(&m, 5, None).unwrap();
         assert_eq!(&five[..4], &pts[..]);
-        let q = g.mesh().vertices()[five[4]];
+        let q = m.vertices()[five[4]];
         assert!((q[0] - 0.5).abs() < 0.2 && (q[1] - 0.5).abs() < 0.2, "{q:?}");
     }
 
@@ -89,7 +87,7 @@ mod tests {
     fn samples_are_distinct_and_spread() {
         let m = sphere(3);
         let g = HeatGeodesic::new(&m, HeatOptions::default()).unwrap();
-        let pts = farthest_points(&g, 6, None).unwrap();
+        let pts = farthest_points(&m, 6, None).unwrap();
         let mut s = pts.clone();
         s.sort();
         s.dedup();
@@ -101,7 +99,7 @@ mod tests {
                 assert!(d[b] > 1.3, "{a}-{b}: {}", d[b]);
             }
         }
-        assert!(farthest_points(&g, 0, None).is_err());
-        assert!(farthest_points(&g, 5, Some(1 << 20)).is_err());
+        assert!(farthest_points(&m, 0, None).is_err());
+        assert!(farthest_points(&m, 5, Some(1 << 20)).is_err());
     }
 }

@@ -72,8 +72,9 @@ pub struct Marker {
 /// Options of [`fit_template`]; [`FitOptions::default`] gives the values below.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FitOptions {
-    /// The stiffness schedule `s`, decreasing: the ARAP weight relative to the closest-point
-    /// term. Default `[10, 3, 1, 0.3, 0.1, 0.03]`.
+    /// The stiffness schedule `s`, non-increasing (a repeated value runs more iterations at
+    /// it): the ARAP weight relative to the closest-point term. Default `[10, 3, 1, 0.3, 0.1,
+    /// 0.03]`.
     pub stiffness: Vec<f64>,
     /// `m`: the weight of one marker relative to the stiffness (so markers fade with `s`).
     /// Default 30.
