@@ -207,10 +207,11 @@ class Geodesic:
         ``method="edges"`` (default): shortest paths along the mesh edges (Dijkstra), an upper
         bound of the geodesic distance, a few percent above it on even meshes, that never
         breaks down (what the control sets use); ``inf`` where unreachable.
-        ``method="heat"``: the heat method, smooth and within 2% on well-shaped meshes
-        (spheres, grids), but it breaks down on meshes with very uneven triangles: on the
-        shared horse, face and samba meshes 7–98% of the vertices come out nearer than their
-        straight-line distance from the source with ``time_factor=1`` (1–28% with 10).
+        ``method="heat"``: the heat method on the intrinsic Delaunay triangulation, smooth and
+        within 2–3% on well-shaped and on sliver-filled flat meshes; on the shared horse, face
+        and samba meshes 0.5–11% of the vertices still come out nearer than their
+        straight-line distance from the source (7–98% on the extrinsic triangulation, before
+        session 4), so edge paths stay the default.
         """
         idx = [int(i) for i in _index_list(sources, self.n_vertices)]
         if method == "heat":

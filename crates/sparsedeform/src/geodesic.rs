@@ -1,20 +1,24 @@
 //! Geodesic distance on a triangle mesh by the heat method (Crane, Weischedel & Wardetzky
 //! 2013), with both sparse Cholesky factorisations computed once per mesh.
 //!
-//! Exposed to Python as `Geodesic`. With `t = h²` (mean edge length `h`) the heat decays
-//! too fast to cross very uneven meshes (long triangles beside short ones): far from the
-//! source the field is noise and distances come out below the straight line. The model's
-//! control sets and farthest-point sampling therefore use edge-path distances
+//! Exposed to Python as `Geodesic(...).distance(method="heat")`. The operators are built on
+//! the **intrinsic Delaunay triangulation** ([`crate::intrinsic`]), whose cotangent weights
+//! are non-negative (border weights clamped), so the heat operator is an M-matrix: on the
+//! extrinsic triangulation the negative weights of sliver triangles made the heat flow
+//! oscillate, and on the shared horse, face and samba meshes 7–98% of the vertices came out
+//! nearer than their straight-line distance from the source; now 0.5–11% (README). Where no
+//! heat arrives (underflow, another component) the distance continues along the edges.
+//! The model's control sets and farthest-point sampling use edge-path distances
 //! ([`crate::local_controls::edge_path_distances`]), which never break down.
 
-use crate::laplacian::{cotangent_laplacian, lumped_mass};
-use crate::mesh::p;
+use crate::intrinsic::IntrinsicTriangulation;
+use crate::local_controls::{dijkstra_from, edge_graph};
 use crate::{Error, Result, TriMesh};
 use faer::linalg::solvers::SolveCore;
 use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
 use faer::sparse::{SparseColMat, Triplet};
 use faer::{Conj, Mat, Side};
-use nalgebra::Vector3;
+use nalgebra::Vector2;
 
 /// A mesh prepared for repeated geodesic-distance queries.
 pub struct HeatGeodesic {
@@ -23,11 +27,20 @@ pub struct HeatGeodesic {
     heat: Llt<usize, f64>,
     /// Factor of `L + ε·M` (Poisson step; `ε` removes the constant null space).
     poisson: Llt<usize, f64>,
+    /// The intrinsic Delaunay triangles the operators are built on (the mesh's own where
+    /// they already are Delaunay), #T.
+    faces: Vec<[usize; 3]>,
     /// Per triangle and corner: the cotangent of the corner's angle, #T × 3.
     cot: Vec<[f64; 3]>,
-    /// Per triangle: `n × e_k / (2A)` for the edge opposite each corner, #T × 3.
-    grad_basis: Vec<[Vector3<f64>; 3]>,
+    /// Per triangle its corners laid out in the plane, #T × 3 (zero for zero area).
+    corners: Vec<[Vector2<f64>; 3]>,
+    /// Per triangle: `rot90(e_k) / (2A)` for the edge opposite each corner (in the layout),
+    /// the gradient of corner `k`'s hat function, #T × 3.
+    grad_basis: Vec<[Vector2<f64>; 3]>,
+    /// The mesh's edges as weighted adjacency lists, for the far field.
+    edges: Vec<Vec<(usize, f64)>>,
 }
+
 
 /// Options of [`HeatGeodesic::new`].
 #[derive(Debug, Clone, Copy)]
@@ -48,14 +61,16 @@ impl HeatGeodesic {
         if !(options.time_factor > 0.0 && options.time_factor.is_finite()) {
             return Err(Error::InvalidInput(format!("heat time factor must be positive, got {}", options.time_factor)));
         }
-        let v = mesh.vertices();
         if mesh.face_areas().iter().sum::<f64>() <= 0.0 {
             return Err(Error::InvalidInput("the mesh has zero area: geodesic distance is undefined".into()));
         }
         let h = mesh.mean_edge_length();
         let t = options.time_factor * h * h;
-        let lap = cotangent_laplacian(mesh)?;
-        let mass = lumped_mass(mesh);
+        // On the intrinsic Delaunay triangulation: no negative cotangent weights, so the heat
+        // flow stays monotone across sliver triangles.
+        let tri = IntrinsicTriangulation::delaunay(mesh);
+        let lap = tri.laplacian()?;
+        let mass = tri.lumped_mass();
         let n = mesh.n_vertices();
         if let Some(i) = mass.iter().position(|&m| m <= 0.0) {
             return Err(Error::InvalidInput(format!(
@@ -85,28 +100,27 @@ impl HeatGeodesic {
         let poisson = Llt::try_new_with_symbolic(symbolic, poisson_m.as_ref(), Side::Lower)
             .map_err(|e| Error::Numerical(format!("Cholesky of the Laplacian (is the mesh degenerate?): {e:?}")))?;
 
-        let mut cot = Vec::with_capacity(mesh.n_faces());
-        let mut grad_basis = Vec::with_capacity(mesh.n_faces());
-        for t in mesh.faces() {
-            let q = [p(v, t[0]), p(v, t[1]), p(v, t[2])];
-            let nrm = (q[1] - q[0]).cross(&(q[2] - q[0]));
-            let two_a = nrm.norm();
-            let mut c = [0.0; 3];
-            let mut g = [Vector3::zeros(); 3];
-            if two_a > 0.0 {
-                let unit = nrm / two_a;
+        let nf = tri.faces().len();
+        let (mut cot, mut corners, mut grad_basis) = (Vec::with_capacity(nf), Vec::with_capacity(nf), Vec::with_capacity(nf));
+        for f in 0..nf {
+            let mut q = [Vector2::zeros(); 3];
+            let mut g = [Vector2::zeros(); 3];
+            if let Some(layout) = tri.layout(f) {
+                q = layout.map(|x| Vector2::new(x[0], x[1]));
+                let two_a = (q[1] - q[0]).perp(&(q[2] - q[0]));
                 for k in 0..3 {
-                    let (a, b) = (q[(k + 1) % 3] - q[k], q[(k + 2) % 3] - q[k]);
-                    c[k] = a.dot(&b) / a.cross(&b).norm();
-                    // ∇ of the hat function of corner k: n × (edge opposite k) / 2A.
+                    // ∇ of the hat function of corner k: the edge opposite k turned a quarter
+                    // inwards, over 2A (the layout is counter-clockwise).
                     let e = q[(k + 2) % 3] - q[(k + 1) % 3];
-                    g[k] = unit.cross(&e) / two_a;
+                    g[k] = Vector2::new(-e.y, e.x) / two_a;
                 }
             }
-            cot.push(c);
+            cot.push(tri.cotangents(f));
+            corners.push(q);
             grad_basis.push(g);
         }
-        Ok(Self { mesh: mesh.clone(), heat, poisson, cot, grad_basis })
+        let edges = edge_graph(mesh, &[], "source vertex")?;
+        Ok(Self { mesh: mesh.clone(), heat, poisson, faces: tri.faces().to_vec(), cot, corners, grad_basis, edges })
     }
 
     pub fn mesh(&self) -> &TriMesh {
@@ -129,16 +143,14 @@ impl HeatGeodesic {
         }
         self.heat.solve_in_place_with_conj(Conj::No, u.as_mut());
         // 2. Normalised negative gradient per triangle, 3. its integrated divergence.
-        let v = self.mesh.vertices();
         let mut div = Mat::<f64>::zeros(n, 1);
-        for ((t, g), c) in self.mesh.faces().iter().zip(&self.grad_basis).zip(&self.cot) {
+        for (((t, g), c), q) in self.faces.iter().zip(&self.grad_basis).zip(&self.cot).zip(&self.corners) {
             let grad = g[0] * u[(t[0], 0)] + g[1] * u[(t[1], 0)] + g[2] * u[(t[2], 0)];
             let len = grad.norm();
             if len == 0.0 {
                 continue;
             }
             let x = -grad / len;
-            let q = [p(v, t[0]), p(v, t[1]), p(v, t[2])];
             for k in 0..3 {
                 let (k1, k2) = ((k + 1) % 3, (k + 2) % 3);
                 // ½ Σ cot θ₁ (e₁·X) + cot θ₂ (e₂·X), e from vertex k, θ opposite e.
@@ -153,9 +165,21 @@ impl HeatGeodesic {
         }
         self.poisson.solve_in_place_with_conj(Conj::No, div.as_mut());
         let base = sources.iter().map(|&s| div[(s, 0)]).fold(f64::INFINITY, f64::min);
-        let d: Vec<f64> = (0..n).map(|i| (div[(i, 0)] - base).max(0.0)).collect();
+        let mut d: Vec<f64> = (0..n).map(|i| (div[(i, 0)] - base).max(0.0)).collect();
         if let Some(index) = d.iter().position(|x| !x.is_finite()) {
             return Err(Error::NonFinite { what: "geodesic distance", index });
+        }
+        // 5. Where no heat arrived (it underflowed to 0, or the vertex is on another
+        // component) the heat method says nothing: those vertices continue the others'
+        // distances along the edges (`+∞` on another component).
+        let trusted: Vec<bool> = (0..n).map(|i| u[(i, 0)] > 0.0).collect();
+        if trusted.iter().any(|&t| !t) {
+            for (x, &t) in d.iter_mut().zip(&trusted) {
+                if !t {
+                    *x = f64::INFINITY;
+                }
+            }
+            dijkstra_from(&self.edges, &mut d, &trusted);
         }
         Ok(d)
     }
@@ -256,6 +280,52 @@ pub(crate) mod tests {
         assert!(worst < 0.05 * 2f64.sqrt(), "{worst}");
         assert!(matches!(g.distance(&[999]), Err(Error::IndexOutOfRange { .. })));
         assert!(g.distance(&[]).is_err());
+    }
+
+    /// A flat sheared grid of parallelograms split along their long diagonals (every interior
+    /// diagonal faces two obtuse angles), of unit-ish cells.
+    fn sheared(nx: usize, ny: usize) -> TriMesh {
+        let v = (0..nx * ny).map(|k| [(k % nx) as f64 + 0.9 * (k / nx) as f64, 0.3 * (k / nx) as f64, 0.0]).collect();
+        let mut f = Vec::new();
+        for j in 0..ny - 1 {
+            for i in 0..nx - 1 {
+                let (a, b, c, d) = (j * nx + i, j * nx + i + 1, (j + 1) * nx + i + 1, (j + 1) * nx + i);
+                f.push([a, b, c]);
+                f.push([a, c, d]);
+            }
+        }
+        TriMesh::new(v, f).unwrap()
+    }
+
+    #[test]
+    fn sliver_triangles_do_not_break_the_distance() {
+        // Flat, so the geodesic distance is the straight line. On these slivers the extrinsic
+        // cotangent weights are negative; the intrinsic Delaunay operators are not.
+        let m = sheared(40, 20);
+        let g = HeatGeodesic::new(&m, HeatOptions::default()).unwrap();
+        let src = 10 * 40 + 20;
+        let d = g.distance(&[src]).unwrap();
+        let c = m.vertices()[src];
+        let exact: Vec<f64> = m.vertices().iter().map(|q| ((q[0] - c[0]).powi(2) + (q[1] - c[1]).powi(2)).sqrt()).collect();
+        // Beyond a few cells from the source (the heat method smooths near it). Without the
+        // flips the mean error here is 79%.
+        let err = mean_relative_error(&d, &exact, 5.0);
+        assert!(err < 0.03, "mean relative error {err}");
+        let worst = d.iter().zip(&exact).filter(|(_, &e)| e > 5.0).map(|(a, e)| a / e).fold(f64::INFINITY, f64::min);
+        assert!(worst > 0.95, "a vertex at {worst} of its straight-line distance");
+    }
+
+    #[test]
+    fn another_component_is_unreachable() {
+        let a = grid(6);
+        let n = a.n_vertices();
+        let mut v = a.vertices().to_vec();
+        v.extend(a.vertices().iter().map(|q| [q[0] + 5.0, q[1], q[2]]));
+        let mut f = a.faces().to_vec();
+        f.extend(a.faces().iter().map(|t| [t[0] + n, t[1] + n, t[2] + n]));
+        let m = TriMesh::new(v, f).unwrap();
+        let d = HeatGeodesic::new(&m, HeatOptions::default()).unwrap().distance(&[0]).unwrap();
+        assert!(d[..n].iter().all(|x| x.is_finite()) && d[n..].iter().all(|x| x.is_infinite()));
     }
 
     #[test]

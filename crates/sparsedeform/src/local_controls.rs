@@ -68,7 +68,7 @@ pub fn nearest_edge_path_distance(mesh: &TriMesh, sources: &[usize]) -> Result<V
 }
 
 /// The mesh's edges as weighted adjacency lists, after checking `sources` index vertices.
-fn edge_graph(mesh: &TriMesh, sources: &[usize], what: &'static str) -> Result<Vec<Vec<(usize, f64)>>> {
+pub(crate) fn edge_graph(mesh: &TriMesh, sources: &[usize], what: &'static str) -> Result<Vec<Vec<(usize, f64)>>> {
     let n = mesh.n_vertices();
     if let Some(&index) = sources.iter().find(|&&c| c >= n) {
         return Err(Error::IndexOutOfRange { what, index, len: n });
@@ -85,15 +85,22 @@ fn edge_graph(mesh: &TriMesh, sources: &[usize], what: &'static str) -> Result<V
 
 /// Dijkstra over `adj` from every vertex of `sources` at distance 0.
 fn dijkstra(adj: &[Vec<(usize, f64)>], sources: &[usize]) -> Vec<f64> {
-    use std::cmp::Reverse;
-    use std::collections::BinaryHeap;
     let mut d = vec![f64::INFINITY; adj.len()];
-    // f64 distances are non-negative, so their bit patterns order like the values.
-    let mut heap = BinaryHeap::new();
     for &s in sources {
         d[s] = 0.0;
-        heap.push(Reverse((0u64, s)));
     }
+    dijkstra_from(adj, &mut d, &vec![false; adj.len()]);
+    d
+}
+
+/// Dijkstra over `adj` continuing the finite entries of `d` (non-negative start distances):
+/// every other vertex gets the least start distance plus edge path; vertices marked `fixed`
+/// keep their value and are only passed through.
+pub(crate) fn dijkstra_from(adj: &[Vec<(usize, f64)>], d: &mut [f64], fixed: &[bool]) {
+    use std::cmp::Reverse;
+    use std::collections::BinaryHeap;
+    // f64 distances are non-negative, so their bit patterns order like the values.
+    let mut heap: BinaryHeap<_> = d.iter().enumerate().filter(|(_, x)| x.is_finite()).map(|(i, x)| Reverse((x.to_bits(), i))).collect();
     while let Some(Reverse((bits, u))) = heap.pop() {
         let du = f64::from_bits(bits);
         if du > d[u] {
@@ -101,13 +108,12 @@ fn dijkstra(adj: &[Vec<(usize, f64)>], sources: &[usize]) -> Vec<f64> {
         }
         for &(w, l) in &adj[u] {
             let nd = du + l;
-            if nd < d[w] {
+            if !fixed[w] && nd < d[w] {
                 d[w] = nd;
                 heap.push(Reverse((nd.to_bits(), w)));
             }
         }
     }
-    d
 }
 
 /// The `kc` control points nearest to each bone centre (indices into `controls`, nearest
