@@ -41,7 +41,6 @@ pub struct HeatGeodesic {
     edges: Vec<Vec<(usize, f64)>>,
 }
 
-
 /// Options of [`HeatGeodesic::new`].
 #[derive(Debug, Clone, Copy)]
 pub struct HeatOptions {
@@ -169,10 +168,10 @@ impl HeatGeodesic {
         if let Some(index) = d.iter().position(|x| !x.is_finite()) {
             return Err(Error::NonFinite { what: "geodesic distance", index });
         }
-        // 5. Where no heat arrived (it underflowed to 0, or the vertex is on another
-        // component) the heat method says nothing: those vertices continue the others'
+        // 5. Where no heat arrived (it underflowed to 0 or to subnormals, or the vertex is on
+        // another component) the heat method says nothing: those vertices continue the others'
         // distances along the edges (`+∞` on another component).
-        let trusted: Vec<bool> = (0..n).map(|i| u[(i, 0)] > 0.0).collect();
+        let trusted: Vec<bool> = (0..n).map(|i| u[(i, 0)] >= f64::MIN_POSITIVE).collect();
         if trusted.iter().any(|&t| !t) {
             for (x, &t) in d.iter_mut().zip(&trusted) {
                 if !t {

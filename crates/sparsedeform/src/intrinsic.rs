@@ -90,21 +90,23 @@ impl IntrinsicTriangulation {
     /// corner 2 above it; `None` for a triangle of zero area (or lengths that break the
     /// triangle inequality).
     pub fn layout(&self, f: usize) -> Option<[[f64; 2]; 3]> {
-        let [l0, l1, l2] = self.side_lengths(f);
-        // l2 = |q0 q1|, l1 = |q0 q2|, l0 = |q1 q2|.
-        let x = (l2 * l2 + l1 * l1 - l0 * l0) / (2.0 * l2);
-        let y2 = l1 * l1 - x * x;
-        if !(l2 > 0.0 && y2 > 0.0) {
+        let l = self.side_lengths(f);
+        let [l0, l1, l2] = l;
+        // l2 = |q0 q1|, l1 = |q0 q2|, l0 = |q1 q2|; the height from the same area the
+        // cotangents use, so both agree on what is degenerate.
+        let a = area(l);
+        if !(l2 > 0.0 && a > 0.0) {
             return None;
         }
-        Some([[0.0, 0.0], [l2, 0.0], [x, y2.sqrt()]])
+        let x = (l2 * l2 + l1 * l1 - l0 * l0) / (2.0 * l2);
+        Some([[0.0, 0.0], [l2, 0.0], [x, 2.0 * a / l2]])
     }
 
     /// The cotangent Laplacian (positive semi-definite: `L_ii = Σ_j w_ij`, `L_ij = −w_ij`,
     /// `w_ij` half the sum of the cotangents opposite the edge), #V × #V. Interior edges of
-    /// a Delaunay triangulation have `w ≥ 0`; a border edge facing an obtuse angle (no flip
-    /// can change it) would not, and its weight is clamped to 0 so that the heat operator
-    /// stays an M-matrix.
+    /// a Delaunay triangulation have `w ≥ 0`; the edges no flip can change (a border edge
+    /// facing an obtuse angle, a non-manifold one) may not, so every weight is clamped at 0
+    /// and the heat operator stays an M-matrix.
     pub fn laplacian(&self) -> Result<SparseColMat<usize, f64>> {
         let mut w = vec![0.0; self.lengths.len()];
         let mut ends = vec![[0usize; 2]; self.lengths.len()];
@@ -268,6 +270,19 @@ mod tests {
         assert!((0..n).any(|i| (0..n).any(|j| i != j && extrinsic[(i, j)] > 1e-9)), "the test mesh has negative weights");
         let t = IntrinsicTriangulation::delaunay(&m);
         assert!(t.flips() > 0);
+        // The flipping reached a Delaunay triangulation: before any clamping, every edge
+        // between two triangles has a non-negative weight.
+        let mut weight = vec![0.0; t.lengths.len()];
+        let mut faces_of = vec![0; t.lengths.len()];
+        for f in 0..t.faces().len() {
+            let cot = t.cotangents(f);
+            for k in 0..3 {
+                weight[t.face_edges[f][k]] += 0.5 * cot[k];
+                faces_of[t.face_edges[f][k]] += 1;
+            }
+        }
+        assert!(weight.iter().zip(&faces_of).all(|(&w, &c)| c != 2 || w >= -1e-9), "a non-Delaunay interior edge is left");
+        assert!(faces_of.iter().any(|&c| c == 2) && faces_of.iter().all(|&c| c == 1 || c == 2));
         let l = t.laplacian().unwrap().to_dense();
         // Border edges keep their one triangle, whose obtuse angle no flip can change; every
         // interior weight is non-negative.

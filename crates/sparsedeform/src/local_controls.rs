@@ -95,7 +95,7 @@ fn dijkstra(adj: &[Vec<(usize, f64)>], sources: &[usize]) -> Vec<f64> {
 
 /// Dijkstra over `adj` continuing the finite entries of `d` (non-negative start distances):
 /// every other vertex gets the least start distance plus edge path; vertices marked `fixed`
-/// keep their value and are only passed through.
+/// keep their value (a path through one goes on from that value).
 pub(crate) fn dijkstra_from(adj: &[Vec<(usize, f64)>], d: &mut [f64], fixed: &[bool]) {
     use std::cmp::Reverse;
     use std::collections::BinaryHeap;
