@@ -130,7 +130,7 @@ def test_geodesic_heat_is_built_on_first_use_and_its_options_are_checked(sphere)
     assert np.all(np.isinf(d[len(v):])) and np.all(np.isfinite(d[:len(v)]))
     with pytest.raises(sd.InputError, match="geodesic distance is undefined"):
         g.distance([0], method="heat")
-    # Built once: the second heat query on a good mesh gives the same distances.
+    # Once built, the heat method is reused: a second query gives the same distances.
     h = sd.Geodesic(v, f)
     assert np.array_equal(h.distance([0], method="heat"), h.distance([0], method="heat"))
 

@@ -343,3 +343,11 @@ def test_exact_scans_isolate_the_fitting_error():
     # The true pose is its own scan: no floor, and the registration slides as much as on the simulated scan (measured 0.72%, 0.72% there).
     assert r["exact"] and pose["floor"] < 1e-6 and pose["scan_vertices"] == ex.n_vertices
     assert 0.001 < pose["rms"] < 0.01
+
+
+def test_registration_eval_rejects_a_malformed_stiffness(tmp_path):
+    from sparsedeform.registration_eval import main
+
+    with pytest.raises(sd.InputError, match="--stiffness"):
+        main(["--data", str(tmp_path), "--sets", "horse-poses", "--stiffness", "10,soft", "--json", str(tmp_path / "r.json")])
+    assert not (tmp_path / "r.json").exists()

@@ -144,9 +144,11 @@ def _cut_hole(v: np.ndarray, f: np.ndarray, centre: np.ndarray, radius: float) -
 
 def evaluate_set(ex: ExampleSet, *, n_markers: int = 60, keep: float = 0.6, jitter: float = 0.1, seed: int = 0,
                  radius: float = 0.1, frames: Optional[Sequence[int]] = None, crossval: bool = True,
-                 robustness: bool = True, exact: bool = False, log=print) -> dict:
+                 robustness: bool = True, exact: bool = False, fit_options: Optional[dict] = None,
+                 log=print) -> dict:
     """The measurements above on one example set; returns a JSON-ready dict (``exact``: the
-    true pose meshes are the scans)."""
+    true pose meshes are the scans; ``fit_options``: passed to every registration, e.g.
+    ``{"stiffness": [...]}``)."""
     from . import _core
     from .evaluation import crossval as run_crossval
     from .registration import register
@@ -163,7 +165,8 @@ def evaluate_set(ex: ExampleSet, *, n_markers: int = 60, keep: float = 0.6, jitt
             scans.append(simulate_scan(ex.vertices[f], faces, keep=keep, jitter=jitter, seed=seed + f))
         marker_sets.append((idx, ex.vertices[f][idx]))
     t0 = time.perf_counter()
-    reg = register((v0, faces), scans, marker_sets, names=[ex.names[f] for f in poses])
+    fit_options = dict(fit_options or {})
+    reg = register((v0, faces), scans, marker_sets, names=[ex.names[f] for f in poses], **fit_options)
     seconds = time.perf_counter() - t0
     per_pose = []
     back = [v0.copy()]
@@ -205,12 +208,12 @@ def evaluate_set(ex: ExampleSet, *, n_markers: int = 60, keep: float = 0.6, jitt
             f"registered {registered.mean_rms:.5f} (ratio {out['crossval']['ratio']:.3f}); registered model "
             f"against the true poses {vs_truth:.5f} (ratio {out['crossval']['ratio_vs_truth']:.3f})")
     if robustness:
-        out["robustness"] = _robustness(ex, idx, poses[0], scans[0], back[1], radius, side, log)
+        out["robustness"] = _robustness(ex, idx, poses[0], scans[0], back[1], radius, side, fit_options, log)
     return out
 
 
 def _robustness(ex: ExampleSet, idx: np.ndarray, f: int, scan, clean: np.ndarray, radius: float, side: float,
-                log) -> dict:
+                fit_options: dict, log) -> dict:
     from .registration import register
 
     v0, faces, truth = ex.vertices[0], ex.faces, ex.vertices[f]
@@ -228,7 +231,7 @@ def _robustness(ex: ExampleSet, idx: np.ndarray, f: int, scan, clean: np.ndarray
     pts = truth[idx].copy()
     lo, hi = truth.min(0), truth.max(0)
     pts[k] = lo + hi - pts[k]
-    reg = register((v0, faces), [scan], [(idx, pts)], include_template=False)
+    reg = register((v0, faces), [scan], [(idx, pts)], include_template=False, **fit_options)
     pred = reg.transforms[0].inverse().apply(reg.examples.vertices[0])
     near = geo.distance([int(idx[k])], method="edges") < radius * side
     result["wrong_marker"] = {"vertex": int(idx[k]), **split(pred, near)}
@@ -236,7 +239,7 @@ def _robustness(ex: ExampleSet, idx: np.ndarray, f: int, scan, clean: np.ndarray
     # (the nose of the face, the horse's flank), markers there or not.
     centre_vertex = int(np.argmin(np.linalg.norm(v0 - v0.mean(0), axis=1)))
     sv, sf = _cut_hole(scan[0], scan[1], truth[centre_vertex], 0.5 * radius * side)
-    reg = register((v0, faces), [(sv, sf)], [(idx, truth[idx])], include_template=False)
+    reg = register((v0, faces), [(sv, sf)], [(idx, truth[idx])], include_template=False, **fit_options)
     pred = reg.transforms[0].inverse().apply(reg.examples.vertices[0])
     near = geo.distance([centre_vertex], method="edges") < radius * side
     result["hole"] = {"vertex": centre_vertex, "removed_faces": int(len(scan[1]) - len(sf)), **split(pred, near)}
@@ -259,11 +262,19 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--no-robustness", action="store_true", help="skip the wrong-marker and hole runs")
     p.add_argument("--exact", action="store_true",
                    help="register to the true pose meshes themselves (no re-meshing or jitter): the fitting's own error")
+    p.add_argument("--stiffness", metavar="S,S,...",
+                   help="the fitting's stiffness schedule, non-increasing (default: the core's)")
     p.add_argument("--json", required=True, help="report to write")
     args = p.parse_args(argv)
     from .report import write_json
 
-    report = {"sets": {}}
+    fit_options = {}
+    if args.stiffness:
+        try:
+            fit_options["stiffness"] = [float(x) for x in args.stiffness.split(",")]
+        except ValueError:
+            raise InputError(f"--stiffness {args.stiffness!r}: expected comma-separated numbers") from None
+    report = {"sets": {}, "fit_options": fit_options}
     for name in [s.strip() for s in args.sets.split(",") if s.strip()]:
         path = Path(args.data) / f"{name}.npz"
         if not path.exists():
@@ -271,7 +282,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"{name}:")
         report["sets"][name] = evaluate_set(load_examples(path), n_markers=args.markers, keep=args.keep,
                                             jitter=args.jitter, seed=args.seed, crossval=not args.no_crossval,
-                                            robustness=not args.no_robustness, exact=args.exact)
+                                            robustness=not args.no_robustness, exact=args.exact,
+                                            fit_options=fit_options)
     write_json(args.json, report)
     print(f"written to {args.json}")
     return 0

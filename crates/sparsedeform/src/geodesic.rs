@@ -281,26 +281,11 @@ pub(crate) mod tests {
         assert!(g.distance(&[]).is_err());
     }
 
-    /// A flat sheared grid of parallelograms split along their long diagonals (every interior
-    /// diagonal faces two obtuse angles), of unit-ish cells.
-    fn sheared(nx: usize, ny: usize) -> TriMesh {
-        let v = (0..nx * ny).map(|k| [(k % nx) as f64 + 0.9 * (k / nx) as f64, 0.3 * (k / nx) as f64, 0.0]).collect();
-        let mut f = Vec::new();
-        for j in 0..ny - 1 {
-            for i in 0..nx - 1 {
-                let (a, b, c, d) = (j * nx + i, j * nx + i + 1, (j + 1) * nx + i + 1, (j + 1) * nx + i);
-                f.push([a, b, c]);
-                f.push([a, c, d]);
-            }
-        }
-        TriMesh::new(v, f).unwrap()
-    }
-
     #[test]
     fn sliver_triangles_do_not_break_the_distance() {
         // Flat, so the geodesic distance is the straight line. On these slivers the extrinsic
         // cotangent weights are negative; the intrinsic Delaunay operators are not.
-        let m = sheared(40, 20);
+        let m = crate::intrinsic::tests::sheared(40, 20, 0.3);
         let g = HeatGeodesic::new(&m, HeatOptions::default()).unwrap();
         let src = 10 * 40 + 20;
         let d = g.distance(&[src]).unwrap();

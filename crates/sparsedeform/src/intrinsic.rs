@@ -226,17 +226,18 @@ fn area(l: [f64; 3]) -> f64 {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::geodesic::tests::{grid, sphere};
     use crate::laplacian::{cotangent_laplacian, lumped_mass};
 
-    /// A sheared grid of parallelograms, each split along its long diagonal: every interior
-    /// diagonal faces two obtuse angles, so the extrinsic cotangent weights go negative.
-    fn slivers(nx: usize, ny: usize) -> TriMesh {
+    /// A flat sheared grid of parallelograms, row `j` shifted by `0.9 j` and raised by
+    /// `rise · j`, each split along its long diagonal: every interior diagonal faces two
+    /// obtuse angles, so the extrinsic cotangent weights go negative.
+    pub(crate) fn sheared(nx: usize, ny: usize, rise: f64) -> TriMesh {
         let v = (0..nx * ny).map(|k| {
             let (i, j) = ((k % nx) as f64, (k / nx) as f64);
-            [i + 0.9 * j, 0.1 * j, 0.0]
+            [i + 0.9 * j, rise * j, 0.0]
         });
         let mut f = Vec::new();
         for j in 0..ny - 1 {
@@ -264,7 +265,7 @@ mod tests {
 
     #[test]
     fn slivers_are_flipped_to_non_negative_weights_keeping_the_area() {
-        let m = slivers(10, 6);
+        let m = sheared(10, 6, 0.1);
         let extrinsic = cotangent_laplacian(&m).unwrap().to_dense();
         let n = m.n_vertices();
         assert!((0..n).any(|i| (0..n).any(|j| i != j && extrinsic[(i, j)] > 1e-9)), "the test mesh has negative weights");
@@ -282,22 +283,10 @@ mod tests {
             }
         }
         assert!(weight.iter().zip(&faces_of).all(|(&w, &c)| c != 2 || w >= -1e-9), "a non-Delaunay interior edge is left");
-        assert!(faces_of.iter().any(|&c| c == 2) && faces_of.iter().all(|&c| c == 1 || c == 2));
+        assert!(faces_of.contains(&2) && faces_of.iter().all(|&c| c == 1 || c == 2));
         let l = t.laplacian().unwrap().to_dense();
-        // Border edges keep their one triangle, whose obtuse angle no flip can change; every
-        // interior weight is non-negative.
-        let mut count = std::collections::HashMap::new();
-        for tri in m.faces() {
-            for k in 0..3 {
-                *count.entry(crate::mesh::sorted_edge(tri[k], tri[(k + 1) % 3])).or_insert(0) += 1;
-            }
-        }
-        let border = |i: usize, j: usize| count.get(&crate::mesh::sorted_edge(i, j)) == Some(&1);
         for i in 0..n {
             assert!(((0..n).map(|j| l[(i, j)]).sum::<f64>()).abs() < 1e-9, "row {i} does not kill constants");
-            for j in 0..n {
-                assert!(i == j || border(i, j) || l[(i, j)] <= 1e-9, "weight {i}-{j}: {}", -l[(i, j)]);
-            }
         }
         // A flat strip stays flat: the total area, and every triangle's layout, are intact.
         let total: f64 = t.lumped_mass().iter().sum();
