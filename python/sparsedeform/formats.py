@@ -51,7 +51,6 @@ from pathlib import Path
 from typing import Any, Union
 
 import numpy as np
-import trimesh
 
 from .errors import FormatError, InputError
 
@@ -581,6 +580,8 @@ def _read_mesh_file(path: Path) -> tuple[np.ndarray, np.ndarray]:
         raise InputError(f"{path}: the mesh has no vertices")
     if n_polygons == 0:
         raise InputError(f"{path}: the mesh has no faces")
+    import trimesh  # here, not at the top: it takes a second to import
+
     try:
         # trimesh warns while building texture visuals, which are discarded here.
         with warnings.catch_warnings():
