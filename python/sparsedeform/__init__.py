@@ -62,8 +62,34 @@ __all__ = [
 ]
 
 
-def generate_hand(*args, **kwargs):
-    """Generate the built-in demo hand; see :func:`sparsedeform.hand.generate_hand`."""
+def generate_hand(out_dir=None, *, seed: int = 0, resolution: str = "default", n_track_frames: int = 120,
+                  subdivisions: int = 1):
+    """Generate the built-in demo hand: 14 example poses, details, a skeleton, a test track and its truth.
+
+    Deterministic for a seed. Imports the generator (scipy, scikit-image) only when called,
+    so ``import sparsedeform`` stays fast; the generator itself is
+    ``sparsedeform.hand.generate_hand``.
+
+    Parameters
+    ----------
+    out_dir : str or os.PathLike, optional
+        Folder to write ``examples.npz``, ``details.npz``, ``skeleton.json``, ``track.npz``,
+        ``truth.npz`` and ``README.txt`` into (created if missing). Nothing is written when None.
+    seed : int
+        Non-negative seed of the example-pose jitter, the crease variations and the test track.
+    resolution : {"default", "small"}
+        ``"default"``: a low-res mesh of 12,610 vertices; ``"small"``: 2,880, for fast tests.
+    n_track_frames : int
+        Frames of the test track (at 30 fps), at least 2.
+    subdivisions : {1, 2}
+        Loop subdivision levels from the low-res to the high-res mesh.
+
+    Returns
+    -------
+    sparsedeform.hand.HandData
+        Every array of the files, plus the generator's bone transforms, weights and joint angles.
+    """
     from .hand import generate_hand as _generate
 
-    return _generate(*args, **kwargs)
+    return _generate(out_dir, seed=seed, resolution=resolution, n_track_frames=n_track_frames,
+                     subdivisions=subdivisions)

@@ -6,6 +6,7 @@ import numpy as np
 import numpy.typing as npt
 
 __version__: str
+"""The version of the package (and of its Rust core)."""
 
 def validate_mesh(vertices: npt.NDArray[np.float64], faces: npt.NDArray[np.int64]) -> None: ...
 def mesh_edges(vertices: npt.NDArray[np.float64], faces: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]: ...

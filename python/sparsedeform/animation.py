@@ -123,6 +123,7 @@ class Animation:
 
     @property
     def n_frames(self) -> int:
+        """F, the number of frames."""
         return len(self.vertices)
 
 

@@ -78,14 +78,17 @@ class DetailCrossvalResult:
 
     @property
     def rms(self) -> np.ndarray:
+        """(H,) Table 2 error of each held-out frame in ``mode``."""
         return self.modes[self.mode]["rms"]
 
     @property
     def mean_rms(self) -> float:
+        """Mean Table 2 error in ``mode``."""
         return float(np.mean(self.rms))
 
     @property
     def mean_normal_angle(self) -> float:
+        """Mean angle (degrees) between predicted and true vertex normals in ``mode``."""
         return float(np.mean(self.modes[self.mode]["normal_angle"]))
 
     def report(self) -> dict:

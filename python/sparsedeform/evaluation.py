@@ -36,6 +36,7 @@ class CrossvalResult:
 
     @property
     def mean_rms(self) -> float:
+        """Mean Table 2 error over the held-out frames."""
         return float(np.mean(self.rms))
 
     def report(self) -> dict:

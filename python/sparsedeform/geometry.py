@@ -74,10 +74,12 @@ class Mesh:
 
     @property
     def n_vertices(self) -> int:
+        """V, the vertex count."""
         return len(self.vertices)
 
     @property
     def n_faces(self) -> int:
+        """T, the triangle count."""
         return len(self.faces)
 
     def edges(self) -> np.ndarray:
@@ -102,6 +104,7 @@ class Mesh:
         return self.vertices.min(axis=0), self.vertices.max(axis=0)
 
     def largest_side(self) -> float:
+        """The largest side of the bounding box (the unit of the Table 2 error)."""
         lo, hi = self.bounding_box()
         return float(np.max(hi - lo))
 
@@ -143,6 +146,7 @@ class RigidTransform:
         return self.scale * p @ self.rotation.T + self.translation
 
     def inverse(self) -> "RigidTransform":
+        """The ``source_from_target`` transform."""
         r = self.rotation.T
         return RigidTransform(r, -(r @ self.translation) / self.scale, 1.0 / self.scale)
 
@@ -199,6 +203,7 @@ class Geodesic:
 
     @property
     def n_vertices(self) -> int:
+        """V, the vertex count of the mesh."""
         return self._g.n_vertices
 
     def distance(self, sources, method: str = "edges") -> np.ndarray:

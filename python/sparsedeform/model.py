@@ -209,10 +209,12 @@ class Model:
 
     # ------------------------------------------------------------------ files
     def to_bytes(self) -> bytes:
+        """The model in its file format (what :meth:`save` writes)."""
         return self._m.to_bytes()
 
     @classmethod
     def from_bytes(cls, data: bytes) -> "Model":
+        """A model from :meth:`to_bytes` output; FormatError for anything else."""
         return cls(_core.Model.from_bytes(bytes(data)))
 
     def save(self, path) -> None:
@@ -239,6 +241,7 @@ class Model:
     # ------------------------------------------------------------------ properties
     @property
     def method(self) -> str:
+        """The training method, one of :data:`METHODS`."""
         return self._m.method
 
     @property
@@ -248,14 +251,17 @@ class Model:
 
     @property
     def n_examples(self) -> int:
+        """Example poses the model was trained on."""
         return self._m.n_examples
 
     @property
     def beta(self) -> float:
+        """The Poisson solve's control weight (normalised; see :meth:`with_beta`)."""
         return self._m.beta
 
     @property
     def options(self) -> dict:
+        """The training options, as a dict."""
         return dict(self._m.options)
 
     @property
@@ -265,6 +271,7 @@ class Model:
 
     @property
     def faces(self) -> np.ndarray:
+        """(T, 3) triangles of the rest mesh and of every synthesised pose."""
         return self._m.faces
 
     @property

@@ -114,14 +114,17 @@ class Skeleton:
     # ------------------------------------------------------------------ properties
     @property
     def n_controls(self) -> int:
+        """K, the model's control points (every joint is one)."""
         return self._s.n_controls
 
     @property
     def joints(self) -> list[dict]:
+        """The joints as in the file: ``name``, ``control``, ``parent``, ``type``."""
         return [dict(j) for j in self._joints]
 
     @property
     def labels(self) -> Optional[list[str]]:
+        """The K control labels of the file, or None."""
         return None if self._labels is None else list(self._labels)
 
     @property
@@ -149,6 +152,8 @@ class Skeleton:
                  tolerance: float = 1e-6) -> IkResult:
         """All K control positions whose end effectors best reach ``targets``.
 
+        Unreachable targets give the nearest reachable pose; never NaN.
+
         Parameters
         ----------
         targets : (E, 3) or (F, E, 3)
@@ -160,8 +165,6 @@ class Skeleton:
             Fractions of :attr:`scale`: DLS damping (> 0) and the stopping distance.
         max_iterations : int
             Per frame.
-
-        Unreachable targets give the nearest reachable pose; never NaN.
         """
         t = np.asarray(targets, dtype=np.float64)
         e = len(self.end_effectors)
