@@ -6,7 +6,7 @@
 //! are non-negative (border weights clamped), so the heat operator is an M-matrix: on the
 //! extrinsic triangulation the negative weights of sliver triangles made the heat flow
 //! oscillate, and on the shared horse, face and samba meshes 7–98% of the vertices came out
-//! nearer than their straight-line distance from the source; now 0.5–11% (README). Where no
+//! nearer than their straight-line distance from the source; now 0.5–11% (docs/method-notes.md). Where no
 //! heat arrives (underflow, another component) the distance continues along the edges.
 //! The model's control sets and farthest-point sampling use edge-path distances
 //! ([`crate::local_controls::edge_path_distances`]), which never break down.
