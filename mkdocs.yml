@@ -17,6 +17,7 @@ validation:
   not_found: warn
 hooks:
   - docs/hooks/cli_reference.py
+  - docs/hooks/table_pipes.py
 markdown_extensions:
   - tables
   - toc:

@@ -2,9 +2,10 @@
 
     python examples/drive_from_c3d.py [TAKE.c3d MODEL MAPPING.json] [--work DIR]
 
-Without arguments it makes its own capture first: the small demo hand's test track, as a
-marker set in millimetres, moved rigidly away from the model's frame, with noise and some
-markers dropped, written with the project's C3D writer. It then does what a user with a real
+Without arguments it makes its own capture first: the small demo hand's test track at 120 Hz
+as a marker set in millimetres, with three markers on the back of the hand for the rigid
+alignment, moved away from the model's frame, with noise and 5% of the control markers
+dropped, written with the project's C3D writer. It then does what a user with a real
 take does: read the C3D (mm -> model units), resample it to 30 Hz, map the marker labels to
 the model's controls, and synthesise in capture mode (rigid alignment, missing markers
 filled, zero-phase filter, lower beta).
@@ -26,22 +27,30 @@ def make_capture(hand: Path, work: Path):
     model.save(work / "hand.model")
     track = sd.tracks.load(hand / "track.npz")  # 30 Hz, in the model's frame
     capture = sd.tracks.resample(track, 120.0)  # a capture runs faster than the animation
-    rng = np.random.default_rng(0)
-    # The capture room's frame: a rotation about z and an offset (the mapping's alignment
-    # markers let capture mode undo it).
+    # Three alignment markers "on the back of the hand", as in the paper: the three mesh
+    # vertices, spread apart, that move least over the take.
+    motion = model.synthesize(capture.positions)
+    size = np.ptp(model.rest, axis=0).max()
+    back = []
+    for v in np.argsort(motion.std(axis=0).sum(axis=1)):
+        if all(np.linalg.norm(model.rest[v] - model.rest[b]) > 0.2 * size for b in back):
+            back.append(int(v))
+        if len(back) == 3:
+            break
+    markers = np.concatenate([capture.positions, motion[:, back]], axis=1)
+    labels = [f"M_{label}" for label in examples.labels] + ["BACK1", "BACK2", "BACK3"]
+    # The capture room's frame: a rotation about z and an offset (undone by the alignment).
     angle = 0.4
     room_from_model = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
-    markers = capture.positions @ room_from_model.T + np.array([0.3, -0.1, 0.05])
-    size = np.ptp(model.rest, axis=0).max()
-    markers = markers + rng.normal(scale=0.002 * size, size=markers.shape)
+    markers = markers @ room_from_model.T + np.array([0.3, -0.1, 0.05])
+    rng = np.random.default_rng(0)
+    markers = markers + rng.normal(scale=0.001 * size, size=markers.shape)  # 0.1% of the hand's size
     visible = np.ones(markers.shape[:2], dtype=bool)
-    visible[rng.random(visible.shape) < 0.05] = False  # 5% of the markers lost
-    labels = [f"M_{label}" for label in examples.labels]
+    visible[:, :20][rng.random((len(markers), 20)) < 0.05] = False  # 5% of the control markers lost
     take = sd.Track(markers * 1000.0, visible, capture.fps, labels=labels)  # metres -> mm
     sd.tracks.save(work / "take.c3d", take)
-    # Palm markers align the capture; every marker drives its control.
-    palm = [labels[i] for i, label in enumerate(examples.labels) if label in ("palm_center", "thumb_mcp", "index_mcp", "pinky_mcp")]
-    mapping = sd.tracks.MarkerMapping(controls=labels, alignment=palm)
+    mapping = sd.tracks.MarkerMapping(controls=labels[:20], alignment=labels[20:],
+                                      reference={label: model.rest[v].tolist() for label, v in zip(labels[20:], back)})
     sd.tracks.save_mapping(work / "markers.json", mapping)
     return work / "take.c3d", work / "hand.model", work / "markers.json", track
 

@@ -165,6 +165,23 @@ def test_commands_in_docs_exist(doc):
             pytest.fail(f"{doc.name}: `{line}` does not parse")
 
 
+def _viewer_options(text: str) -> set[str]:
+    """The ``--options`` given to ``sparsedeform-viewer`` in a Markdown text's code."""
+    found = set()
+    for piece in _code_pieces(text):
+        for tail in re.findall(r"sparsedeform-viewer\b(.*)", piece):
+            found.update(re.findall(r"(?<![\w-])--[a-z][\w-]*", tail))
+    return found
+
+
+def test_viewer_options_in_docs_exist():
+    source = (ROOT / "viewer" / "src" / "cli.rs").read_text()
+    used = set().union(*(_viewer_options(doc.read_text()) for doc in DOC_FILES))
+    assert "--screenshot" in used  # the docs do show viewer commands
+    unknown = sorted(o for o in used if f'"{o}"' not in source)
+    assert unknown == [], f"the docs give sparsedeform-viewer options it does not have: {unknown}"
+
+
 def test_command_check_catches_a_wrong_command():
     parser = _parser()
     text = "Run `sparsedeform frobnicate x` or\n```bash\nsparsedeform controls shuffle A\nsparsedeform train A -o m\n```\n"
@@ -199,6 +216,27 @@ def test_quickstart_script_does_what_the_readme_says():
     for _, block in blocks:
         for line in _code_lines(block):
             assert line in script, f"the README's quick start has `{line}`, examples/quickstart.py does not"
+
+
+def _anchor(heading: str) -> str:
+    """GitHub's (and mkdocs' toc) anchor of a Markdown heading."""
+    text = re.sub(r"[`*]", "", heading.strip().lower())
+    return re.sub(r"[^\w\- ]", "", text).replace(" ", "-")
+
+
+def test_readme_links_resolve():
+    text = (ROOT / "README.md").read_text()
+    links = re.findall(r"\]\(([^)\s]+)\)", text)
+    assert links
+    for link in links:
+        if "://" in link:
+            continue
+        path, _, anchor = link.partition("#")
+        target = ROOT / path
+        assert target.exists(), f"README links to {path}, which does not exist"
+        if anchor:
+            headings = re.findall(r"^#+ (.*)$", target.read_text(), re.MULTILINE)
+            assert anchor in {_anchor(h) for h in headings}, f"README links to {link}: no such heading"
 
 
 def test_readme_is_short():
