@@ -10,6 +10,8 @@ import sys
 
 import pytest
 
+import sparsedeform as sd
+
 HEAVY = ("trimesh", "scipy", "skimage", "tqdm", "c3d", "fast_simplification", "pxr", "matplotlib")
 
 PROBE = """
@@ -48,3 +50,13 @@ def test_probe_sees_a_heavy_import(tmp_path):
     obj = tmp_path / "tri.obj"
     obj.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
     assert "trimesh" in _loaded_after(f"import sparsedeform as sd\nsd.load_mesh({str(obj)!r})")
+
+
+def test_info_on_a_model_loads_no_heavy_dependency(examples, tmp_path):
+    path = tmp_path / "hand.model"
+    sd.Model.fit(examples).save(path)
+    code = f"""
+from sparsedeform.cli import main
+assert main(["info", {str(path)!r}]) == 0
+"""
+    assert _loaded_after(code) == []
