@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import os
 import re
 import shlex
 import subprocess
@@ -36,6 +37,16 @@ EXAMPLE_OUTPUTS = {
 EXAMPLE_ARGS = {"compare_methods.py": ["--methods", "geometry-stretch,ridge"]}
 
 
+def _built_viewer():
+    """The viewer binary `cargo test --release --workspace` built (CI builds it before pytest), or None."""
+    named = os.environ.get("SPARSEDEFORM_VIEWER")
+    if named:
+        return Path(named)
+    target = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target"))
+    binary = target / "release" / "sparsedeform-viewer"
+    return binary if binary.is_file() else None
+
+
 def _example_scripts() -> list[str]:
     return sorted(p.name for p in EXAMPLES.glob("*.py") if not p.name.startswith("_"))
 
@@ -55,10 +66,16 @@ def test_example_runs(script, work):
     # The quick start works in its own folder (work/quickstart), the others share work/out.
     base = work if script == "quickstart.py" else work / "out"
     target = base / "quickstart" if script == "quickstart.py" else base
+    env = dict(os.environ)
+    expected = list(EXAMPLE_OUTPUTS[script])
+    viewer = _built_viewer()
+    if script == "quickstart.py" and viewer is not None:  # then the README's screenshot line runs too
+        env["SPARSEDEFORM_VIEWER"] = str(viewer)
+        expected.append("quickstart/frame.png")
     out = subprocess.run([sys.executable, str(EXAMPLES / script), "--work", str(target)] + EXAMPLE_ARGS.get(script, []),
-                         cwd=work, capture_output=True, text=True, timeout=900)
+                         cwd=work, capture_output=True, text=True, timeout=900, env=env)
     assert out.returncode == 0, f"{script} failed:\n{out.stdout}\n{out.stderr}"
-    for name in EXAMPLE_OUTPUTS[script]:
+    for name in expected:
         assert (base / name).is_file(), f"{script} did not write {name}:\n{out.stdout}"
 
 
