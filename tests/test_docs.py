@@ -72,6 +72,8 @@ def test_example_runs(script, work):
     if script == "quickstart.py" and viewer is not None:  # then the README's screenshot line runs too
         env["SPARSEDEFORM_VIEWER"] = str(viewer)
         expected.append("quickstart/frame.png")
+    if script == "compare_methods.py" and importlib.util.find_spec("matplotlib") is not None:
+        expected.append("methods.png")  # the plot is optional: drawn only with matplotlib
     out = subprocess.run([sys.executable, str(EXAMPLES / script), "--work", str(target)] + EXAMPLE_ARGS.get(script, []),
                          cwd=work, capture_output=True, text=True, timeout=900, env=env)
     assert out.returncode == 0, f"{script} failed:\n{out.stdout}\n{out.stderr}"
