@@ -114,7 +114,7 @@ class Skeleton:
     # ------------------------------------------------------------------ properties
     @property
     def n_controls(self) -> int:
-        """K, the model's control points (every joint is one)."""
+        """K, the model's control points, on which the joints sit."""
         return self._s.n_controls
 
     @property
