@@ -202,6 +202,43 @@ class Model:
         return self._m.synthesize_detailed_timed(np.ascontiguousarray(controls, dtype=np.float64),
                                                  check_detail_mode(mode))
 
+    # ------------------------------------------------------------------ rig
+    def rig_frames(self, controls, details: Optional[str] = None) -> dict:
+        """The rig state of frames, from the core's synthesis (bone methods only).
+
+        ``controls`` (K, 3) or (F, K, 3). Returns a dict with ``rotations`` (F, B, 3, 3) and
+        ``translations`` (F, B, 3), every bone's ``pose_from_rest`` (a rest point ``x`` of
+        bone ``b`` goes to ``R_b x + t_b``), and with ``details`` (a detail mode name)
+        ``detail_weights`` (F, #examples): that mode's blend-shape weights (see
+        :meth:`blend_shape_rig`), else None. A single frame (K, 3) gives F = 1.
+        """
+        c = np.asarray(controls, dtype=np.float64)
+        if c.ndim == 2:
+            c = c[None]
+        if c.ndim != 3:
+            raise InputError(f"controls must have shape (K, 3) or (F, K, 3), got {c.shape}")
+        if details is not None:
+            self._require_details()
+            check_detail_mode(details)
+        r, t, w = self._m.rig_frames(np.ascontiguousarray(c), details)
+        return {"rotations": r, "translations": t, "detail_weights": w}
+
+    def blend_shape_rig(self, mode: str = DEFAULT_DETAIL_MODE, max_influences: Optional[int] = None) -> dict:
+        """The detailed mesh as an engine rig (blend shapes before skinning).
+
+        A dict: ``rest`` (V', 3) the subdivided rest with the mean detail, ``normals``
+        (V', 3), ``faces`` (T', 3), ``bones`` (V', M) int64 padded with -1 and ``weights``
+        (V', M): the subdivided skinning weights cut to ``max_influences`` (default the
+        model's) and renormalised, ``max_cut_weight`` (the largest weight share the cut
+        removed from one vertex), ``targets`` (#examples, V', 3): one blend-shape offset per
+        training example, weighted per frame by :meth:`rig_frames`' ``detail_weights``.
+        """
+        self._require_details()
+        check_detail_mode(mode)
+        if max_influences is not None and (isinstance(max_influences, bool) or not isinstance(max_influences, (int, np.integer)) or not 1 <= max_influences <= 8):
+            raise InputError(f"max_influences must be an integer in 1..8, got {max_influences!r}")
+        return self._m.blend_shape_rig(mode, None if max_influences is None else int(max_influences))
+
     def _require_details(self) -> None:
         if not self._m.has_details:
             raise InputError("this model has no detail layer; train it with details=... "

@@ -490,6 +490,75 @@ impl Model {
         Ok((points_out(py, &b), points_out(py, &d), dict))
     }
 
+    /// Rig frames of a batch: controls (F, K, 3) -> (rotations (F, B, 3, 3), translations
+    /// (F, B, 3), detail weights (F, #examples) or None), each bone's `pose_from_rest`; with
+    /// `mode` (a detail mode name) that mode's blend-shape weights. The GIL released throughout.
+    #[pyo3(signature = (controls, mode=None))]
+    fn rig_frames<'py>(
+        &self,
+        py: Python<'py>,
+        controls: PyReadonlyArray3<f64>,
+        mode: Option<&str>,
+    ) -> PyResult<(Bound<'py, numpy::PyArray4<f64>>, Bound<'py, PyArray3<f64>>, Option<Bound<'py, PyArray2<f64>>>)> {
+        let c = frames(&controls, "controls")?;
+        let mode = mode.map(DetailMode::parse).transpose().map_err(to_py)?;
+        let out = py.allow_threads(|| c.iter().map(|f| self.inner.rig_frame(f, mode)).collect::<Result<Vec<_>, Error>>()).map_err(to_py)?;
+        let (nf, nb) = (out.len(), self.inner.n_bones());
+        let mut r = numpy::ndarray::Array4::<f64>::zeros((nf, nb, 3, 3));
+        let mut t = numpy::ndarray::Array3::<f64>::zeros((nf, nb, 3));
+        for (f, frame) in out.iter().enumerate() {
+            for (b, x) in frame.pose_from_rest.iter().enumerate() {
+                for i in 0..3 {
+                    t[(f, b, i)] = x.translation[i];
+                    for j in 0..3 {
+                        r[(f, b, i, j)] = x.rotation[(i, j)];
+                    }
+                }
+            }
+        }
+        let w = match out.first().and_then(|f| f.detail.as_ref()) {
+            None => None,
+            Some(d0) => {
+                let n = d0.weights.len();
+                let flat: Vec<f64> = out.iter().flat_map(|f| f.detail.as_ref().expect("every frame has weights").weights.iter().copied()).collect();
+                Some(numpy::ndarray::Array2::from_shape_vec((nf, n), flat).expect("F×n").into_pyarray(py))
+            }
+        };
+        Ok((r.into_pyarray(py), t.into_pyarray(py), w))
+    }
+
+    /// The detailed mesh as an engine rig for detail `mode`: a dict of rest (V', 3), normals
+    /// (V', 3), faces (T', 3), bones (V', M) int64 with -1 padding, weights (V', M),
+    /// max_cut_weight and targets (#examples, V', 3); weights cut to `max_influences` (None:
+    /// the model's limit).
+    #[pyo3(signature = (mode, max_influences=None))]
+    fn blend_shape_rig<'py>(&self, py: Python<'py>, mode: &str, max_influences: Option<usize>) -> PyResult<Bound<'py, PyDict>> {
+        let mode = DetailMode::parse(mode).map_err(to_py)?;
+        let rig = py.allow_threads(|| self.inner.blend_shape_rig(mode, max_influences)).map_err(to_py)?;
+        let nv = rig.rest.len();
+        let m = rig.weights.influences.iter().map(|i| i.len()).max().unwrap_or(0).max(1);
+        let mut b = numpy::ndarray::Array2::<i64>::from_elem((nv, m), -1);
+        let mut v = numpy::ndarray::Array2::<f64>::zeros((nv, m));
+        for (i, inf) in rig.weights.influences.iter().enumerate() {
+            for (k, &(bone, wt)) in inf.iter().enumerate() {
+                b[(i, k)] = bone as i64;
+                v[(i, k)] = wt;
+            }
+        }
+        let flat: Vec<f64> = rig.targets.iter().flatten().flatten().copied().collect();
+        let targets = numpy::ndarray::Array3::from_shape_vec((rig.targets.len(), nv, 3), flat).expect("n×V'×3");
+        let d = PyDict::new(py);
+        d.set_item("mode", mode.name())?;
+        d.set_item("rest", points_out(py, &rig.rest))?;
+        d.set_item("normals", points_out(py, &rig.normals))?;
+        d.set_item("faces", triangles_out(py, &rig.faces))?;
+        d.set_item("bones", b.into_pyarray(py))?;
+        d.set_item("weights", v.into_pyarray(py))?;
+        d.set_item("max_cut_weight", rig.max_cut_weight)?;
+        d.set_item("targets", targets.into_pyarray(py))?;
+        Ok(d)
+    }
+
     #[getter]
     fn has_details(&self) -> bool {
         self.inner.has_details()

@@ -327,13 +327,29 @@ impl DetailLayer {
     /// The shared per-frame part of `mode`'s displacements: weights over the training
     /// examples (`n`) and the per-vertex gains (None: static, gain 1). `None` for no detail.
     fn frame_weights(&self, mode: DetailMode, control_x: &[f64], bone_x: Option<&[f64]>) -> Result<Option<FrameWeights<'_>>> {
+        Ok(self.blend_weights(mode, control_x, bone_x)?.map(|w| (w, self.mode_gains(mode))))
+    }
+
+    /// The per-vertex gains of `mode` (None: gain 1, the static and no-detail modes).
+    fn mode_gains(&self, mode: DetailMode) -> Option<&[f32]> {
+        match mode {
+            DetailMode::Predicted => Some(&self.gain[..]),
+            DetailMode::Cascaded => Some(&self.cascaded_gain[..]),
+            DetailMode::Static | DetailMode::None => None,
+        }
+    }
+
+    /// `mode`'s per-frame weights over the #F training examples, after the shrinkage (the
+    /// blend-shape weights of [`Self::blend_shape_basis`]); `None` for [`DetailMode::None`].
+    /// `control_x`: the control vector (3K); `bone_x`: the cascaded mode's bone features.
+    pub fn blend_weights(&self, mode: DetailMode, control_x: &[f64], bone_x: Option<&[f64]>) -> Result<Option<Vec<f64>>> {
         let n = self.n_examples;
         Ok(match mode {
             DetailMode::None => None,
             DetailMode::Static => {
                 let mut w = vec![0.0; n];
                 w[0] = 1.0;
-                Some((w, None))
+                Some(w)
             }
             DetailMode::Predicted => {
                 if control_x.len() != self.controls.input_dim() {
@@ -342,7 +358,7 @@ impl DetailLayer {
                 let mut w = vec![0.0; n];
                 self.controls.weights_into(control_x, &mut w);
                 w.iter_mut().for_each(|v| *v *= self.shrink.0);
-                Some((w, Some(&self.gain[..])))
+                Some(w)
             }
             DetailMode::Cascaded => {
                 let bones = self.bones.as_ref().ok_or_else(|| Error::InvalidInput("the cascaded detail mode needs a bone method (this model's large-scale layer has no bones)".into()))?;
@@ -353,7 +369,7 @@ impl DetailLayer {
                 let mut w = vec![0.0; n];
                 bones.weights_into(x, &mut w);
                 w.iter_mut().for_each(|v| *v *= self.shrink.1);
-                Some((w, Some(&self.cascaded_gain[..])))
+                Some(w)
             }
         })
     }
@@ -386,7 +402,22 @@ impl DetailLayer {
         if base.len() != self.subdivision.n_coarse() {
             return Err(Error::ShapeMismatch { what: "base vertex count", expected: self.subdivision.n_coarse(), got: base.len() });
         }
-        let weights = self.frame_weights(mode, control_x, bone_x)?;
+        let weights = self.blend_weights(mode, control_x, bone_x)?;
+        self.synthesize_weighted(base, mode, weights.as_deref())
+    }
+
+    /// Eq. (4) from `mode`'s per-frame weights ([`Self::blend_weights`], #F; None: no
+    /// displacement): subdivides `base` (#V), recomputes normals, displaces.
+    pub fn synthesize_weighted(&self, base: &[Vec3], mode: DetailMode, weights: Option<&[f64]>) -> Result<(Vec<Vec3>, DetailTimes)> {
+        if base.len() != self.subdivision.n_coarse() {
+            return Err(Error::ShapeMismatch { what: "base vertex count", expected: self.subdivision.n_coarse(), got: base.len() });
+        }
+        if let Some(w) = weights {
+            if w.len() != self.n_examples {
+                return Err(Error::ShapeMismatch { what: "detail blend weights", expected: self.n_examples, got: w.len() });
+            }
+        }
+        let weights = weights.map(|w| (w, self.mode_gains(mode)));
         let mut times = DetailTimes::default();
         let t0 = Instant::now();
         let mut fine = self.subdivision.apply(base);
@@ -517,6 +548,47 @@ impl DetailLayer {
         }
         let normals = VertexNormalsOperator::new(subdivision.fine_faces(), nf).map_err(|e| Error::Format(format!("model file: detail normals: {e}")))?;
         Ok(Self { subdivision, normals, n_examples: n, mean, step, gain, cascaded_gain, quantised, controls, bones, shrink, smoothing, stats, scratch: Default::default() })
+    }
+}
+
+/// The layer as blend shapes (see [`crate::blend_shape_rig`]).
+impl DetailLayer {
+    /// The Loop operator `fine_from_coarse` of the detailed mesh.
+    pub fn subdivision(&self) -> &LoopSubdivision {
+        &self.subdivision
+    }
+
+    /// Area-weighted vertex normals of a detailed mesh (#V_fine), as the synthesis takes them.
+    #[track_caller]
+    pub fn detailed_normals(&self, fine: &[Vec3]) -> Vec<Vec3> {
+        self.normals.compute(fine)
+    }
+
+    /// #F, the training examples (one blend-shape weight each).
+    pub fn n_examples(&self) -> usize {
+        self.n_examples
+    }
+
+    /// `mode`'s displacements as a constant plus a linear basis: `mean` (#V_fine) and
+    /// `targets` (#F × #V_fine, row-major) with `h_i = mean_i + Σ_f w_f targets_f,i` for the
+    /// weights `w` of [`Self::blend_weights`] (the same sum as the synthesis, regrouped:
+    /// `targets_f,i = gain_i · step_i · q_i,f`). [`DetailMode::None`]: zeros, no targets.
+    pub fn blend_shape_basis(&self, mode: DetailMode) -> (Vec<f64>, Vec<f64>) {
+        let nf = self.n_detailed();
+        let n = self.n_examples;
+        if mode == DetailMode::None {
+            return (vec![0.0; nf], Vec::new());
+        }
+        let gains = self.mode_gains(mode);
+        let mean = self.mean.iter().map(|&m| m as f64).collect();
+        let mut targets = vec![0.0; n * nf];
+        for i in 0..nf {
+            let scale = gains.map_or(1.0, |g| g[i] as f64) * self.step[i] as f64;
+            for f in 0..n {
+                targets[f * nf + i] = scale * self.quantised[i * n + f] as f64;
+            }
+        }
+        (mean, targets)
     }
 }
 

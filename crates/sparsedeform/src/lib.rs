@@ -11,6 +11,7 @@
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod abstract_bones;
+pub mod blend_shape_rig;
 pub mod closest_point;
 pub mod deformation_gradient;
 pub mod detail_layer;
@@ -36,6 +37,7 @@ pub mod rbf;
 pub mod regressor;
 pub mod registration;
 pub mod ridge;
+pub mod rig_frame;
 pub mod rigid_alignment;
 pub mod rms_error;
 pub mod scalar_kcca;

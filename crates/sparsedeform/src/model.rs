@@ -8,6 +8,7 @@
 //! The ablations of Fig. 6 and two plain baselines share the same interface.
 
 use crate::abstract_bones::{abstract_bones, AbstractBones, BoneOptions};
+use crate::blend_shape_rig::BlendShapeRig;
 use crate::detail_layer::{DetailLayer, DetailMesh, DetailMode, DetailOptions, DetailSource, DetailTimes};
 use crate::taubin_smoothing::taubin_smoothing;
 use crate::edge_stretch::EdgeStretch;
@@ -18,6 +19,7 @@ use crate::poisson_translation::PoissonTranslation;
 use crate::quaternion::{blend, from_vec4, hemisphere_aligned, relative_rotation, to_vec4};
 use crate::rbf::{RbfOptions, RbfRegressor};
 use crate::ridge::{RidgeOptions, RidgeRegressor};
+use crate::rig_frame::{DetailWeights, RigFrame};
 use crate::rigid_alignment::RigidTransform;
 use crate::skinning_weights::{lbs, lbs_errors, refit_bone_transforms, skinning_weights, SkinningOptions, SkinningWeights};
 use crate::regressor::Regressor;
@@ -402,36 +404,109 @@ impl Model {
         self.synthesize_base(c, false).map(|(v, t, _)| (v, t))
     }
 
-    /// The large-scale synthesis; with `want_transforms`, also every bone's predicted
-    /// `pose_from_rest` transform (bone methods; the cascaded detail mode's input).
-    fn synthesize_base(&self, c: &[Vec3], want_transforms: bool) -> Result<(Vec<Vec3>, StageTimes, Option<Vec<RigidTransform>>)> {
+    /// Errors unless `c` is #K finite control positions.
+    fn check_controls(&self, c: &[Vec3]) -> Result<()> {
         if c.len() != self.controls.len() {
             return Err(Error::ShapeMismatch { what: "control point count", expected: self.controls.len(), got: c.len() });
         }
         if let Some(index) = c.iter().position(|q| q.iter().any(|x| !x.is_finite())) {
             return Err(Error::NonFinite { what: "control point", index });
         }
+        Ok(())
+    }
+
+    /// The rig state for control positions `c` (#K): every bone's `pose_from_rest`
+    /// transform (predicted rotations, Eq. 2–3, and the Poisson translations, §6.1.3) and,
+    /// with `detail` (not [`DetailMode::None`]), that mode's blend-shape weights. Errors for
+    /// the vertex baselines (no bones), or a detail mode the model cannot give.
+    pub fn rig_frame(&self, c: &[Vec3], detail: Option<DetailMode>) -> Result<RigFrame> {
+        self.check_controls(c)?;
+        self.rig_frame_timed(c, detail).map(|(f, _)| f)
+    }
+
+    /// [`Self::rig_frame`] (controls already checked) with the rotation and translation times.
+    fn rig_frame_timed(&self, c: &[Vec3], detail: Option<DetailMode>) -> Result<(RigFrame, StageTimes)> {
+        let rig = self.bone_rig()?;
+        let layer = match detail {
+            None | Some(DetailMode::None) => None,
+            Some(mode) => Some((mode, self.details.as_ref().ok_or_else(|| Error::InvalidInput("this model has no detail layer (train it with details)".into()))?)),
+        };
+        let mut times = StageTimes::default();
+        let t0 = Instant::now();
+        let (rotations, prior) = rig.predict(c, self.kp, self.method.pose_local());
+        let t1 = Instant::now();
+        let translations = match &rig.stretch {
+            Some(s) => rig.poisson.solve_stretched(&rotations, c, prior.as_deref(), s, &c.iter().flatten().copied().collect::<Vec<_>>())?,
+            None => rig.poisson.solve(&rotations, c, prior.as_deref(), None)?,
+        };
+        let t2 = Instant::now();
+        let pose_from_rest: Vec<RigidTransform> = rotations
+            .iter()
+            .zip(&translations)
+            .map(|(r, t)| RigidTransform { rotation: *r, translation: *t, scale: 1.0 })
+            .collect();
+        times.rotations = (t1 - t0).as_secs_f64();
+        times.translations = (t2 - t1).as_secs_f64();
+        let detail = match layer {
+            None => None,
+            Some((mode, layer)) => {
+                let x: Vec<f64> = c.iter().flatten().copied().collect();
+                let length = self.rest_length();
+                let bone_x: Option<Vec<f64>> =
+                    (mode == DetailMode::Cascaded).then(|| pose_from_rest.iter().flat_map(|t| bone_feature(&t.rotation, &t.translation, length)).collect());
+                layer.blend_weights(mode, &x, bone_x.as_deref())?.map(|weights| DetailWeights { mode, weights })
+            }
+        };
+        Ok((RigFrame { pose_from_rest, detail }, times))
+    }
+
+    /// The bone rig, or an error naming the method for the vertex baselines.
+    fn bone_rig(&self) -> Result<&BoneRig> {
+        match &self.predictor {
+            Predictor::Bones(rig) => Ok(rig),
+            Predictor::Vertex { .. } => Err(Error::InvalidInput(format!(
+                "the {} method has no bones, so it has no skinned rig (its frames are blends of the training meshes; export them baked as a point cache)",
+                self.method.name()
+            ))),
+        }
+    }
+
+    /// Eq. (1) for a frame: the rest pose (#V) skinned by `frame`'s bones.
+    pub fn skin(&self, frame: &RigFrame) -> Result<Vec<Vec3>> {
+        let rig = self.bone_rig()?;
+        if frame.pose_from_rest.len() != rig.weights.n_bones {
+            return Err(Error::ShapeMismatch { what: "rig frame bone count", expected: rig.weights.n_bones, got: frame.pose_from_rest.len() });
+        }
+        Ok(lbs(&self.rest, &rig.weights, &frame.pose_from_rest))
+    }
+
+    /// A frame applied with its detail: the base ([`Self::skin`], #V) and the detailed mesh
+    /// (#V_fine: subdivided, normals, displaced by the frame's weights, Eq. 4; no weights:
+    /// the subdivided base). Errors without a detail layer.
+    pub fn apply_rig_frame_detailed(&self, frame: &RigFrame) -> Result<(Vec<Vec3>, Vec<Vec3>)> {
+        let layer = self.details.as_ref().ok_or_else(|| Error::InvalidInput("this model has no detail layer (train it with details)".into()))?;
+        let base = self.skin(frame)?;
+        let (mode, weights) = match &frame.detail {
+            Some(d) => (d.mode, Some(d.weights.as_slice())),
+            None => (DetailMode::None, None),
+        };
+        let (detailed, _) = layer.synthesize_weighted(&base, mode, weights)?;
+        Ok((base, detailed))
+    }
+
+    /// The large-scale synthesis; with `want_transforms`, also every bone's predicted
+    /// `pose_from_rest` transform (bone methods; the cascaded detail mode's input).
+    /// Bone methods: [`Self::rig_frame`] skinned ([`Self::skin`]).
+    fn synthesize_base(&self, c: &[Vec3], want_transforms: bool) -> Result<(Vec<Vec3>, StageTimes, Option<Vec<RigidTransform>>)> {
+        self.check_controls(c)?;
         let mut times = StageTimes::default();
         match &self.predictor {
             Predictor::Bones(rig) => {
-                let t0 = Instant::now();
-                let (rotations, prior) = rig.predict(c, self.kp, self.method.pose_local());
-                let t1 = Instant::now();
-                let translations = match &rig.stretch {
-                    Some(s) => rig.poisson.solve_stretched(&rotations, c, prior.as_deref(), s, &c.iter().flatten().copied().collect::<Vec<_>>())?,
-                    None => rig.poisson.solve(&rotations, c, prior.as_deref(), None)?,
-                };
+                let (frame, mut times) = self.rig_frame_timed(c, None)?;
                 let t2 = Instant::now();
-                let transforms: Vec<RigidTransform> = rotations
-                    .iter()
-                    .zip(&translations)
-                    .map(|(r, t)| RigidTransform { rotation: *r, translation: *t, scale: 1.0 })
-                    .collect();
-                let v = lbs(&self.rest, &rig.weights, &transforms);
-                times.rotations = (t1 - t0).as_secs_f64();
-                times.translations = (t2 - t1).as_secs_f64();
+                let v = lbs(&self.rest, &rig.weights, &frame.pose_from_rest);
                 times.skinning = t2.elapsed().as_secs_f64();
-                Ok((v, times, want_transforms.then_some(transforms)))
+                Ok((v, times, want_transforms.then_some(frame.pose_from_rest)))
             }
             Predictor::Vertex { regressor, examples } => {
                 let t0 = Instant::now();
@@ -791,12 +866,32 @@ impl Model {
         if cascaded && !layer.has_cascaded() {
             return Err(Error::InvalidInput(format!("the cascaded detail mode needs a bone method; this model's method is {}", self.method.name())));
         }
-        let (base, times, transforms) = self.synthesize_base(c, cascaded)?;
+        if let Predictor::Bones(rig) = &self.predictor {
+            // The rig frame applied: skinning, then the detail by the frame's weights.
+            self.check_controls(c)?;
+            let (frame, mut times) = self.rig_frame_timed(c, Some(mode))?;
+            let t2 = Instant::now();
+            let base = lbs(&self.rest, &rig.weights, &frame.pose_from_rest);
+            times.skinning = t2.elapsed().as_secs_f64();
+            let (detailed, detail) = layer.synthesize_weighted(&base, mode, frame.detail.as_ref().map(|d| d.weights.as_slice()))?;
+            return Ok((base, detailed, DetailedStageTimes { base: times, detail }));
+        }
+        let (base, times, _) = self.synthesize_base(c, false)?;
         let x: Vec<f64> = c.iter().flatten().copied().collect();
-        let length = self.rest_length();
-        let bone_x: Option<Vec<f64>> = transforms.map(|ts| ts.iter().flat_map(|t| bone_feature(&t.rotation, &t.translation, length)).collect());
-        let (detailed, detail) = layer.synthesize(&base, mode, &x, bone_x.as_deref())?;
+        let (detailed, detail) = layer.synthesize(&base, mode, &x, None)?;
         Ok((base, detailed, DetailedStageTimes { base: times, detail }))
+    }
+
+    /// The detailed mesh as an engine rig for `mode` ([`BlendShapeRig`]): weights cut to
+    /// `max_influences` (None: the model's own limit). Errors for the vertex baselines and
+    /// models without details.
+    pub fn blend_shape_rig(&self, mode: DetailMode, max_influences: Option<usize>) -> Result<BlendShapeRig> {
+        let rig = self.bone_rig()?;
+        let layer = self.details.as_ref().ok_or_else(|| Error::InvalidInput("this model has no detail layer (train it with details)".into()))?;
+        if mode == DetailMode::Cascaded && !layer.has_cascaded() {
+            return Err(Error::InvalidInput("the cascaded detail mode needs a bone method".into()));
+        }
+        BlendShapeRig::new(&self.rest, &rig.weights, layer, mode, max_influences.unwrap_or(self.max_influences))
     }
 
     /// The rest pose's largest bounding-box side (1 for a degenerate rest).
@@ -1432,5 +1527,118 @@ mod tests {
         assert!(matches!(e, Error::ShapeMismatch { .. }), "{e}");
         let e = Model::fit_detailed(&ex, &f, &c, 0, &options(Method::Local), &source, &DetailOptions { levels: 3, ..Default::default() }).err().unwrap();
         assert!(e.to_string().contains("levels"), "{e}");
+    }
+
+    /// The synthesis as it was before rig frames (predict, Poisson solve, LBS, then the
+    /// detail layer's own `synthesize`), kept here as the reference of the rig-frame path.
+    fn synthesize_detailed_old(m: &Model, c: &[Vec3], mode: DetailMode) -> (Vec<Vec3>, Vec<Vec3>) {
+        let Predictor::Bones(rig) = &m.predictor else { unreachable!() };
+        let (rotations, prior) = rig.predict(c, m.kp, m.method.pose_local());
+        let translations = match &rig.stretch {
+            Some(s) => rig.poisson.solve_stretched(&rotations, c, prior.as_deref(), s, &c.iter().flatten().copied().collect::<Vec<_>>()).unwrap(),
+            None => rig.poisson.solve(&rotations, c, prior.as_deref(), None).unwrap(),
+        };
+        let ts: Vec<RigidTransform> = rotations.iter().zip(&translations).map(|(r, t)| RigidTransform { rotation: *r, translation: *t, scale: 1.0 }).collect();
+        let base = lbs(&m.rest, &rig.weights, &ts);
+        let x: Vec<f64> = c.iter().flatten().copied().collect();
+        let length = m.rest_length();
+        let bone_x: Vec<f64> = ts.iter().flat_map(|t| bone_feature(&t.rotation, &t.translation, length)).collect();
+        let (detailed, _) = m.details.as_ref().unwrap().synthesize(&base, mode, &x, Some(&bone_x)).unwrap();
+        (base, detailed)
+    }
+
+    fn wrinkled_model(method: Method, levels: usize) -> (Model, Vec<Vec<Vec3>>, Vec<usize>) {
+        let (ex, f, c) = training_set();
+        let wrinkled: Vec<Vec<Vec3>> = ex
+            .iter()
+            .enumerate()
+            .map(|(i, e)| e.iter().enumerate().map(|(v, q)| {
+                let a = 0.01 * (1.0 + i as f64) * if (v / 4) % 2 == 0 { 1.0 } else { -1.0 };
+                [q[0], q[1] * (1.0 + a), q[2] * (1.0 + a)]
+            }).collect())
+            .collect();
+        let source = DetailSource::Smooth(crate::taubin_smoothing::TaubinOptions::default());
+        let m = Model::fit_detailed(&wrinkled, &f, &c, 0, &options(method), &source, &DetailOptions { levels, ..Default::default() }).unwrap();
+        (m, wrinkled, c)
+    }
+
+    #[test]
+    fn synthesis_is_the_rig_frame_applied_bit_for_bit() {
+        for method in [Method::GeometryStretch, Method::Local, Method::Global] {
+            let (m, wrinkled, c) = wrinkled_model(method, 1);
+            // Training poses and a pose between them.
+            let mid: Vec<Vec3> = gather(&wrinkled[1], &c).iter().zip(gather(&wrinkled[2], &c)).map(|(a, b)| [0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1]), 0.5 * (a[2] + b[2])]).collect();
+            for q in [gather(&wrinkled[0], &c), gather(&wrinkled[3], &c), mid] {
+                for mode in DetailMode::ALL {
+                    let (b_old, d_old) = synthesize_detailed_old(&m, &q, mode);
+                    let (b, d) = m.synthesize_detailed(&q, mode).unwrap();
+                    assert!(b == b_old && d == d_old, "{} {}", method.name(), mode.name());
+                    let frame = m.rig_frame(&q, Some(mode)).unwrap();
+                    assert_eq!(frame.detail.is_some(), mode != DetailMode::None);
+                    assert_eq!(frame.pose_from_rest.len(), m.n_bones());
+                    let (b2, d2) = m.apply_rig_frame_detailed(&frame).unwrap();
+                    assert!(b2 == b_old && d2 == d_old, "{} {}", method.name(), mode.name());
+                    assert!(m.skin(&frame).unwrap() == b_old && m.synthesize(&q).unwrap() == b_old);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn rig_frame_bad_input_is_an_error() {
+        let (m, wrinkled, c) = wrinkled_model(Method::GeometryStretch, 0);
+        let q = gather(&wrinkled[2], &c);
+        assert!(matches!(m.rig_frame(&q[1..], None), Err(Error::ShapeMismatch { .. })));
+        let mut nan = q.clone();
+        nan[0][1] = f64::NAN;
+        assert!(matches!(m.rig_frame(&nan, None), Err(Error::NonFinite { index: 0, .. })));
+        let mut frame = m.rig_frame(&q, None).unwrap();
+        frame.pose_from_rest.pop();
+        assert!(matches!(m.skin(&frame), Err(Error::ShapeMismatch { .. })));
+        let (ex, f, c) = training_set();
+        let plain = Model::fit(&ex, &f, &c, 0, &options(Method::Local)).unwrap();
+        let e = plain.rig_frame(&gather(&ex[1], &c), Some(DetailMode::Predicted)).err().unwrap();
+        assert!(e.to_string().contains("no detail layer"), "{e}");
+        assert!(plain.rig_frame(&gather(&ex[1], &c), None).is_ok());
+        let ridge = Model::fit(&ex, &f, &c, 0, &options(Method::Ridge)).unwrap();
+        let e = ridge.rig_frame(&gather(&ex[1], &c), None).err().unwrap();
+        assert!(e.to_string().contains("ridge method has no bones"), "{e}");
+    }
+
+    #[test]
+    fn blend_shapes_regroup_the_displacements() {
+        let (m, wrinkled, c) = wrinkled_model(Method::GeometryStretch, 1);
+        let layer = m.details().unwrap();
+        let nf = layer.n_detailed();
+        for mode in DetailMode::ALL {
+            let q = gather(&wrinkled[3], &c);
+            let frame = m.rig_frame(&q, Some(mode)).unwrap();
+            let x: Vec<f64> = q.iter().flatten().copied().collect();
+            let length = m.rest_length();
+            let bone_x: Vec<f64> = frame.pose_from_rest.iter().flat_map(|t| bone_feature(&t.rotation, &t.translation, length)).collect();
+            let h = layer.displacements(mode, &x, Some(&bone_x)).unwrap();
+            let (mean, targets) = layer.blend_shape_basis(mode);
+            let w = frame.detail.as_ref().map_or(vec![], |d| d.weights.clone());
+            assert_eq!(targets.len(), w.len() * nf);
+            let scale = h.iter().fold(0.0f64, |a, v| a.max(v.abs())).max(1e-300);
+            for i in 0..nf {
+                let g = mean[i] + w.iter().enumerate().map(|(f, wf)| wf * targets[f * nf + i]).sum::<f64>();
+                assert!((g - h[i]).abs() <= 1e-12 * scale, "{} vertex {i}: {g} vs {}", mode.name(), h[i]);
+            }
+            // With identity bones the engine rig draws exactly the synthesis of those bones.
+            let rig = m.blend_shape_rig(mode, None).unwrap();
+            let still = RigFrame { pose_from_rest: vec![RigidTransform::identity(); m.n_bones()], detail: frame.detail.clone() };
+            let engine = rig.pose(&still).unwrap();
+            let (_, exact) = m.apply_rig_frame_detailed(&still).unwrap();
+            let d = engine.iter().zip(&exact).map(|(a, b)| (0..3).map(|k| (a[k] - b[k]).abs()).fold(0.0, f64::max)).fold(0.0, f64::max);
+            assert!(d < 1e-12, "{}: {d}", mode.name());
+            // The posed rig approximates the synthesis; both differ from the rest.
+            let (_, truth) = m.apply_rig_frame_detailed(&frame).unwrap();
+            let posed = rig.pose(&frame).unwrap();
+            let e = crate::rms_error::rms_error(&posed, &truth, &rig.rest).unwrap();
+            assert!(e < 0.02, "{}: engine rig vs synthesis {e}", mode.name());
+            let wrong = RigFrame { detail: None, ..frame.clone() };
+            assert_eq!(rig.pose(&wrong).is_err(), mode != DetailMode::None);
+        }
     }
 }
