@@ -35,7 +35,7 @@ from .geometry import rigid_align
 from .skeleton import Skeleton
 from .tracks import MarkerMapping
 
-__all__ = ["CaptureSettings", "Animation", "animate", "KEYFRAME_BETA", "CAPTURE_BETA"]
+__all__ = ["CaptureSettings", "Animation", "DrivenControls", "animate", "drive", "KEYFRAME_BETA", "CAPTURE_BETA"]
 
 #: The paper's control weights (Fig. 11): keyframes follow the controls closely, captured
 #: markers (noisy, misplaced, from another subject) more loosely.
@@ -126,6 +126,29 @@ class Animation:
         return len(self.vertices)
 
 
+@dataclasses.dataclass
+class DrivenControls:
+    """Steps 1-5 of :func:`animate`: the control positions a track drives, before synthesis.
+
+    Attributes
+    ----------
+    controls : (F, K, 3) float64
+    model : Model
+        The model to synthesise them with (capture: a copy with the capture ``β``).
+    fps : float
+    filled : (F, K) bool
+    unaligned_frames : (F'',) int
+    ik_max_error : (F,) float or None
+    """
+
+    controls: np.ndarray
+    model: object
+    fps: float
+    filled: np.ndarray
+    unaligned_frames: np.ndarray
+    ik_max_error: Optional[np.ndarray] = None
+
+
 def animate(model, track: Track, *, ik: Optional[Skeleton] = None,
             capture: Union[CaptureSettings, bool, None] = None, progress: Optional[Progress] = None,
             chunk: int = 16, source: str = "track", ik_damping: float = 0.02) -> Animation:
@@ -148,6 +171,22 @@ def animate(model, track: Track, *, ik: Optional[Skeleton] = None,
     ik_damping : float
         The DLS damping, a fraction of the skeleton's scale (see :meth:`Skeleton.solve_ik`).
     """
+    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+        raise InputError(f"chunk must be a positive integer, got {chunk!r}")
+    d = drive(model, track, ik=ik, capture=capture, source=source, ik_damping=ik_damping)
+    points, filled = d.controls, d.filled
+    vertices, vertices_high = _synthesize(d.model, points, progress, chunk)
+    return Animation(vertices=vertices, faces=np.asarray(model.faces), controls=points, fps=track.fps,
+                     filled_frames=np.flatnonzero(filled.any(axis=1)), filled=filled,
+                     unaligned_frames=d.unaligned_frames, ik_max_error=d.ik_max_error, vertices_high=vertices_high,
+                     faces_high=None if vertices_high is None else model.detailed_faces)
+
+
+def drive(model, track: Track, *, ik: Optional[Skeleton] = None,
+          capture: Union[CaptureSettings, bool, None] = None, source: str = "track",
+          ik_damping: float = 0.02) -> DrivenControls:
+    """Steps 1-5 of :func:`animate` (same arguments): the controls ``track`` drives and the
+    model (capture ``β``) to synthesise them with; the exporters use it for rig frames."""
     if capture is True:
         capture = CaptureSettings()
     elif capture is False:
@@ -156,8 +195,6 @@ def animate(model, track: Track, *, ik: Optional[Skeleton] = None,
         raise InputError(f"capture must be CaptureSettings, True or None, got {type(capture).__name__}")
     if not isinstance(track, Track):
         raise InputError(f"{source}: expected a Track, got {type(track).__name__}")
-    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
-        raise InputError(f"chunk must be a positive integer, got {chunk!r}")
     k = len(model.controls)
     rest_controls = np.asarray(model.rest)[np.asarray(model.controls)]
     if ik is not None and ik.n_controls != k:
@@ -229,11 +266,8 @@ def animate(model, track: Track, *, ik: Optional[Skeleton] = None,
 
     # 6. synthesis
     driver = model if capture is None or capture.beta is None or capture.beta == model.beta else model.with_beta(capture.beta)
-    vertices, vertices_high = _synthesize(driver, points, progress, chunk)
-    return Animation(vertices=vertices, faces=np.asarray(model.faces), controls=points, fps=track.fps,
-                     filled_frames=np.flatnonzero(filled.any(axis=1)), filled=filled,
-                     unaligned_frames=unaligned, ik_max_error=ik_error, vertices_high=vertices_high,
-                     faces_high=None if vertices_high is None else model.detailed_faces)
+    return DrivenControls(controls=points, model=driver, fps=track.fps, filled=filled,
+                          unaligned_frames=unaligned, ik_max_error=ik_error)
 
 
 def _driven_columns(k: int, ik: Optional[Skeleton]) -> np.ndarray:

@@ -111,6 +111,32 @@ def _parser() -> argparse.ArgumentParser:
                       help="multiply C3D coordinates by this (0.001: millimetres to metres; default: %(default)s)")
     anim.set_defaults(run=_animate)
 
+    ex = sub.add_parser("export", help="write the model as a skinned rig: glTF 2.0 (.glb/.gltf) or USD (UsdSkel)",
+                        description="Write a bone model as what engines and DCCs run: a skinned mesh (one joint per "
+                                    "abstract bone under one root), the detail layer as blend shapes (morph targets, "
+                                    "one per training example, applied before skinning) and, with a track, an "
+                                    "animation (joint rotations and translations, blend-shape weights per frame). "
+                                    "Without a track: the rest pose and the rig. Engines handle far fewer joints than "
+                                    "the default model's (up to 1,500): train with `train --bones N` (e.g. 100) for "
+                                    "engines; above 256 joints a glTF export warns. --bake writes the time-sampled "
+                                    "point cache (USD) instead of a rig.")
+    ex.add_argument("model", help="model file written by `train` (a bone method)")
+    ex.add_argument("track", nargs="?", help="track (.npz, .csv or .c3d) to animate; without it the rest pose only")
+    ex.add_argument("-o", "--output", required=True, help="OUT.glb, OUT.gltf (one file, buffer embedded), OUT.usd, .usda or .usdc")
+    ex.add_argument("--details", choices=["on", "off"],
+                    help="the detail layer as blend shapes (default: on when the model has one)")
+    ex.add_argument("--detail-mode", default="predicted", choices=["predicted", "static", "cascaded"],
+                    help="whose displacements the blend shapes are (default: %(default)s)")
+    ex.add_argument("--fps", type=float, help="frames per second of the animation (default: the track's)")
+    ex.add_argument("--mode", choices=["keyframe", "capture"], default="keyframe",
+                    help="how the track drives the model, as in `animate` (default: %(default)s)")
+    ex.add_argument("--ik", metavar="SKELETON", help="skeleton file: the track's end effectors drive the controls by IK")
+    ex.add_argument("--markers", metavar="MAPPING", help="marker mapping (JSON), capture mode")
+    ex.add_argument("--beta", type=float, help="capture mode: the Poisson control weight (default: 0.3)")
+    ex.add_argument("--bake", action="store_true",
+                    help="write the synthesised frames as a time-sampled USD point cache instead of a rig (needs a track)")
+    ex.set_defaults(run=_export)
+
     cv = sub.add_parser("crossval", help="leave-one-out or held-out-frame evaluation (Table 2 error)")
     cv.add_argument("examples", help="example set (.npz, mesh folder or mesh file)")
     _add_fit_options(cv, all_methods=True)
@@ -580,6 +606,53 @@ def _animate(args: argparse.Namespace) -> None:
     if result.ik_max_error is not None:
         print(f"IK: largest end-effector distance from its target {float(result.ik_max_error.max()):.3g} "
               f"({float(result.ik_max_error.max()) / ik.scale:.2e} of the skeleton's bounding box)")
+
+
+def _export(args: argparse.Namespace) -> None:
+    import warnings
+
+    from .animation import CAPTURE_BETA, CaptureSettings
+    from .export import RIG_EXTENSIONS
+    from .model import Model
+    from .tracks import load, load_mapping
+
+    out = Path(args.output)
+    if out.suffix.lower() not in RIG_EXTENSIONS:
+        raise InputError(f"{out}: unknown export format {out.suffix!r} (expected {', '.join(RIG_EXTENSIONS)})")
+    if not out.parent.is_dir():
+        raise InputError(f"cannot write {out}: folder {out.parent} does not exist")
+    if out.suffix.lower() in (".usd", ".usda", ".usdc"):
+        from .usd import _pxr
+
+        _pxr()  # fail before any work when usd-core is missing
+    if args.mode != "capture":
+        for option, value in (("--markers", args.markers), ("--beta", args.beta)):
+            if value is not None:
+                raise InputError(f"{option} applies to captured input: add --mode capture")
+    if args.track is None:
+        for option, value in (("--ik", args.ik), ("--fps", args.fps), ("--bake", args.bake or None)):
+            if value is not None:
+                raise InputError(f"{option} needs a track")
+    model = Model.load(args.model)
+    track = None if args.track is None else load(args.track)
+    capture = None
+    if args.mode == "capture":
+        capture = CaptureSettings(beta=CAPTURE_BETA if args.beta is None else args.beta,
+                                  mapping=None if args.markers is None else load_mapping(args.markers))
+    details = None if args.details is None else args.details == "on"
+    t0 = time.perf_counter()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        r = model.export(out, track, details=details, fps=args.fps, mode=args.mode, ik=args.ik, capture=capture,
+                         bake=args.bake, detail_mode=args.detail_mode)
+    for w in caught:
+        print(f"sparsedeform: warning: {w.message}", file=sys.stderr)
+    seconds = time.perf_counter() - t0
+    what = (f"point cache of {r.n_frames} frames" if r.format == "usd-bake" else
+            f"{r.n_joints} joints, {r.n_vertices} vertices, {r.max_influences} influences, "
+            f"{r.n_blend_shapes} blend shapes, " + (f"{r.n_frames} frames" if r.n_frames else "rest pose only"))
+    cut = f"; the cut to {r.max_influences} influences removed at most {100 * r.max_cut_weight:.1f}% of a vertex's weight" if r.n_blend_shapes else ""
+    print(f"{r.format}: {what}{cut}; {r.bytes / 1e6:.2f} MB written to {r.path} in {seconds:.2f} s")
 
 
 def _view(args: argparse.Namespace) -> None:

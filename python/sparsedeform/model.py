@@ -239,6 +239,13 @@ class Model:
             raise InputError(f"max_influences must be an integer in 1..8, got {max_influences!r}")
         return self._m.blend_shape_rig(mode, None if max_influences is None else int(max_influences))
 
+    def export(self, path, track=None, **options):
+        """Write the model as a skinned rig: glTF 2.0 (``.glb``/``.gltf``) or USD
+        (``.usd``/``.usda``/``.usdc``); see :func:`sparsedeform.export.export`."""
+        from .export import export
+
+        return export(self, path, track, **options)
+
     def _require_details(self) -> None:
         if not self._m.has_details:
             raise InputError("this model has no detail layer; train it with details=... "
