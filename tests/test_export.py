@@ -164,7 +164,17 @@ def test_gltf_with_details_and_rest_only(detailed, track, tmp_path):
     g, acc = _read_glb(tmp_path / "rest.glb")
     assert rest.n_frames == 0 and not g.animations and len(g.meshes[0].weights) == detailed.n_examples
     bones_only = detailed.export(tmp_path / "bones.glb", track, details=False)
-    assert bones_only.n_blend_shapes == 0 and bones_only.n_vertices == len(detailed.rest)
+    assert bones_only.n_blend_shapes == 0 and bones_only.n_vertices == len(detailed.rest) and bones_only.max_influences <= 4
+    # Detailed vertices get 8 influences by default (two sets), fewer on request.
+    assert r.max_influences == detailed.blend_shape_rig(max_influences=8)["bones"].shape[1] > 4
+    four = detailed.export(tmp_path / "four.glb", track, influences=4)
+    g, acc = _read_glb(tmp_path / "four.glb")
+    assert four.max_influences == 4 and getattr(g.meshes[0].primitives[0].attributes, "JOINTS_1", None) is None
+    with pytest.raises(sd.InputError, match="influences"):
+        detailed.export(tmp_path / "bad.glb", track, influences=0)
+    # More than 8 influences only to measure the cut: the uncut rig has every bone it touches.
+    uncut = detailed.blend_shape_rig(max_influences=64)
+    assert uncut["max_cut_weight"] == 0.0 and np.allclose(uncut["weights"].sum(axis=1), 1.0)
 
 
 @needs_usd
@@ -178,7 +188,7 @@ def test_usd_skinning_by_usd_core_reproduces_the_synthesis(bone_model, detailed,
         assert UsdSkel.BakeSkinning(UsdSkel.Root(stage.GetPrimAtPath("/Rig")), Gf.Interval(0, track.n_frames - 1))
         points = UsdGeom.Mesh(stage.GetPrimAtPath("/Rig/Mesh")).GetPointsAttr()
         frames = model.rig_frames(track.positions, details="predicted" if details else None)
-        rig = model.blend_shape_rig() if details else None
+        rig = model.blend_shape_rig(max_influences=8) if details else None
         for f in range(track.n_frames):
             got = np.asarray(points.Get(float(f)), dtype=np.float64)
             want = _engine(rig, frames, f) if details else model.synthesize(track.positions[f])
@@ -249,7 +259,7 @@ def test_blender_imports_the_glb_as_synthesised(bone_model, detailed, track, tmp
     glb = tmp_path / "detailed.glb"
     detailed.export(glb, track, fps=24)
     got, nv = _blender_frames(glb, tmp_path, 24, picks)
-    rig = detailed.blend_shape_rig()
+    rig = detailed.blend_shape_rig(max_influences=8)
     frames = detailed.rig_frames(track.positions, details="predicted")
     assert nv == len(rig["rest"])
     for i, f in enumerate(picks):

@@ -127,6 +127,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="the detail layer as blend shapes (default: on when the model has one)")
     ex.add_argument("--detail-mode", default="predicted", choices=["predicted", "static", "cascaded"],
                     help="whose displacements the blend shapes are (default: %(default)s)")
+    ex.add_argument("--influences", type=int, metavar="N",
+                    help="with details: skinning influences per detailed vertex, 1..16 (default: 8, or the model's "
+                         "limit if higher; the subdivided weights have up to ~20, and cutting them to 4 costs accuracy)")
     ex.add_argument("--fps", type=float, help="frames per second of the animation (default: the track's)")
     ex.add_argument("--mode", choices=["keyframe", "capture"], default="keyframe",
                     help="how the track drives the model, as in `animate` (default: %(default)s)")
@@ -644,7 +647,7 @@ def _export(args: argparse.Namespace) -> None:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         r = model.export(out, track, details=details, fps=args.fps, mode=args.mode, ik=args.ik, capture=capture,
-                         bake=args.bake, detail_mode=args.detail_mode)
+                         bake=args.bake, detail_mode=args.detail_mode, influences=args.influences)
     for w in caught:
         print(f"sparsedeform: warning: {w.message}", file=sys.stderr)
     seconds = time.perf_counter() - t0

@@ -8,7 +8,7 @@ comes from the core, :meth:`Model.rig_frames` and :meth:`Model.blend_shape_rig`)
 - **mesh**: without details the model's rest mesh and its skinning weights (exact: LBS in
   the reader reproduces ``synthesize`` to float precision); with details the Loop-subdivided
   rest with the mean detail, the weights carried through the subdivision and cut back to
-  the model's influence limit, and one blend shape (morph target) per training example:
+  8 influences (or the model's limit, if higher; ``influences``), and one blend shape (morph target) per training example:
   its detail offsets along the rest normals. Applied before skinning, as readers do, this
   approximates the synthesis, which displaces along the *posed* normals (measured in
   ``docs/guide/export.md``).
@@ -38,7 +38,7 @@ import numpy as np
 from .errors import FormatError, InputError
 from .formats import Track, atomic_write
 
-__all__ = ["export", "ExportResult", "RIG_EXTENSIONS", "GLTF_JOINT_WARNING", "bone_centroids",
+__all__ = ["export", "ExportResult", "RIG_EXTENSIONS", "GLTF_JOINT_WARNING", "DETAIL_INFLUENCES", "bone_centroids",
            "rotation_quaternions"]
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -48,6 +48,8 @@ RIG_EXTENSIONS = (".glb", ".gltf", ".usd", ".usda", ".usdc")
 #: Above this many joints, :func:`export` warns for glTF: engines handle far fewer well
 #: (train with ``--bones N``).
 GLTF_JOINT_WARNING = 256
+#: Influences per detailed vertex by default: two glTF sets of four, what engines take.
+DETAIL_INFLUENCES = 8
 
 
 @dataclasses.dataclass
@@ -86,7 +88,7 @@ class ExportResult:
 
 def export(model, path: PathLike, track=None, *, details: Optional[bool] = None, fps: Optional[float] = None,
            mode: str = "keyframe", ik=None, capture=None, bake: bool = False,
-           detail_mode: str = "predicted", ik_damping: float = 0.02) -> ExportResult:
+           detail_mode: str = "predicted", influences: Optional[int] = None, ik_damping: float = 0.02) -> ExportResult:
     """Write ``model`` (and the frames ``track`` drives) as a skinned rig.
 
     Parameters
@@ -113,6 +115,12 @@ def export(model, path: PathLike, track=None, *, details: Optional[bool] = None,
     detail_mode : str
         The detail mode whose blend shapes are written (``predicted``, ``static``,
         ``cascaded``).
+    influences : int, optional
+        With details: influences per detailed vertex after the cut (default
+        :data:`DETAIL_INFLUENCES`, or the model's limit when higher). The subdivided weights
+        have up to ~20; on the demo hand a cut to 4 adds an error 2-60x the blend-shape
+        approximation itself, a cut to 8 little (``docs/guide/export.md``). Without details
+        the model's own weights are written as they are.
 
     Returns
     -------
@@ -143,6 +151,9 @@ def export(model, path: PathLike, track=None, *, details: Optional[bool] = None,
     if fps is not None and not (isinstance(fps, (int, float, np.floating, np.integer)) and not isinstance(fps, bool)
                                 and np.isfinite(fps) and fps > 0):
         raise InputError(f"fps must be a positive number, got {fps!r}")
+    if influences is not None and (isinstance(influences, bool) or not isinstance(influences, (int, np.integer))
+                                   or not 1 <= influences <= 16):
+        raise InputError(f"influences must be an integer in 1..16, got {influences!r}")
     if bake and ext not in (".usd", ".usda", ".usdc"):
         raise InputError(f"{target}: --bake writes a USD point cache; use a .usd, .usda or .usdc path")
     if bake and track is None:
@@ -177,7 +188,9 @@ def export(model, path: PathLike, track=None, *, details: Optional[bool] = None,
         save_usd(target, frames, faces, rate)
         return ExportResult(target, "usd-bake", len(frames), 0, frames.shape[1], 0, 0, 0.0, target.stat().st_size)
 
-    rig = _Rig.build(model, driver, controls, details, detail_mode)
+    if influences is None:
+        influences = max(DETAIL_INFLUENCES, int(model.options["max_influences"]))
+    rig = _Rig.build(model, driver, controls, details, detail_mode, int(influences))
     if ext in (".glb", ".gltf"):
         if rig.n_joints > GLTF_JOINT_WARNING:
             warnings.warn(f"exporting {rig.n_joints} joints to glTF: many engines handle far fewer well "
@@ -248,11 +261,11 @@ class _Rig:
         return 0 if self.rotations is None else len(self.rotations)
 
     @classmethod
-    def build(cls, model, driver, controls, details: bool, detail_mode: str) -> "_Rig":
+    def build(cls, model, driver, controls, details: bool, detail_mode: str, influences: int) -> "_Rig":
         nb = model.n_bones
         rest_controls = np.asarray(model.rest)[np.asarray(model.controls)]
         if details:
-            d = model.blend_shape_rig(detail_mode)
+            d = model.blend_shape_rig(detail_mode, influences)
             rest, normals, faces = d["rest"], d["normals"], d["faces"]
             bones, weights, targets, cut = d["bones"], d["weights"], d["targets"], float(d["max_cut_weight"])
             default = model.rig_frames(rest_controls, details=detail_mode)["detail_weights"][0]

@@ -9,7 +9,8 @@
   the rest, then skinning; :meth:`Model.blend_shape_rig`) against ``synthesize_detailed``:
   RMS vertex distance over the largest bounding-box side (Table 2 units) and the mean and
   95th-percentile vertex-normal angle (degrees); and the part of it the cut of the
-  subdivided weights to the model's influence limit adds (the same rig uncut).
+  subdivided weights to 8 influences adds (the same rig uncut), and the cut to the model's own
+  limit (4 by default) instead.
 * **Readers** (``--blender``; USD with usd-core installed): the ``.glb`` with details
   imported by Blender and the ``.usd`` skinned by ``UsdSkel.BakeSkinning``, at a few frames,
   against the engine-style rig and against the synthesis.
@@ -73,11 +74,15 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     truth = model.synthesize(c, details=True)
     side = float(np.ptp(truth.reshape(-1, 3), axis=0).max())
-    engine = engine_frames(model, c)
+    from .export import DETAIL_INFLUENCES
+
+    influences = max(DETAIL_INFLUENCES, int(model.options["max_influences"]))
+    engine = engine_frames(model, c, max_influences=influences)
+    model_limit = engine_frames(model, c, max_influences=int(model.options["max_influences"]))
     uncut = engine_frames(model, c, max_influences=64)
     faces = model.detailed_faces
     angles = np.array([normal_angles(e, t, faces) for e, t in zip(engine, truth)])
-    rig = model.blend_shape_rig()
+    rig = model.blend_shape_rig(max_influences=influences)
     report["approximation"] = {
         "rms_per_frame": [_rms(e, t, side) for e, t in zip(engine, truth)],
         "rms_mean": _rms(engine, truth, side),
@@ -87,6 +92,9 @@ def main(argv=None) -> int:
         "normal_angle_p95_deg": float(np.percentile(angles, 95)),
         "uncut_rms_mean": _rms(uncut, truth, side),
         "cut_vs_uncut_rms_mean": _rms(engine, uncut, side),
+        "model_limit": int(model.options["max_influences"]),
+        "model_limit_rms_mean": _rms(model_limit, truth, side),
+        "model_limit_max_distance": float(np.linalg.norm(model_limit - truth, axis=-1).max() / side),
         "max_influences": int(rig["bones"].shape[1]),
         "max_cut_weight": float(rig["max_cut_weight"]),
         "seconds": time.perf_counter() - t0,

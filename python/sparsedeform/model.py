@@ -229,14 +229,14 @@ class Model:
         A dict: ``rest`` (V', 3) the subdivided rest with the mean detail, ``normals``
         (V', 3), ``faces`` (T', 3), ``bones`` (V', M) int64 padded with -1 and ``weights``
         (V', M): the subdivided skinning weights cut to ``max_influences`` (default the
-        model's) and renormalised, ``max_cut_weight`` (the largest weight share the cut
+        model's; more than 8 only to measure the cut) and renormalised, ``max_cut_weight`` (the largest weight share the cut
         removed from one vertex), ``targets`` (#examples, V', 3): one blend-shape offset per
         training example, weighted per frame by :meth:`rig_frames`' ``detail_weights``.
         """
         self._require_details()
         check_detail_mode(mode)
-        if max_influences is not None and (isinstance(max_influences, bool) or not isinstance(max_influences, (int, np.integer)) or not 1 <= max_influences <= 8):
-            raise InputError(f"max_influences must be an integer in 1..8, got {max_influences!r}")
+        if max_influences is not None and (isinstance(max_influences, bool) or not isinstance(max_influences, (int, np.integer)) or max_influences < 1):
+            raise InputError(f"max_influences must be a positive integer, got {max_influences!r}")
         return self._m.blend_shape_rig(mode, None if max_influences is None else int(max_influences))
 
     def export(self, path, track=None, **options):

@@ -13,7 +13,7 @@
 use crate::detail_layer::{DetailLayer, DetailMode};
 use crate::loop_subdivision::LoopSubdivision;
 use crate::rig_frame::RigFrame;
-use crate::skinning_weights::{lbs, SkinningWeights, MAX_INFLUENCES, MIN_WEIGHT};
+use crate::skinning_weights::{lbs, SkinningWeights, MIN_WEIGHT};
 use crate::{Error, Result, Vec3};
 use rayon::prelude::*;
 
@@ -41,14 +41,15 @@ pub struct BlendShapeRig {
 
 impl BlendShapeRig {
     /// Builds the rig of `layer` in `mode` for the base rest pose `rest` (#V) skinned by
-    /// `weights`, cut to `max_influences` (1..=8) per detailed vertex.
+    /// `weights`, cut to `max_influences` (≥ 1; engines take 4 or 8) per detailed vertex.
     pub fn new(rest: &[Vec3], weights: &SkinningWeights, layer: &DetailLayer, mode: DetailMode, max_influences: usize) -> Result<Self> {
         let sub = layer.subdivision();
         if rest.len() != sub.n_coarse() || weights.influences.len() != sub.n_coarse() {
             return Err(Error::ShapeMismatch { what: "rest vertices and weights of the detail layer's base", expected: sub.n_coarse(), got: rest.len().min(weights.influences.len()) });
         }
-        if !(1..=MAX_INFLUENCES).contains(&max_influences) {
-            return Err(Error::InvalidInput(format!("max_influences must be in 1..={MAX_INFLUENCES}, got {max_influences}")));
+        // Above the model's limit of 8 too: measuring what the cut costs needs the uncut rig.
+        if max_influences == 0 {
+            return Err(Error::InvalidInput("max_influences must be at least 1".into()));
         }
         let fine = sub.apply(rest);
         let normals = layer.detailed_normals(&fine);
