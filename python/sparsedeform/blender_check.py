@@ -38,14 +38,14 @@ def run_blender(glb, out, fps: float, frames: Sequence[int], png=None, timeout: 
     exe = blender_path()
     if exe is None:
         raise FileNotFoundError("blender is not on PATH")
-    args = [exe, "-b", "--factory-startup", "--python", str(Path(__file__).resolve()), "--",
+    args = [exe, "-b", "--factory-startup", "--python-exit-code", "1", "--python", str(Path(__file__).resolve()), "--",
             str(glb), str(out), repr(float(fps)), ",".join(str(int(f)) for f in frames)] + ([str(png)] if png else [])
     env = dict(os.environ)
     # Blender must use its own Python packages, not this environment's.
     env.pop("PYTHONPATH", None)
     env.pop("PYTHONHOME", None)
     r = subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=env)
-    if r.returncode != 0 or not Path(out).exists():
+    if r.returncode != 0 or not Path(out).exists() or (png and not Path(png).exists()):
         raise RuntimeError(f"blender failed ({r.returncode}):\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}")
 
 
@@ -132,7 +132,8 @@ def _render(scene, obj, png: str, frame) -> None:
         poly.use_smooth = True
     scene.render.engine = "CYCLES"
     scene.cycles.device = "CPU"
-    scene.cycles.samples = 16
+    scene.cycles.samples = 24
+    scene.cycles.use_denoising = False  # Debian's Blender is built without OpenImageDenoise
     scene.render.resolution_x, scene.render.resolution_y = 480, 360
     scene.render.resolution_percentage = 100
     scene.render.film_transparent = False
