@@ -152,6 +152,18 @@ def test_glb_layout_and_skinning_reproduce_the_synthesis(bone_model, track, tmp_
         assert np.abs(_gltf_pose(g, acc, f) - truth).max() < 1e-5 * _bbox(truth)
 
 
+def test_fps_resamples_the_track(bone_model, track, tmp_path):
+    r = bone_model.export(tmp_path / "slow.glb", track, fps=2 * track.fps)
+    assert r.n_frames == 2 * track.n_frames - 1
+    g, acc = _read_glb(tmp_path / "slow.glb")
+    times = acc(g.animations[0].samplers[0].input).ravel()
+    assert np.allclose(times, np.arange(r.n_frames) / (2 * track.fps), atol=1e-6)
+    # The key frames keep their poses: frame 2k at the doubled rate is frame k.
+    for k in range(track.n_frames):
+        truth = bone_model.synthesize(track.positions[k])
+        assert np.abs(_gltf_pose(g, acc, 2 * k) - truth).max() < 1e-5 * _bbox(truth)
+
+
 def test_gltf_with_details_and_rest_only(detailed, track, tmp_path):
     r = detailed.export(tmp_path / "hand.gltf", track)
     assert r.n_blend_shapes == detailed.n_examples and r.n_vertices == detailed.detail_info["detailed_vertices"]
@@ -248,8 +260,8 @@ def test_blender_imports_the_glb_as_synthesised(bone_model, detailed, track, tmp
     picks = [0, track.n_frames // 2, track.n_frames - 1]
     # Bones only: Blender's armature reproduces synthesize within 1e-4 of the bounding box.
     glb = tmp_path / "bones.glb"
-    bone_model.export(glb, track, fps=24)
-    got, nv = _blender_frames(glb, tmp_path, 24, picks)
+    bone_model.export(glb, track)
+    got, nv = _blender_frames(glb, tmp_path, track.fps, picks)
     assert nv == len(bone_model.rest)
     for i, f in enumerate(picks):
         truth = bone_model.synthesize(track.positions[f])
@@ -257,8 +269,8 @@ def test_blender_imports_the_glb_as_synthesised(bone_model, detailed, track, tmp
         assert err < 1e-4, f"frame {f}: {err}"
     # Details: armature + shape keys equal the engine-style rig, which approximates the synthesis.
     glb = tmp_path / "detailed.glb"
-    detailed.export(glb, track, fps=24)
-    got, nv = _blender_frames(glb, tmp_path, 24, picks)
+    detailed.export(glb, track)
+    got, nv = _blender_frames(glb, tmp_path, track.fps, picks)
     rig = detailed.blend_shape_rig(max_influences=8)
     frames = detailed.rig_frames(track.positions, details="predicted")
     assert nv == len(rig["rest"])

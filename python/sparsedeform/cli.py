@@ -130,7 +130,8 @@ def _parser() -> argparse.ArgumentParser:
     ex.add_argument("--influences", type=int, metavar="N",
                     help="with details: skinning influences per detailed vertex, 1..16 (default: 8, or the model's "
                          "limit if higher; the subdivided weights have up to ~20, and cutting them to 4 costs accuracy)")
-    ex.add_argument("--fps", type=float, help="frames per second of the animation (default: the track's)")
+    ex.add_argument("--fps", type=float,
+                    help="resample the track to this rate first (cubic, as in `animate`; default: the track's rate)")
     ex.add_argument("--mode", choices=["keyframe", "capture"], default="keyframe",
                     help="how the track drives the model, as in `animate` (default: %(default)s)")
     ex.add_argument("--ik", metavar="SKELETON", help="skeleton file: the track's end effectors drive the controls by IK")

@@ -102,7 +102,8 @@ def export(model, path: PathLike, track=None, *, details: Optional[bool] = None,
         Write the detail layer as blend shapes (default: when the model has one). True for a
         model without details is an error.
     fps : float, optional
-        Frames per second of the animation (default: the track's).
+        Resample the track to this rate first (cubic, as ``animate --fps``), so the motion
+        keeps its speed; default: the track's rate. Without a track: the file's time codes.
     mode : ``keyframe`` or ``capture``
         How the track is treated (capture: lower β, alignment, filling, filtering).
     ik : Skeleton or path, optional
@@ -172,6 +173,10 @@ def export(model, path: PathLike, track=None, *, details: Optional[bool] = None,
             track = load_track(track)
         if not isinstance(track, Track):
             raise InputError(f"{source}: expected a Track, got {type(track).__name__}")
+        if fps is not None and float(fps) != track.fps:
+            from .tracks import resample
+
+            track = resample(track, float(fps))
         if isinstance(ik, (str, os.PathLike)):
             ik = Skeleton.load(ik, model)
         if capture is None and mode == "capture":
