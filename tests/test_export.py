@@ -164,6 +164,18 @@ def test_fps_resamples_the_track(bone_model, track, tmp_path):
         assert np.abs(_gltf_pose(g, acc, 2 * k) - truth).max() < 1e-5 * _bbox(truth)
 
 
+def test_ik_and_capture_drive_the_export_as_animate(bone_model, hand_dir, tmp_path):
+    track = sd.load_track(hand_dir / "track.npz")
+    for options in ({"ik": hand_dir / "skeleton.json"}, {"mode": "capture"}):
+        out = tmp_path / "driven.glb"
+        r = bone_model.export(out, hand_dir / "track.npz", **options)
+        anim = bone_model.animate(track, ik=options.get("ik"), capture=options.get("mode") == "capture" or None)
+        g, acc = _read_glb(out)
+        assert r.n_frames == anim.n_frames
+        for f in (0, anim.n_frames - 1):
+            assert np.abs(_gltf_pose(g, acc, f) - anim.vertices[f]).max() < 1e-5 * _bbox(anim.vertices[f]), options
+
+
 def test_gltf_with_details_and_rest_only(detailed, track, tmp_path):
     r = detailed.export(tmp_path / "hand.gltf", track)
     assert r.n_blend_shapes == detailed.n_examples and r.n_vertices == detailed.detail_info["detailed_vertices"]
