@@ -57,6 +57,7 @@ nav:
       - Registering raw scans: guide/registration.md
       - The detail layer: guide/details.md
       - The viewer: guide/viewer.md
+      - Exporting rigs (glTF, USD): guide/export.md
   - Examples: examples.md
   - Python API: api.md
   - Command line: cli.md
