@@ -499,6 +499,13 @@ impl DetailLayer {
             1 => Some(ScalarKcca::read(r)?),
             _ => return Err(bad("a bad cascaded flag")),
         };
+        // Subdividing costs memory in proportion to the fine triangles, so check first that the
+        // file holds per-vertex arrays for about that many vertices (a triangle mesh has at
+        // most about twice as many triangles as vertices; ×4 leaves room for any genus).
+        let fine_triangles = faces.len().checked_mul(1 << (2 * levels)).ok_or_else(|| bad("an impossible size"))?;
+        if fine_triangles / 4 > mean.len() + 16 {
+            return Err(bad("per-vertex arrays of the wrong length"));
+        }
         let subdivision = LoopSubdivision::new(faces, n_vertices, levels).map_err(|e| Error::Format(format!("model file: detail subdivision: {e}")))?;
         let nf = subdivision.n_fine();
         if mean.len() != nf || step.len() != nf || gain.len() != nf || cascaded_gain.len() != nf || quantised.len() != nf * n {

@@ -3,7 +3,7 @@
 //! The core library of Huang et al., "Detail-Preserving Controllable Deformation from
 //! Sparse Examples" (IEEE TVCG): geometry, registration, and (in later modules) the rig,
 //! regression, Poisson solve and synthesis. Pure Rust: no UI, no Python, no file I/O
-//! beyond the model format. Index letters used throughout: `V` vertices, `T` triangles,
+//! (the model, track and skeleton formats are parsed from bytes). Index letters used throughout: `V` vertices, `T` triangles,
 //! `E` edges, `K` control points, `F` frames.
 //!
 //! Input checks are written `!(x > 0.0)` on purpose: the negated comparison is also true for
@@ -12,6 +12,7 @@
 
 pub mod abstract_bones;
 pub mod closest_point;
+pub mod connected_pieces;
 pub mod deformation_gradient;
 pub mod detail_layer;
 pub mod edge_stretch;
@@ -39,8 +40,10 @@ pub mod ridge;
 pub mod rigid_alignment;
 pub mod rms_error;
 pub mod scalar_kcca;
+pub mod skeleton_format;
 pub mod skinning_weights;
 pub mod template_fitting;
+pub mod track_format;
 pub mod taubin_smoothing;
 
 pub use error::{Error, Result};

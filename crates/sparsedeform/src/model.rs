@@ -281,6 +281,7 @@ impl Model {
             }
         }
         validate_controls(controls, nv)?;
+        crate::connected_pieces::require_controlled_pieces(faces, nv, controls)?;
         options.validate()?;
         // Put the reference first: it is the rest pose of every bone.
         let mut ordered: Vec<Vec<Vec3>> = Vec::with_capacity(examples.len());
@@ -399,7 +400,8 @@ impl Model {
 
     /// [`Self::synthesize`] with the time of each stage.
     pub fn synthesize_timed(&self, c: &[Vec3]) -> Result<(Vec<Vec3>, StageTimes)> {
-        self.synthesize_base(c, false).map(|(v, t, _)| (v, t))
+        let (v, t, _) = self.synthesize_base(c, false)?;
+        Ok((finite_synthesis(v, "vertex")?, t))
     }
 
     /// The large-scale synthesis; with `want_transforms`, also every bone's predicted
@@ -563,8 +565,10 @@ impl Model {
             let counts = r.usizes(b"WCNT")?;
             let wb = r.usizes(b"WBON")?;
             let wv = r.f64s(b"WVAL")?;
+            // Checked: crafted counts must not wrap around to the right total.
+            let total = counts.iter().try_fold(0usize, |s, &c| if c > nb { None } else { s.checked_add(c) });
             if counts.len() != nv
-                || counts.iter().sum::<usize>() != wb.len()
+                || total != Some(wb.len())
                 || wb.len() != wv.len()
                 || wb.iter().any(|&b| b >= nb)
                 || wv.iter().any(|w| !(w.is_finite() && *w >= 0.0))
@@ -796,7 +800,7 @@ impl Model {
         let length = self.rest_length();
         let bone_x: Option<Vec<f64>> = transforms.map(|ts| ts.iter().flat_map(|t| bone_feature(&t.rotation, &t.translation, length)).collect());
         let (detailed, detail) = layer.synthesize(&base, mode, &x, bone_x.as_deref())?;
-        Ok((base, detailed, DetailedStageTimes { base: times, detail }))
+        Ok((finite_synthesis(base, "vertex")?, finite_synthesis(detailed, "detailed vertex")?, DetailedStageTimes { base: times, detail }))
     }
 
     /// The rest pose's largest bounding-box side (1 for a degenerate rest).
@@ -1046,6 +1050,17 @@ fn nearest(rows: &[f64], dim: usize, x: &[f64], k: usize) -> Vec<usize> {
 
 fn squared_distance(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(p, q)| (p - q) * (p - q)).sum()
+}
+
+/// `v` unchanged when every coordinate is finite, else a numerical error naming the first
+/// vertex: no NaN leaves the library, whatever a (checksum-valid, crafted) model holds.
+fn finite_synthesis(v: Vec<Vec3>, what: &str) -> Result<Vec<Vec3>> {
+    match v.iter().position(|q| q.iter().any(|x| !x.is_finite())) {
+        None => Ok(v),
+        Some(i) => Err(Error::Numerical(format!(
+            "synthesis gave a non-finite {what} {i}: the model's values overflow for this pose (a damaged or hand-made model file?)"
+        ))),
+    }
 }
 
 fn triples(flat: Vec<f64>) -> Option<Vec<Vec3>> {

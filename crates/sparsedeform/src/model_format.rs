@@ -115,8 +115,14 @@ pub struct Reader<'a> {
 impl<'a> Reader<'a> {
     /// Checks the header (magic, version, length, checksum) and positions at the payload.
     pub fn new(bytes: &'a [u8]) -> Result<Self> {
-        if bytes.len() < HEADER_LEN || &bytes[..8] != MAGIC {
+        if bytes.is_empty() {
+            return Err(Error::Format("the model file is empty (0 bytes)".into()));
+        }
+        if !MAGIC.starts_with(&bytes[..bytes.len().min(8)]) {
             return Err(Error::Format("not a sparsedeform model file (bad magic bytes)".into()));
+        }
+        if bytes.len() < HEADER_LEN {
+            return Err(Error::Format(format!("the model file is truncated: {} bytes, shorter than its {HEADER_LEN}-byte header", bytes.len())));
         }
         let version = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes"));
         if version != FORMAT_VERSION {
@@ -124,10 +130,10 @@ impl<'a> Reader<'a> {
                 "model format version {version} is not supported (this build reads version {FORMAT_VERSION})"
             )));
         }
-        let len = u64::from_le_bytes(bytes[12..20].try_into().expect("8 bytes")) as usize;
+        let len = u64::from_le_bytes(bytes[12..20].try_into().expect("8 bytes"));
         let sum = u64::from_le_bytes(bytes[20..28].try_into().expect("8 bytes"));
         let payload = &bytes[HEADER_LEN..];
-        if payload.len() != len {
+        if payload.len() as u64 != len {
             return Err(Error::Format(format!(
                 "model file is truncated or padded: payload of {} bytes, header says {len}",
                 payload.len()
@@ -179,7 +185,8 @@ impl<'a> Reader<'a> {
     }
 
     pub fn usize(&mut self, tag: &[u8; 4]) -> Result<usize> {
-        Ok(self.u64(tag)? as usize)
+        let x = self.u64(tag)?;
+        usize::try_from(x).map_err(|_| Error::Format(format!("model file field '{}' holds an impossible count {x}", String::from_utf8_lossy(tag))))
     }
 
     pub fn f64(&mut self, tag: &[u8; 4]) -> Result<f64> {

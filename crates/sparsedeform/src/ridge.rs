@@ -101,7 +101,7 @@ impl RidgeRegressor {
         let dx = r.usize(b"RGdx")?;
         let dy = r.usize(b"RGdy")?;
         let m = Self { dx, dy, weights: r.f64s(b"RGwt")?, bias: r.f64s(b"RGbi")? };
-        if dx == 0 || dy == 0 || m.weights.len() != dx * dy || m.bias.len() != dy {
+        if dx == 0 || dy == 0 || dx.checked_mul(dy) != Some(m.weights.len()) || m.bias.len() != dy {
             return Err(Error::Format("model file: a ridge regressor has inconsistent shapes".into()));
         }
         if m.weights.iter().any(|x| !x.is_finite()) || m.bias.iter().any(|x| !x.is_finite()) {
