@@ -32,7 +32,7 @@ pub struct Document {
 
 /// Reads a model file written by `Model.save` (Python) or [`Model::to_bytes`].
 pub fn load_model(path: &Path) -> Result<Model, String> {
-    let bytes = std::fs::read(path).map_err(|e| format!("{}: cannot read the model ({e})", path.display()))?;
+    let bytes = crate::track::read_regular_file(path, "model file")?;
     Model::from_bytes(&bytes).map_err(|e| format!("{}: not a valid sparsedeform model: {e}", path.display()))
 }
 

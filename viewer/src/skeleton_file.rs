@@ -1,12 +1,15 @@
 //! `skeleton.json` as written by `python/sparsedeform/hand.py` (`_skeleton()`): ball joints
 //! over the control points and the end effectors (control indices) exposed in IK mode.
+//!
+//! Parsed and validated by the core (`sparsedeform::skeleton_format`), the definition the
+//! Python `Skeleton.load` uses too, so both accept exactly the same files.
 
 use std::path::Path;
 
-use serde::Deserialize;
+use sparsedeform::skeleton_format::SkeletonFile as CoreSkeletonFile;
 
 /// One joint: the control point it sits on and its parent joint (`None`: a root).
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct JointSpec {
     pub name: String,
     pub control: usize,
@@ -14,7 +17,7 @@ pub struct JointSpec {
 }
 
 /// The skeleton file: joints (parents by index) and the end-effector controls.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct SkeletonFile {
     pub joints: Vec<JointSpec>,
     pub end_effectors: Vec<usize>,
@@ -24,21 +27,11 @@ impl SkeletonFile {
     /// Reads and checks a skeleton against a model with `n_controls` control points.
     pub fn load(path: &Path, n_controls: usize) -> Result<SkeletonFile, String> {
         let source = path.display();
-        let text = std::fs::read_to_string(path).map_err(|e| format!("{source}: cannot read ({e})"))?;
-        let s: SkeletonFile = serde_json::from_str(&text).map_err(|e| format!("{source}: not a skeleton file ({e})"))?;
-        for (i, j) in s.joints.iter().enumerate() {
-            if j.control >= n_controls {
-                return Err(format!("{source}: joint {:?} is on control {}, but the model has {n_controls}", j.name, j.control));
-            }
-            // (cycles and the rest are the core's `ik::Skeleton::new` to check)
-            if j.parent.is_some_and(|p| p >= s.joints.len() || p == i) {
-                return Err(format!("{source}: joint {:?} has parent {:?}, not another joint of the {}", j.name, j.parent, s.joints.len()));
-            }
-        }
-        if let Some(&e) = s.end_effectors.iter().find(|&&e| e >= n_controls) {
-            return Err(format!("{source}: end effector {e} is out of range (the model has {n_controls} controls)"));
-        }
-        Ok(s)
+        let bytes = crate::track::read_regular_file(path, "skeleton file")?;
+        let s = CoreSkeletonFile::from_json(&bytes).map_err(|e| format!("{source}: {e}"))?;
+        s.check_controls(n_controls).map_err(|e| format!("{source}: {e}"))?;
+        let joints = s.joints.into_iter().map(|j| JointSpec { name: j.name, control: j.control, parent: j.parent }).collect();
+        Ok(SkeletonFile { joints, end_effectors: s.end_effectors })
     }
 
     /// Bone segments between control points (joint control → parent control), for drawing.
@@ -69,7 +62,9 @@ mod tests {
         std::fs::write(&path, good.replace(r#""parent": 1"#, r#""parent": 7"#)).unwrap();
         assert!(SkeletonFile::load(&path, 3).unwrap_err().contains("not another joint"));
         std::fs::write(&path, "{").unwrap();
-        assert!(SkeletonFile::load(&path, 3).unwrap_err().contains("not a skeleton file"));
+        assert!(SkeletonFile::load(&path, 3).unwrap_err().contains("not a JSON skeleton file"));
+        std::fs::write(&path, good.replace(r#""version": 1"#, r#""version": 2"#)).unwrap();
+        assert!(SkeletonFile::load(&path, 3).unwrap_err().contains("unknown skeleton version 2"));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -1,6 +1,11 @@
 //! Control-point tracks in the project's track format (`python/sparsedeform/formats.py`):
 //! `.npz` with `tracks` (F × K × 3), `visible` (F × K bool), `fps` and optional `labels`, or
 //! CSV `frame,point,x,y,z` after a `# fps=… points=… frames=…` line. Writes are atomic.
+//!
+//! Parsing the CSV and validating either form is the core's (`sparsedeform::track_format`),
+//! the definition Python uses too. The `.npz` reader reads only the four arrays it needs,
+//! each bounded: its declared size must be plausible for its compressed size and hold what
+//! its npy header claims before anything of the claimed size is allocated.
 
 use std::collections::BTreeMap;
 use std::fs;
@@ -8,7 +13,13 @@ use std::io::{Cursor, Read, Write};
 use std::path::{Path, PathBuf};
 
 use npyz::WriterBuilder;
+use sparsedeform::track_format::Track as CoreTrack;
 use sparsedeform::Vec3;
+
+/// An archive member may decompress to at most this many times its compressed size once
+/// it is over [`NPZ_SMALL`] bytes (as in `formats.py`): real data compress 1–10 times.
+const NPZ_MAX_RATIO: u64 = 200;
+const NPZ_SMALL: u64 = 64 << 20;
 
 /// A track: #F frames of #K control-point positions.
 #[derive(Debug, Clone, PartialEq)]
@@ -39,35 +50,35 @@ impl Track {
         self.positions.first().map_or(0, Vec::len)
     }
 
-    /// Checks shapes, fps and that every visible point is finite; `source` names the file.
+    /// Checks shapes, fps and that every visible point is finite (the core's
+    /// [`CoreTrack::validate`]); `source` names the file.
     pub fn validate(&self, source: &str) -> Result<(), String> {
-        if self.positions.is_empty() {
-            return Err(format!("{source}: the track has no frames"));
-        }
-        if !(self.fps.is_finite() && self.fps > 0.0) {
-            return Err(format!("{source}: fps must be a finite number > 0, got {}", self.fps));
-        }
         let k = self.n_points();
-        if k == 0 {
-            return Err(format!("{source}: the track has no points"));
-        }
-        if self.visible.len() != self.positions.len() {
-            return Err(format!("{source}: visible has {} frames, positions {}", self.visible.len(), self.positions.len()));
-        }
         for (f, (p, v)) in self.positions.iter().zip(&self.visible).enumerate() {
             if p.len() != k || v.len() != k {
                 return Err(format!("{source}: frame {f} has {} points, expected {k}", p.len()));
             }
-            if let Some(i) = (0..k).find(|&i| v[i] && !p[i].iter().all(|x| x.is_finite())) {
-                return Err(format!("{source}: frame {f} point {i} is visible but not finite"));
-            }
         }
-        if let Some(labels) = &self.labels {
-            if labels.len() != k {
-                return Err(format!("{source}: {} labels for {k} points", labels.len()));
-            }
+        if self.visible.len() != self.positions.len() {
+            return Err(format!("{source}: visible has {} frames, positions {}", self.visible.len(), self.positions.len()));
         }
-        Ok(())
+        let core = CoreTrack {
+            n_frames: self.n_frames(),
+            n_points: k,
+            positions: self.positions.concat(),
+            visible: self.visible.concat(),
+            fps: self.fps,
+            labels: self.labels.clone(),
+        };
+        core.validate().map_err(|e| format!("{source}: {e}"))
+    }
+
+    /// The viewer's frame-by-frame layout of a core track.
+    fn from_core(t: CoreTrack) -> Track {
+        let k = t.n_points;
+        let positions = t.positions.chunks_exact(k).map(<[Vec3]>::to_vec).collect();
+        let visible = t.visible.chunks_exact(k).map(<[bool]>::to_vec).collect();
+        Track { positions, visible, fps: t.fps, labels: t.labels }
     }
 
     /// Reads `.npz` or `.csv` by extension.
@@ -150,6 +161,17 @@ fn npy<T: npyz::AutoSerialize + Clone>(data: &[T], shape: &[u64]) -> std::io::Re
     Ok(out)
 }
 
+/// The bytes of the regular file `path` (a FIFO or a device is refused before it is opened:
+/// reading a FIFO would block the viewer until another process writes to it).
+pub fn read_regular_file(path: &Path, what: &str) -> Result<Vec<u8>, String> {
+    let source = path.display();
+    let meta = fs::metadata(path).map_err(|e| format!("{source}: cannot read the {what} ({e})"))?;
+    if !meta.is_file() {
+        return Err(format!("{source}: not a regular file, not a {what}"));
+    }
+    fs::read(path).map_err(|e| format!("{source}: cannot read the {what} ({e})"))
+}
+
 /// Writes `bytes` to a temporary file beside `path`, then renames it over `path`.
 pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), String> {
     let name = path.file_name().ok_or_else(|| format!("{}: not a file path", path.display()))?;
@@ -163,20 +185,31 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), String> {
     Ok(())
 }
 
-/// The arrays of an `.npz` (each as its npy bytes), by name without `.npy`.
-fn npz_members(path: &Path) -> Result<BTreeMap<String, Vec<u8>>, String> {
+/// The arrays `wanted` of an `.npz` (each as its npy bytes), by name without `.npy`; other
+/// members are never decompressed. Also the names of all members, for messages.
+fn npz_members(path: &Path, wanted: &[&str]) -> Result<(BTreeMap<String, Vec<u8>>, Vec<String>), String> {
     let source = path.display();
-    let file = fs::File::open(path).map_err(|e| format!("{source}: cannot open ({e})"))?;
+    let file = Cursor::new(read_regular_file(path, "track file")?);
     let mut zip = zip::ZipArchive::new(file).map_err(|e| format!("{source}: not an .npz archive ({e})"))?;
     let mut out = BTreeMap::new();
+    let mut names = Vec::new();
     for i in 0..zip.len() {
-        let mut member = zip.by_index(i).map_err(|e| format!("{source}: cannot read member {i} ({e})"))?;
+        let member = zip.by_index(i).map_err(|e| format!("{source}: cannot read member {i} ({e})"))?;
         let name = member.name().map_err(|e| format!("{source}: bad member name ({e})"))?.trim_end_matches(".npy").to_string();
+        names.push(name.clone());
+        if !wanted.contains(&name.as_str()) {
+            continue;
+        }
+        let (size, packed) = (member.size(), member.compressed_size());
+        if size > NPZ_SMALL && size > NPZ_MAX_RATIO * packed.max(1) {
+            return Err(format!("{source}: array {name:?} would decompress from {packed} to {size} bytes (over {NPZ_MAX_RATIO} times): refused as a likely zip bomb"));
+        }
+        // Never more than the declared size, whatever the stream holds.
         let mut bytes = Vec::new();
-        member.read_to_end(&mut bytes).map_err(|e| format!("{source}: cannot read array {name:?} ({e})"))?;
+        member.take(size).read_to_end(&mut bytes).map_err(|e| format!("{source}: cannot read array {name:?} ({e})"))?;
         out.insert(name, bytes);
     }
-    Ok(out)
+    Ok((out, names))
 }
 
 /// An npy array as f64 values and its shape (float64, float32 or integer data).
@@ -184,6 +217,16 @@ fn npy_f64(bytes: &[u8], what: &str) -> Result<(Vec<f64>, Vec<u64>), String> {
     let read = || npyz::NpyFile::new(bytes).map_err(|e| format!("{what}: not an npy array ({e})"));
     let shape = read()?.shape().to_vec();
     let descr = read()?.dtype().descr();
+    // The claimed shape must fit in the bytes present before npyz allocates for it.
+    let item = match descr.trim_matches('\'').get(1..).unwrap_or("") {
+        "f8" | "i8" => 8,
+        "f4" | "i4" => 4,
+        _ => 1,
+    };
+    let claim = shape.iter().try_fold(item, |n: u64, &d| n.checked_mul(d));
+    if claim.is_none_or(|c| c > bytes.len() as u64) {
+        return Err(format!("{what}: its header claims shape {shape:?}, more than the {} bytes it holds", bytes.len()));
+    }
     // e.g. `'<f8'` (a Python literal); the byte order is npyz's business
     let data = match descr.trim_matches('\'').get(1..).unwrap_or("") {
         "f8" => read()?.into_vec::<f64>().map_err(|e| e.to_string())?,
@@ -198,10 +241,8 @@ fn npy_f64(bytes: &[u8], what: &str) -> Result<(Vec<f64>, Vec<u64>), String> {
 
 fn read_npz(path: &Path) -> Result<Track, String> {
     let source = path.display().to_string();
-    let members = npz_members(path)?;
-    let get = |name: &str| {
-        members.get(name).ok_or_else(|| format!("{source}: missing array {name:?} (found {})", members.keys().cloned().collect::<Vec<_>>().join(", ")))
-    };
+    let (members, names) = npz_members(path, &["tracks", "visible", "fps", "labels"])?;
+    let get = |name: &str| members.get(name).ok_or_else(|| format!("{source}: missing array {name:?} (found {})", names.join(", ")));
     let (tracks, shape) = npy_f64(get("tracks")?, &format!("{source}: tracks"))?;
     let [f, k, 3] = shape[..] else {
         return Err(format!("{source}: tracks must be frames × points × 3, got shape {shape:?}"));
@@ -216,9 +257,13 @@ fn read_npz(path: &Path) -> Result<Track, String> {
         return Err(format!("{source}: fps must be a single number"));
     };
     let labels = match members.get("labels") {
-        Some(bytes) => Some(
-            npyz::NpyFile::new(&bytes[..]).and_then(|n| n.into_vec::<String>()).map_err(|e| format!("{source}: labels are not strings ({e})"))?,
-        ),
+        Some(bytes) => {
+            let n = npyz::NpyFile::new(&bytes[..]).map_err(|e| format!("{source}: labels are not strings ({e})"))?;
+            if n.shape().iter().try_fold(1u64, |a, &d| a.checked_mul(d)).is_none_or(|c| c > bytes.len() as u64) {
+                return Err(format!("{source}: labels: its header claims shape {:?}, more than the file holds", n.shape()));
+            }
+            Some(n.into_vec::<String>().map_err(|e| format!("{source}: labels are not strings ({e})"))?)
+        }
         None => None,
     };
     let positions = tracks.chunks_exact(3 * k.max(1)).map(|row| row.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect()).collect();
@@ -227,65 +272,9 @@ fn read_npz(path: &Path) -> Result<Track, String> {
 }
 
 fn read_csv(path: &Path) -> Result<Track, String> {
-    let source = path.display().to_string();
-    let text = fs::read_to_string(path).map_err(|e| format!("{source}: cannot read as UTF-8 text ({e})"))?;
-    let mut meta: BTreeMap<String, String> = BTreeMap::new();
-    let mut labels = None;
-    let mut columns: Option<Vec<String>> = None;
-    let mut rows = Vec::new();
-    for (n, line) in text.lines().enumerate() {
-        let t = line.trim();
-        if t.is_empty() {
-            continue;
-        }
-        if let Some(c) = t.strip_prefix('#') {
-            let c = c.trim();
-            if let Some(l) = c.strip_prefix("labels=") {
-                labels = Some(serde_json::from_str::<Vec<String>>(l).map_err(|e| format!("{source} line {}: labels are not a JSON list ({e})", n + 1))?);
-            } else if c.starts_with("fps=") {
-                for word in c.split_whitespace() {
-                    if let Some((key, value)) = word.split_once('=') {
-                        meta.insert(key.into(), value.into());
-                    }
-                }
-            }
-        } else if columns.is_none() {
-            columns = Some(t.split(',').map(|s| s.trim().to_string()).collect());
-        } else {
-            rows.push((n + 1, t));
-        }
-    }
-    let number = |key: &str| -> Result<f64, String> {
-        let v = meta.get(key).ok_or_else(|| format!("{source}: no '# fps=... points=... frames=...' comment line ({key} missing)"))?;
-        v.parse::<f64>().map_err(|_| format!("{source}: {key} {v:?} is not a number"))
-    };
-    let (fps, k, f) = (number("fps")?, number("points")? as usize, number("frames")? as usize);
-    if k == 0 || f == 0 {
-        return Err(format!("{source}: points and frames must be at least 1"));
-    }
-    let columns = columns.ok_or_else(|| format!("{source}: no header line 'frame,point,x,y,z'"))?;
-    let col = |name: &str| columns.iter().position(|c| c == name).ok_or_else(|| format!("{source}: the header lacks column {name}"));
-    let idx = [col("frame")?, col("point")?, col("x")?, col("y")?, col("z")?];
-    let mut positions = vec![vec![[f64::NAN; 3]; k]; f];
-    let mut visible = vec![vec![false; k]; f];
-    for (line, row) in rows {
-        let fields: Vec<&str> = row.split(',').map(str::trim).collect();
-        if fields.len() != columns.len() {
-            return Err(format!("{source} line {line}: expected {} fields like the header, got {}", columns.len(), fields.len()));
-        }
-        let int = |i: usize| fields[i].parse::<usize>().map_err(|_| format!("{source} line {line}: {:?} is not an index", fields[i]));
-        let float = |i: usize| fields[i].parse::<f64>().map_err(|_| format!("{source} line {line}: {:?} is not a number", fields[i]));
-        let (frame, point) = (int(idx[0])?, int(idx[1])?);
-        if frame >= f || point >= k {
-            return Err(format!("{source} line {line}: frame {frame} point {point} out of range ({f} frames, {k} points)"));
-        }
-        if visible[frame][point] {
-            return Err(format!("{source} line {line}: frame {frame} point {point} is given twice"));
-        }
-        positions[frame][point] = [float(idx[2])?, float(idx[3])?, float(idx[4])?];
-        visible[frame][point] = true;
-    }
-    Ok(Track { positions, visible, fps, labels })
+    let source = path.display();
+    let bytes = read_regular_file(path, "track file")?;
+    CoreTrack::from_csv(&bytes).map(Track::from_core).map_err(|e| format!("{source}: {e}"))
 }
 
 /// Keyframe edits over a base track (paper §8): each key stores, at one frame, the offset of

@@ -59,7 +59,7 @@ impl Track {
             )));
         }
         if !(self.fps.is_finite() && self.fps > 0.0) {
-            return Err(Error::InvalidInput(format!("fps must be a finite number > 0, got {}", self.fps)));
+            return Err(Error::InvalidInput(format!("fps must be a finite number > 0, got {:?}", self.fps)));
         }
         if let Some(i) = (0..n).find(|&i| self.visible[i] && !self.positions[i].iter().all(|x| x.is_finite())) {
             return Err(Error::InvalidInput(format!(
@@ -138,7 +138,8 @@ impl Track {
         let mut positions = vec![[f64::NAN; 3]; slots];
         let mut row_line = vec![0usize; slots];
         for (line, row) in rows {
-            let fields: Vec<&str> = row.split(',').map(str::trim).collect();
+            let fields = split_fields(line, row)?;
+            let fields: Vec<&str> = fields.iter().map(|f| f.as_str()).collect();
             if fields.len() != n_columns {
                 return Err(Error::Format(format!("line {line}: expected {n_columns} fields like the header, got {}", fields.len())));
             }
@@ -161,6 +162,44 @@ impl Track {
         let track = Track { n_frames: f, n_points: k, positions, visible: row_line.iter().map(|&l| l > 0).collect(), fps, labels };
         track.validate()?;
         Ok(track)
+    }
+}
+
+/// The comma-separated fields of one line, trimmed; a field may be quoted (`"a,b"`, with
+/// `""` for a quote inside), as Python's `csv` module writes it.
+fn split_fields(line: usize, text: &str) -> Result<Vec<String>> {
+    let mut fields = Vec::new();
+    let mut chars = text.chars().peekable();
+    loop {
+        let mut field = String::new();
+        while chars.peek().is_some_and(|c| *c == ' ' || *c == '\t') {
+            chars.next();
+        }
+        if chars.peek() == Some(&'"') {
+            chars.next();
+            loop {
+                match chars.next() {
+                    None => return Err(Error::Format(format!("line {line}: a quoted field is not closed"))),
+                    Some('"') if chars.peek() == Some(&'"') => {
+                        chars.next();
+                        field.push('"');
+                    }
+                    Some('"') => break,
+                    Some(c) => field.push(c),
+                }
+            }
+            while chars.peek().is_some_and(|c| *c != ',') {
+                field.push(chars.next().expect("peeked"));
+            }
+        } else {
+            while chars.peek().is_some_and(|c| *c != ',') {
+                field.push(chars.next().expect("peeked"));
+            }
+        }
+        fields.push(field.trim().to_string());
+        if chars.next().is_none() {
+            return Ok(fields);
+        }
     }
 }
 
@@ -192,7 +231,8 @@ fn comment<'a>(line: usize, c: &'a str, meta: &mut Vec<(&'a str, usize, &'a str)
 
 /// The positions of `frame,point,x,y,z` in the header and its column count.
 fn header_columns(line: usize, t: &str) -> Result<(usize, [usize; 5], usize)> {
-    let names: Vec<&str> = t.split(',').map(str::trim).collect();
+    let names = split_fields(line, t)?;
+    let names: Vec<&str> = names.iter().map(|f| f.as_str()).collect();
     for (i, n) in names.iter().enumerate() {
         if names[..i].contains(n) {
             return Err(Error::Format(format!("line {line}: column '{n}' appears twice")));
@@ -241,7 +281,7 @@ fn parse_labels(value: &str) -> std::result::Result<Vec<String>, String> {
 mod tests {
     use super::*;
 
-    const GOOD: &str = "# sparsedeform track\n# fps=24.0 points=2 frames=3\n# labels=[\"a\", \"bé\"]\nframe,point,x,y,z,extra\n0,0,1,2,3,q\n2,1,-1.5e-7,0,4,q\n";
+    const GOOD: &str = "# sparsedeform track\n# fps=24.0 points=2 frames=3\n# labels=[\"a\", \"bé\"]\nframe,point,x,y,z,extra\n0,0,1,2,3,q\n2,1,-1.5e-7,0,4,\"q, \"\"r\"\"\"\n";
 
     #[test]
     fn reads_rows_into_frames_and_leaves_the_rest_invisible() {
