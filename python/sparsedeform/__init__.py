@@ -8,7 +8,11 @@ this package holds the public API, the file formats, the CLI and the built-in de
 
 from __future__ import annotations
 
-from ._core import __version__
+from . import _startup
+
+_startup.defer_interrupts()  # delivered at the end of this file
+
+from ._core import __version__  # noqa: E402
 from .errors import FormatError, InputError, NumericalError, SparseDeformError
 from .formats import (
     ExampleSet,
@@ -67,3 +71,6 @@ def generate_hand(*args, **kwargs):
     from .hand import generate_hand as _generate
 
     return _generate(*args, **kwargs)
+
+
+_startup.deliver_interrupts()

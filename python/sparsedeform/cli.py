@@ -1,12 +1,17 @@
 """The ``sparsedeform`` command line.
 
 Every command validates its input and fails with a one-line message naming the problem and
-a non-zero exit code, never a traceback; outputs are written atomically.
+a non-zero exit code, never a traceback; outputs are written atomically, and an output that
+is one of the command's inputs is refused. An unexpected failure (a bug) prints one line
+asking for a report; ``--debug`` adds the traceback.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
+import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -18,37 +23,183 @@ from .errors import InputError, SparseDeformError
 
 EXIT_ERROR = 1
 EXIT_USAGE = 2
+EXIT_BUG = 3
+EXIT_INTERRUPTED = 130
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    """Entry point of the ``sparsedeform`` command; returns the exit code."""
+    """Entry point of the ``sparsedeform`` command; returns the exit code.
+
+    Expected failures (bad input, unreadable files, a full disk, running out of memory) print
+    one line ``sparsedeform: error: ...`` and return 1; bad arguments return 2; Ctrl-C returns
+    130; anything else is a bug: one line asking for a report (the traceback with ``--debug``)
+    and 3.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv  # accepted anywhere on the line
+    argv = [a for a in argv if a != "--debug"]
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print("sparsedeform: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as e:  # noqa: BLE001 - the one place that turns a bug into a report
+        if debug:
+            import traceback
+
+            traceback.print_exc()
+        where = "" if debug else "; rerun with --debug for the traceback"
+        print(f"sparsedeform: internal error: {type(e).__name__}: {_one_line(e)} (please report this, with the "
+              f"command line{where})", file=sys.stderr)
+        return EXIT_BUG
+
+
+def _main(argv: list[str]) -> int:
     parser = _parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # a usage error (one line, see _Parser.error), --help or --version
+        return e.code if isinstance(e.code, int) else EXIT_USAGE
     if not hasattr(args, "run"):
         parser.print_help(sys.stderr)
         return EXIT_USAGE
     try:
+        _refuse_clobber(args)
         args.run(args)
     except SparseDeformError as e:
-        print(f"sparsedeform: error: {e}", file=sys.stderr)
+        print(f"sparsedeform: error: {_one_line(e)}", file=sys.stderr)
         return EXIT_ERROR
     except OSError as e:
         print(f"sparsedeform: error: {e.strerror or e}: {e.filename or ''}".rstrip(": "), file=sys.stderr)
         return EXIT_ERROR
-    except KeyboardInterrupt:
-        print("sparsedeform: interrupted", file=sys.stderr)
-        return 130
+    except MemoryError:
+        print("sparsedeform: error: out of memory (the input asks for more memory than this machine has)",
+              file=sys.stderr)
+        return EXIT_ERROR
+    except RecursionError:
+        print("sparsedeform: error: the input is nested too deeply to read", file=sys.stderr)
+        return EXIT_ERROR
     return 0
 
 
+def _one_line(e: BaseException) -> str:
+    """The message of ``e`` on one line (long ones shortened)."""
+    text = " ".join(str(e).split()) or type(e).__name__
+    return text if len(text) <= 2000 else text[:2000] + " ..."
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``sparsedeform train: error: ... (see --help)``."""
+
+    def error(self, message: str):  # type: ignore[override]
+        print(f"{self.prog}: error: {_one_line(message)} (see {self.prog} --help)", file=sys.stderr)
+        raise SystemExit(EXIT_USAGE)
+
+
+# ----------------------------------------------------------------------------- argument types
+# Validated at the boundary: argparse reports a bad value as a usage error naming the option.
+
+
+def _integer(low: int, high: Optional[int] = None):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < low or (high is not None and value > high):
+            bound = f"at least {low}" if high is None else f"in {low}..{high}"
+            raise argparse.ArgumentTypeError(f"{value} is out of range (must be {bound})")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
+def _number(low: float, high: float = math.inf, *, low_open: bool = False):
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not math.isfinite(value) or value < low or (low_open and value == low) or value > high:
+            bound = f"{'>' if low_open else '>='} {low:g}" + ("" if high == math.inf else f" and <= {high:g}")
+            raise argparse.ArgumentTypeError(f"{text} is out of range (must be finite, {bound})")
+        return value
+
+    parse.__name__ = "number"
+    return parse
+
+
+def _stiffness(text: str) -> list[float]:
+    """A comma-separated schedule of finite positive numbers, non-increasing."""
+    try:
+        values = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected comma-separated numbers") from None
+    if not all(math.isfinite(v) and v > 0 for v in values):
+        raise argparse.ArgumentTypeError(f"{text!r}: every stiffness must be finite and > 0")
+    if any(b > a for a, b in zip(values, values[1:])):
+        raise argparse.ArgumentTypeError(f"{text!r}: the schedule must be non-increasing (e.g. 10,3,1)")
+    return values
+
+
+# Input and output arguments of each command (attribute names), for _refuse_clobber.
+_IO = {
+    "train": (("examples", "controls", "details"), ("output",)),
+    "synth": (("model", "track"), ("output",)),
+    "animate": (("model", "track", "ik", "markers"), ("output",)),
+    "crossval": (("examples", "controls", "details"), ("out", "json")),
+    "bench": (("examples", "controls", "details"), ("json",)),
+    "suggest": (("examples",), ("output",)),
+    "align": (("examples", "points"), ("output",)),
+    "register": (("template", "scans", "markers"), ("output", "json")),
+}
+
+
+def _refuse_clobber(args: argparse.Namespace) -> None:
+    """InputError when an output of the command resolves to one of its inputs.
+
+    Compares resolved paths and, for files that exist, the files themselves (hard links);
+    an OBJ/PLY frames output ``OUT.obj`` also covers its per-frame files ``OUT_0000.obj``.
+    """
+    inputs_names, output_names = _IO.get(getattr(args, "command_name", ""), ((), ()))
+    inputs: list[tuple[str, Path]] = []
+    for name in inputs_names:
+        value = getattr(args, name, None)
+        for v in value if isinstance(value, list) else [value]:
+            if isinstance(v, str) and v and os.path.exists(v):
+                inputs.append((name, Path(v)))
+    for name in output_names:
+        out = getattr(args, name, None)
+        if not isinstance(out, str) or not out:
+            continue
+        target = Path(out)
+        frames = re.compile(re.escape(target.stem) + r"_[0-9]{4,}" + re.escape(target.suffix) + "$")
+        for in_name, source in inputs:
+            if _same_file(source, target) or (
+                    source.resolve().parent == target.resolve().parent and frames.match(source.name)):
+                raise InputError(f"the output {out} would overwrite the input {source} ({in_name}); "
+                                 "write the output elsewhere")
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    if a.resolve() == b.resolve():
+        return True
+    try:
+        return b.exists() and os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="sparsedeform",
         description="Detail-preserving controllable deformation from sparse examples.",
     )
     from . import __version__
 
     p.add_argument("--version", action="version", version=f"sparsedeform {__version__}")
+    p.add_argument("--debug", action="store_true", help="print the traceback of an unexpected error")
     sub = p.add_subparsers(title="commands", metavar="COMMAND")
 
     demo = sub.add_parser("demo", help="run the main job on the built-in demo hand",
@@ -56,7 +207,7 @@ def _parser() -> argparse.ArgumentParser:
                                       "examples (DIR/hand.model), synthesise its novel test track (DIR/synth.npz) "
                                       "and score it against the ground truth (DIR/report.json).")
     demo.add_argument("--out", default="sparsedeform-demo", help="output folder (default: %(default)s)")
-    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--seed", type=_integer(0), default=0)
     demo.add_argument("--resolution", choices=["default", "small"], default="default")
     demo.set_defaults(run=_demo)
 
@@ -70,7 +221,7 @@ def _parser() -> argparse.ArgumentParser:
                        help="train on the examples as they are (already registered), without rigid alignment to frame 0")
     _add_detail_options(train)
     train.add_argument("-o", "--output", required=True, help="model file to write (e.g. hand.model)")
-    train.set_defaults(run=_train)
+    train.set_defaults(run=_train, command_name="train")
 
     synth = sub.add_parser("synth", help="synthesise the poses of a control-point track")
     synth.add_argument("model", help="model file written by `train`")
@@ -82,7 +233,7 @@ def _parser() -> argparse.ArgumentParser:
                             "(the detail layer is part of the model, so --details and --subdivisions are train options)")
     synth.add_argument("--no-details", action="store_true",
                        help="write the low-res base even when the model has details (the fast preview)")
-    synth.set_defaults(run=_synth)
+    synth.set_defaults(run=_synth, command_name="synth")
 
     anim = sub.add_parser("animate", help="drive a model by a keyframed, captured (C3D) or end-effector track",
                           description="Synthesise mesh frames from a track (.npz, .csv or .c3d): keyframes as they are, "
@@ -102,14 +253,14 @@ def _parser() -> argparse.ArgumentParser:
                            "(default: %(default)s)")
     anim.add_argument("--markers", metavar="MAPPING", help="marker mapping (JSON: labels to controls, alignment markers); capture mode")
     anim.add_argument("--format", choices=["npz", "obj", "ply", "usd"], help="output format (default: by the extension)")
-    anim.add_argument("--beta", type=float, help="capture mode: the Poisson control weight (default: 0.3)")
-    anim.add_argument("--filter-hz", type=float, default=8.0,
+    anim.add_argument("--beta", type=_number(0.0), help="capture mode: the Poisson control weight (default: 0.3)")
+    anim.add_argument("--filter-hz", type=_number(0.0), default=8.0,
                       help="capture mode: zero-phase low-pass cut-off in Hz, 0 for none (default: %(default)s)")
-    anim.add_argument("--fps", type=float,
+    anim.add_argument("--fps", type=_number(0.0, 10000.0, low_open=True),
                       help="resample the track to this rate first (cubic; e.g. a 120 Hz capture to 30; default: as it is)")
-    anim.add_argument("--c3d-scale", type=float, default=1.0,
+    anim.add_argument("--c3d-scale", type=_number(0.0, low_open=True), default=1.0,
                       help="multiply C3D coordinates by this (0.001: millimetres to metres; default: %(default)s)")
-    anim.set_defaults(run=_animate)
+    anim.set_defaults(run=_animate, command_name="animate")
 
     cv = sub.add_parser("crossval", help="leave-one-out or held-out-frame evaluation (Table 2 error)")
     cv.add_argument("examples", help="example set (.npz, mesh folder or mesh file)")
@@ -121,7 +272,7 @@ def _parser() -> argparse.ArgumentParser:
                     help="predictions: frames, vertices (in the input's own frame), faces")
     cv.add_argument("--json", required=True, metavar="REPORT.json", help="the report")
     _add_detail_options(cv, mode=True)
-    cv.set_defaults(run=_crossval)
+    cv.set_defaults(run=_crossval, command_name="crossval")
 
     bench = sub.add_parser("bench", help="time training and the synthesis stages on novel poses")
     bench.add_argument("examples", help="example set (.npz, mesh folder or mesh file)")
@@ -132,15 +283,15 @@ def _parser() -> argparse.ArgumentParser:
     _add_detail_options(bench, mode=True)
     bench.add_argument("--frames", type=int, default=50, help="novel poses to time (default: %(default)s)")
     bench.add_argument("--json", required=True, metavar="OUT.json", help="the benchmark report")
-    bench.set_defaults(run=_bench)
+    bench.set_defaults(run=_bench, command_name="bench")
 
     gen = sub.add_parser("generate", help="generate built-in data sets")
     gsub = gen.add_subparsers(title="data sets", metavar="DATASET")
     hand = gsub.add_parser("hand", help="the procedural demo hand (examples, details, skeleton, track, truth)")
     hand.add_argument("--out", required=True, help="output folder")
-    hand.add_argument("--seed", type=int, default=0)
+    hand.add_argument("--seed", type=_integer(0), default=0)
     hand.add_argument("--resolution", choices=["default", "small"], default="default")
-    hand.add_argument("--frames", type=int, default=120, help="test-track frames (default: %(default)s)")
+    hand.add_argument("--frames", type=_integer(2, 1_000_000), default=120, help="test-track frames (default: %(default)s)")
     hand.add_argument("--subdivisions", type=int, choices=[1, 2], default=1,
                       help="Loop levels of the high-res mesh (default: %(default)s)")
     hand.set_defaults(run=_generate_hand)
@@ -153,17 +304,17 @@ def _parser() -> argparse.ArgumentParser:
     csub = ctl.add_subparsers(title="actions", metavar="ACTION")
     sug = csub.add_parser("suggest", help="suggest control vertices by geodesic farthest-point sampling")
     sug.add_argument("examples", help="example set (.npz, mesh folder or mesh file)")
-    sug.add_argument("-n", type=int, default=16, help="number of control points (default: %(default)s)")
-    sug.add_argument("--frame", type=int, default=0, help="frame to sample on (default: %(default)s)")
+    sug.add_argument("-n", type=_integer(1), default=16, help="number of control points (default: %(default)s)")
+    sug.add_argument("--frame", type=_integer(0), default=0, help="frame to sample on (default: %(default)s)")
     sug.add_argument("-o", "--output", help="write the indices to this text file (default: print)")
-    sug.set_defaults(run=_controls_suggest)
+    sug.set_defaults(run=_controls_suggest, command_name="suggest")
 
     al = sub.add_parser("align", help="rigidly align every example to a reference frame")
     al.add_argument("examples")
-    al.add_argument("--reference", type=int, default=0, help="reference frame (default: %(default)s)")
+    al.add_argument("--reference", type=_integer(0), default=0, help="reference frame (default: %(default)s)")
     al.add_argument("--points", help="control-point file of corresponding vertices to align on (default: all)")
     al.add_argument("-o", "--output", required=True, help="aligned example set (.npz)")
-    al.set_defaults(run=_align)
+    al.set_defaults(run=_align, command_name="align")
 
     view = sub.add_parser("view", help="open a model (and a track) in the native viewer, sparsedeform-viewer")
     view.add_argument("model")
@@ -181,12 +332,12 @@ def _parser() -> argparse.ArgumentParser:
     rg.add_argument("--json", help="fitting errors report (default: OUTPUT with .json)")
     rg.add_argument("--details", metavar="DIR", help="also write the scans, moved into the template's frame, "
                                                      "as DIR/NAME.ply (the detail meshes)")
-    rg.add_argument("--retile", type=int, metavar="N", help="retile the template to about N vertices and smooth it")
+    rg.add_argument("--retile", type=_integer(4), metavar="N", help="retile the template to about N vertices and smooth it")
     rg.add_argument("--no-template", action="store_true", help="do not make the template pose the first example")
     rg.add_argument("--scale", action="store_true", help="estimate a uniform scale in the rigid alignment")
-    rg.add_argument("--stiffness", help="comma-separated stiffness schedule, non-increasing; a value repeated "
+    rg.add_argument("--stiffness", type=_stiffness, help="comma-separated stiffness schedule, non-increasing; a value repeated "
                                         "runs more iterations at it (default: the core's, 10,3,1,0.3,0.1,0.03)")
-    rg.set_defaults(run=_register)
+    rg.set_defaults(run=_register, command_name="register")
     return p
 
 
@@ -599,10 +750,7 @@ def _register(args: argparse.Namespace) -> None:
         raise InputError(f"--details {args.details}: folder {Path(args.details).parent} does not exist")
     fit = {}
     if args.stiffness:
-        try:
-            fit["stiffness"] = [float(x) for x in args.stiffness.split(",")]
-        except ValueError:
-            raise InputError(f"--stiffness {args.stiffness!r}: expected comma-separated numbers") from None
+        fit["stiffness"] = args.stiffness
     bar = _register_progress(len(args.scans) + (0 if args.no_template else 1))
     t0 = time.perf_counter()
     try:

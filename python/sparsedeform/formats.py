@@ -36,12 +36,12 @@ file and never replaces an existing one. No reader or writer ever unpickles or p
 from __future__ import annotations
 
 import contextlib
-import csv
 import dataclasses
 import json
 import numbers
 import os
 import re
+import stat
 import uuid
 import warnings
 import zipfile
@@ -68,6 +68,7 @@ __all__ = [
     "load_mesh",
     "save_mesh",
     "save_mesh_sequence",
+    "read_file_bytes",
 ]
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -78,6 +79,75 @@ _INT_TOKEN = re.compile(r"[+-]?[0-9]+")
 _BAD_LABEL = re.compile(r"[\s#]")
 # Errors numpy/zipfile raise on a damaged archive member (bad CRC, truncated stream, ...).
 _NPZ_READ_ERRORS = (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error)
+# An .npz member may decompress to at most this many times its compressed size, unless it
+# is small (_NPZ_SMALL bytes): real vertex, face and track data compress 1-10 times, and a
+# member of all-equal values (a visibility mask) is small; a zip bomb is neither.
+_NPZ_MAX_RATIO = 200
+_NPZ_SMALL = 64 << 20
+
+
+# --------------------------------------------------------------------------------------------
+# Reading safely
+
+
+def read_file_bytes(path: PathLike, what: str) -> bytes:
+    """The bytes of the regular file ``path``; FormatError naming ``what`` otherwise.
+
+    A FIFO, a device or a folder is refused before it is opened (reading a FIFO would block
+    until some other process writes to it).
+    """
+    p = Path(path)
+    try:
+        mode = os.stat(p).st_mode
+    except FileNotFoundError:
+        raise FormatError(f"{p}: no such {what}") from None
+    except OSError as exc:
+        raise FormatError(f"{p}: cannot read the {what} ({exc.strerror or exc})") from None
+    if not stat.S_ISREG(mode):
+        kind = "a folder" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else "not a regular file"
+        raise FormatError(f"{p}: is {kind}, not a {what}")
+    try:
+        return p.read_bytes()
+    except OSError as exc:
+        raise FormatError(f"{p}: cannot read the {what} ({exc.strerror or exc})") from None
+
+
+def _read_npz_member(archive: zipfile.ZipFile, info: zipfile.ZipInfo, path: Path, name: str) -> np.ndarray:
+    """One array of an .npz, its npy header checked against the member's sizes first.
+
+    The claimed shape × item size must be exactly the member's declared uncompressed size
+    (which zipfile never decompresses past), and that size must be plausible for the
+    compressed one, so no header and no zip bomb makes us allocate more than the file holds.
+    """
+    try:
+        with archive.open(info) as handle:
+            version = np.lib.format.read_magic(handle)
+            if version == (1, 0):
+                shape, _, dtype = np.lib.format.read_array_header_1_0(handle)
+            else:
+                shape, _, dtype = np.lib.format.read_array_header_2_0(handle)
+            header = handle.tell()
+    except _NPZ_READ_ERRORS as exc:
+        raise FormatError(f"{path}: array {name!r} is not a readable npy array ({exc})") from None
+    if dtype.hasobject:
+        raise FormatError(f"{path}: cannot read array {name!r}: it holds Python objects, and files are never "
+                          "unpickled (allow_pickle is off)")
+    claim = header + int(np.prod(shape, dtype=object)) * dtype.itemsize
+    if claim != info.file_size:
+        raise FormatError(
+            f"{path}: array {name!r} claims shape {shape} of {dtype} ({claim} bytes with its header), "
+            f"but the archive member holds {info.file_size} bytes"
+        )
+    if info.file_size > _NPZ_SMALL and info.file_size > _NPZ_MAX_RATIO * max(info.compress_size, 1):
+        raise FormatError(
+            f"{path}: array {name!r} would decompress from {info.compress_size} to {info.file_size} bytes "
+            f"(over {_NPZ_MAX_RATIO} times): refused as a likely zip bomb"
+        )
+    try:
+        with archive.open(info) as handle:
+            return np.lib.format.read_array(handle, allow_pickle=False)
+    except _NPZ_READ_ERRORS as exc:
+        raise FormatError(f"{path}: cannot read array {name!r} ({exc})") from None
 
 
 # --------------------------------------------------------------------------------------------
@@ -168,6 +238,18 @@ def _as_array(values: Any, where: str, what: str) -> np.ndarray:
         return np.asarray(values)
     except (ValueError, TypeError) as exc:
         raise InputError(f"{where}: {what} is not a rectangular array ({exc})") from exc
+
+
+def as_real(values: Any, what: str) -> np.ndarray:
+    """``values`` as float64, refusing complex (numpy would drop the imaginary part) and
+    non-numeric input with an InputError naming ``what``."""
+    try:
+        array = np.asarray(values)
+    except (ValueError, TypeError) as exc:
+        raise InputError(f"{what} is not a rectangular array ({exc})") from None
+    if array.dtype.kind not in "fiub":
+        raise InputError(f"{what} must be real numbers, got dtype {array.dtype}")
+    return array.astype(np.float64)
 
 
 def _as_coordinates(values: Any, where: str, what: str, shape: str) -> np.ndarray:
@@ -501,26 +583,35 @@ def _read_npz(path: Path, required: Sequence[str], optional: Sequence[str] = ())
     """The named arrays of an ``.npz``; absent optional ones are left out of the result."""
     if not path.is_file():
         raise FormatError(f"{path}: no such file")
+    if not path.is_file():
+        raise FormatError(f"{path}: is not a regular file")
     if not zipfile.is_zipfile(path):
         raise FormatError(f"{path}: not an .npz archive (not a zip file)")
     try:
-        archive = np.load(path, allow_pickle=False)
+        archive = zipfile.ZipFile(path)
     except _NPZ_READ_ERRORS as exc:
         raise FormatError(f"{path}: cannot open .npz archive ({exc})") from exc
     with archive:
-        missing = [name for name in required if name not in archive.files]
+        # Members by array name; members nobody asked for are never decompressed.
+        members = {info.filename.removesuffix(".npy"): info for info in archive.infolist()}
+        missing = [name for name in required if name not in members]
         if missing:
             raise FormatError(
                 f"{path}: missing array(s) {', '.join(map(repr, missing))} "
-                f"(found {', '.join(map(repr, archive.files)) or 'none'})"
+                f"(found {', '.join(map(repr, members)) or 'none'})"
             )
-        arrays = {}
-        for name in [*required, *(n for n in optional if n in archive.files)]:
-            try:
-                arrays[name] = archive[name]
-            except _NPZ_READ_ERRORS as exc:
-                raise FormatError(f"{path}: cannot read array {name!r} ({exc})") from exc
-    return arrays
+        return {name: _read_npz_member(archive, members[name], path, name)
+                for name in [*required, *(n for n in optional if n in members)]}
+
+
+def npz_names(path: PathLike) -> list[str]:
+    """The array names of an .npz archive, without reading any of them."""
+    p = Path(path)
+    try:
+        with zipfile.ZipFile(p) as archive:
+            return [info.filename.removesuffix(".npy") for info in archive.infolist()]
+    except _NPZ_READ_ERRORS as exc:
+        raise FormatError(f"{p}: not a readable .npz archive ({exc})") from None
 
 
 def save_examples(path: PathLike, example_set: ExampleSet) -> None:
@@ -1084,108 +1175,17 @@ def _track_from(path: Path, *fields: Any) -> Track:
 
 
 def _read_track_csv(path: Path) -> Track:
+    """The CSV form, parsed and validated by the core (``track_format.rs``), as the viewer does."""
+    from . import _core
+
+    data = read_file_bytes(path, "track file")
     try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise FormatError(f"{path}: cannot read as UTF-8 text ({exc})") from exc
-    meta: dict[str, tuple[int, str]] = {}  # key -> (line, value)
-    columns: dict[str, int] | None = None  # column name -> position
-    n_columns = 0
-    rows: list[tuple[int, list[str]]] = []
-    for line_no, line in enumerate(lines, 1):
-        text = line.strip()
-        if not text:
-            continue
-        if text.startswith("#"):
-            _parse_track_comment(path, line_no, text[1:].strip(), meta)
-        elif columns is None:
-            columns, n_columns = _parse_track_header(path, line_no, line)
-        else:
-            rows.append((line_no, [field.strip() for field in next(csv.reader([line]))]))
-    for key in ("fps", "points", "frames"):
-        if key not in meta:
-            raise FormatError(f"{path}: no '# fps=... points=... frames=...' comment line ({key} missing)")
-    if columns is None:
-        raise FormatError(f"{path}: no header line 'frame,point,x,y,z'")
-    fps = _parse_number(path, *meta["fps"], "fps", float)
-    n_points = _parse_number(path, *meta["points"], "points", int)
-    n_frames = _parse_number(path, *meta["frames"], "frames", int)
-    if n_points < 1 or n_frames < 1:
-        raise InputError(f"{path} line {meta['points'][0]}: points and frames must be at least 1")
-    labels = None
-    if "labels" in meta:
-        line_no, value = meta["labels"]
-        try:
-            labels = json.loads(value)
-        except json.JSONDecodeError as exc:
-            raise FormatError(f"{path} line {line_no}: labels are not a JSON list ({exc})") from exc
-        labels = _as_labels(labels, n_points, f"{path} line {line_no}", "labels", "points")
-
-    positions = np.full((n_frames, n_points, 3), np.nan)
-    row_line = np.zeros((n_frames, n_points), dtype=np.int64)  # 0: no row yet
-    for line_no, fields in rows:
-        if len(fields) != n_columns:
-            raise FormatError(f"{path} line {line_no}: expected {n_columns} fields like the header, got {len(fields)}")
-        frame = _parse_number(path, line_no, fields[columns["frame"]], "frame", int)
-        point = _parse_number(path, line_no, fields[columns["point"]], "point", int)
-        xyz = [_parse_number(path, line_no, fields[columns[axis]], axis, float) for axis in "xyz"]
-        if not 0 <= frame < n_frames:
-            raise InputError(f"{path} line {line_no}: frame {frame} out of range (valid 0..{n_frames - 1})")
-        if not 0 <= point < n_points:
-            raise InputError(f"{path} line {line_no}: point {point} out of range (valid 0..{n_points - 1})")
-        if not np.isfinite(xyz).all():
-            raise InputError(
-                f"{path} line {line_no}: frame {frame} point {point} has non-finite coordinates "
-                f"{tuple(xyz)} (leave out the row of an invisible point)"
-            )
-        if row_line[frame, point]:
-            raise InputError(
-                f"{path} line {line_no}: frame {frame} point {point} was already given on line "
-                f"{row_line[frame, point]}"
-            )
-        row_line[frame, point] = line_no
-        positions[frame, point] = xyz
-    return _track_from(path, positions, row_line > 0, fps, labels)
-
-
-def _parse_track_comment(path: Path, line_no: int, text: str, meta: dict[str, tuple[int, str]]) -> None:
-    """Collect ``fps=``/``points=``/``frames=`` and ``labels=`` comments; ignore all others."""
-    if text.startswith("labels="):
-        pairs = [("labels", text[len("labels="):])]
-    elif text.startswith("fps="):
-        pairs = [tuple(word.split("=", 1)) if "=" in word else (word, "") for word in text.split()]
-    else:
-        return
-    for key, value in pairs:
-        if key in meta:
-            raise FormatError(f"{path} line {line_no}: {key} is given again (first on line {meta[key][0]})")
-        meta[key] = (line_no, value)
-
-
-def _parse_track_header(path: Path, line_no: int, line: str) -> tuple[dict[str, int], int]:
-    """Positions of the required columns and the number of columns; extra columns are allowed."""
-    names = [name.strip() for name in next(csv.reader([line]))]
-    columns: dict[str, int] = {}
-    for position, name in enumerate(names):
-        if name in columns:
-            raise FormatError(f"{path} line {line_no}: column {name!r} appears twice")
-        columns[name] = position
-    missing = [name for name in ("frame", "point", "x", "y", "z") if name not in columns]
-    if missing:
-        raise FormatError(
-            f"{path} line {line_no}: header {line.strip()!r} lacks column(s) {', '.join(missing)} "
-            "(expected frame,point,x,y,z)"
-        )
-    return {name: columns[name] for name in ("frame", "point", "x", "y", "z")}, len(names)
-
-
-def _parse_number(path: Path, line_no: int, token: str, what: str, kind: type) -> Any:
-    if kind is int and not _INT_TOKEN.fullmatch(token):
-        raise FormatError(f"{path} line {line_no}: {what} {token!r} is not an integer")
-    try:
-        return kind(token)
-    except ValueError as exc:
-        raise FormatError(f"{path} line {line_no}: {what} {token!r} is not a number") from exc
+        positions, visible, fps, labels = _core.parse_track_csv(data)
+    except FormatError as exc:
+        raise FormatError(f"{path}: {exc}") from None
+    except InputError as exc:
+        raise InputError(f"{path}: {exc}") from None
+    return _track_from(path, positions, visible, fps, labels)
 
 
 def save_track(path: PathLike, track: Track) -> None:

@@ -12,7 +12,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from . import _core
-from .errors import InputError
+from .errors import InputError, SparseDeformError
 
 __all__ = [
     "Mesh",
@@ -139,7 +139,9 @@ class RigidTransform:
 
     def apply(self, points) -> np.ndarray:
         """Transform (..., 3) points."""
-        p = np.asarray(points, dtype=np.float64)
+        from .formats import as_real
+
+        p = as_real(points, "points")
         return self.scale * p @ self.rotation.T + self.translation
 
     def inverse(self) -> "RigidTransform":
@@ -167,14 +169,31 @@ def align_frames(frames, reference: int = 0, indices: Optional[Sequence[int]] = 
 
     Returns (aligned frames (F, V, 3), per-frame ``reference_from_frame`` transforms).
     """
-    f = np.asarray(frames, dtype=np.float64)
+    from .formats import as_real
+
+    f = as_real(frames, "frames")
     if f.ndim != 3 or f.shape[2] != 3:
         raise InputError(f"frames must have shape (F, V, 3), got {f.shape}")
     if not 0 <= reference < len(f):
         raise InputError(f"reference frame {reference} is out of range (there are {len(f)} frames)")
+    bad = ~np.isfinite(f).all(axis=2)
+    if bad.any():
+        frame, vertex = (int(i) for i in np.argwhere(bad)[0])
+        raise InputError(f"frame {frame} vertex {vertex} has a non-finite coordinate {tuple(f[frame, vertex].tolist())}")
     ref = f[reference]
-    transforms = [rigid_align(x, ref, indices) for x in f]
-    return np.stack([t.apply(x) for t, x in zip(transforms, f)]), transforms
+    transforms = []
+    for i, x in enumerate(f):
+        try:
+            transforms.append(rigid_align(x, ref, indices))
+        except SparseDeformError as exc:
+            raise type(exc)(f"aligning frame {i} to frame {reference}: {exc}") from None
+    aligned = np.stack([t.apply(x) for t, x in zip(transforms, f)])
+    bad = ~np.isfinite(aligned).all(axis=2)
+    if bad.any():
+        frame, vertex = (int(i) for i in np.argwhere(bad)[0])
+        raise InputError(f"aligning frame {frame} to frame {reference} overflows at vertex {vertex} "
+                         f"(coordinates {tuple(f[frame, vertex].tolist())} are too large)")
+    return aligned, transforms
 
 
 def rms_error(predicted, truth, reference) -> float:

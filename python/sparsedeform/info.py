@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-import zipfile
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +22,8 @@ def describe(path) -> str:
     p = Path(path)
     if not p.exists():
         raise FormatError(f"{p}: no such file or folder")
+    if not p.is_dir() and not stat.S_ISREG(p.stat().st_mode):
+        raise FormatError(f"{p}: not a regular file (a FIFO, a device or a socket)")
     if p.is_dir():
         known = [p / k for k in _KNOWN if (p / k).exists()]
         lines = [f"{k.name}: {_describe_file(k)}" for k in known]
@@ -53,14 +55,26 @@ def _describe_file(p: Path) -> str:
 
         return "C3D capture: " + _track_line(from_c3d(p))
     if suffix == ".txt":
-        lines = [ln.split("#", 1)[0].split() for ln in p.read_text().splitlines()]
+        lines = [ln.split("#", 1)[0].split() for ln in _text(p, "control-point file").splitlines()]
         entries = [ln for ln in lines if ln]
         labelled = sum(len(ln) > 1 for ln in entries)
         return f"control points: {len(entries)} indices ({labelled} labelled)"
     raise FormatError(f"{p}: unknown file type {suffix!r} (expected .model, .npz, .obj, .ply, .csv, .c3d, .json or .txt)")
 
 
+def _text(p: Path, what: str) -> str:
+    """The UTF-8 text of a regular file; FormatError naming ``what`` otherwise."""
+    from .formats import read_file_bytes
+
+    try:
+        return read_file_bytes(p, what).decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise FormatError(f"{p}: not a {what}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+
+
 def _has_model_magic(p: Path) -> bool:
+    if not p.is_file():
+        return False
     try:
         with open(p, "rb") as fh:
             return fh.read(len(_MODEL_MAGIC)) == _MODEL_MAGIC
@@ -85,9 +99,18 @@ def _describe_model(p: Path) -> str:
 
 def _describe_json(p: Path) -> str:
     try:
-        data = json.loads(p.read_text())
-    except (OSError, ValueError) as e:
+        data = json.loads(_text(p, "JSON file"))
+    except ValueError as e:
         raise FormatError(f"{p}: not a readable JSON file ({e})") from None
+    except RecursionError:
+        raise FormatError(f"{p}: not a readable JSON file (nested too deeply)") from None
+    try:
+        return _describe_json_data(p, data)
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise FormatError(f"{p}: a JSON file with a missing or malformed field ({type(e).__name__}: {e})") from None
+
+
+def _describe_json_data(p: Path, data) -> str:
     if isinstance(data, dict) and "joints" in data:
         return _describe_skeleton(p)
     if isinstance(data, dict) and data.get("format") == "sparsedeform-markers":
@@ -108,19 +131,19 @@ def _describe_json(p: Path) -> str:
 
 
 def _describe_npz(p: Path) -> str:
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            keys = set(z.files)
-            if "tracks" in keys:
-                from .formats import load_track
+    # Through the bounded reader: only the arrays named are read, each checked first.
+    from .formats import _read_npz, load_track, npz_names
 
-                return _track_line(load_track(p))
-            if "vertices_high" in keys:
-                v, vh = z["vertices"], z["vertices_high"]
-                return (f"ground truth: {v.shape[0]} frames, {v.shape[1]} vertices "
-                        f"(high-res {vh.shape[1]}), {len(z['faces'])} / {len(z['faces_high'])} triangles")
-    except (OSError, ValueError, zipfile.BadZipFile, KeyError) as e:
-        raise FormatError(f"{p}: not a readable .npz file ({e})") from None
+    keys = set(npz_names(p))
+    if "tracks" in keys:
+        return _track_line(load_track(p))
+    if "vertices_high" in keys:
+        z = _read_npz(p, required=("vertices", "vertices_high", "faces", "faces_high"))
+        v, vh = z["vertices"], z["vertices_high"]
+        if v.ndim != 3 or vh.ndim != 3:
+            raise FormatError(f"{p}: ground truth vertices must be F × V × 3, got {v.shape} and {vh.shape}")
+        return (f"ground truth: {v.shape[0]} frames, {v.shape[1]} vertices "
+                f"(high-res {vh.shape[1]}), {len(z['faces'])} / {len(z['faces_high'])} triangles")
     return _describe_examples(p)
 
 
@@ -145,11 +168,14 @@ def _track_line(t) -> str:
 
 
 def _describe_skeleton(p: Path) -> str:
+    # The core's parser, as Skeleton.load and the viewer use it.
+    from . import _core
+    from .errors import InputError
+    from .formats import read_file_bytes
+
     try:
-        s = json.loads(p.read_text())
-        joints = s["joints"]
-        roots = [j["name"] for j in joints if j.get("parent") is None]
-        eff = s["end_effectors"]
-    except (OSError, ValueError, KeyError, TypeError) as e:
+        joints, eff, _ = _core.parse_skeleton(read_file_bytes(p, "skeleton file"))
+    except (FormatError, InputError) as e:
         raise FormatError(f"{p}: not a sparsedeform skeleton file ({e})") from None
+    roots = [name for name, _, parent in joints if parent is None]
     return f"skeleton: {len(joints)} joints, roots {roots}, {len(eff)} end effectors {eff}"

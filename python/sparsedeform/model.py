@@ -131,7 +131,7 @@ class Model:
         for name, value, lo in (("kc", kc, 1), ("kp", kp, 1), ("max_influences", max_influences, 1), ("refits", refits, 0)):
             if not isinstance(value, (int, np.integer)) or value < lo:
                 raise InputError(f"{name} must be an integer >= {lo}, got {value!r}")
-        if bones is not None and (not isinstance(bones, (int, np.integer)) or bones < 1):
+        if bones is not None and (isinstance(bones, bool) or not isinstance(bones, (int, np.integer)) or bones < 1):
             raise InputError(f"bones must be a positive integer, got {bones!r}")
         options = {"method": method, "n_bones": None if bones is None else int(bones), "kc": int(kc), "kp": int(kp),
                    "beta": float(beta), "max_influences": int(max_influences), "refits": int(refits),
@@ -171,7 +171,9 @@ class Model:
         (K, 3) -> (V', 3) or (F, K, 3) -> (F, V', 3), faces :attr:`detailed_faces`, with the
         displacements of ``mode`` (one of :data:`DETAIL_MODES`, default ``predicted``).
         """
-        c = np.asarray(controls, dtype=np.float64)
+        from .formats import as_real
+
+        c = as_real(controls, "controls")
         if details:
             self._require_details()
             check_detail_mode(mode)
@@ -224,13 +226,10 @@ class Model:
     @classmethod
     def load(cls, path) -> "Model":
         """Read a model written by :meth:`save`; FormatError for anything else."""
+        from .formats import read_file_bytes
+
         p = Path(path)
-        try:
-            data = p.read_bytes()
-        except FileNotFoundError:
-            raise FormatError(f"{p}: no such model file") from None
-        except OSError as e:
-            raise FormatError(f"{p}: cannot read the model file ({e.strerror or e})") from None
+        data = read_file_bytes(p, "model file")
         try:
             return cls.from_bytes(data)
         except FormatError as e:

@@ -29,7 +29,6 @@ __all__ = ["Skeleton", "IkResult", "load_skeleton"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 
-_FORMAT = "sparsedeform-skeleton"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,29 +86,38 @@ class Skeleton:
     @classmethod
     def from_dict(cls, data: dict, rest, source: str = "skeleton") -> "Skeleton":
         """A skeleton from the JSON object of a skeleton file (see the module docstring)."""
-        if not isinstance(data, dict) or data.get("format") != _FORMAT:
-            raise FormatError(f"{source}: not a skeleton file (expected \"format\": \"{_FORMAT}\")")
-        if data.get("version") != 1:
-            raise FormatError(f"{source}: unknown skeleton version {data.get('version')!r} (this reads 1)")
-        for key in ("joints", "end_effectors"):
-            if not isinstance(data.get(key), list):
-                raise FormatError(f"{source}: \"{key}\" must be a list")
         try:
-            return cls(data["joints"], data["end_effectors"], rest, data.get("labels"))
-        except InputError as exc:
-            raise InputError(f"{source}: {exc}") from None
+            text = json.dumps(data)
+        except (TypeError, ValueError, RecursionError) as exc:
+            raise FormatError(f"{source}: not a skeleton file ({exc})") from None
+        return cls._from_bytes(text.encode(), rest, source)
 
     @classmethod
     def load(cls, path: PathLike, rest) -> "Skeleton":
-        """Read a skeleton file; ``rest``: the (K, 3) rest controls or the Model it drives."""
+        """Read a skeleton file; ``rest``: the (K, 3) rest controls or the Model it drives.
+
+        The file is parsed and validated by the core (``skeleton_format.rs``), the same
+        definition the viewer uses, so both accept exactly the same files.
+        """
+        from .formats import read_file_bytes
+
         p = Path(path)
+        return cls._from_bytes(read_file_bytes(p, "skeleton file"), rest, str(p))
+
+    @classmethod
+    def _from_bytes(cls, data: bytes, rest, source: str) -> "Skeleton":
+        rest = _rest_controls(rest)
         try:
-            data = json.loads(p.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise FormatError(f"{p}: no such skeleton file") from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise FormatError(f"{p}: not a JSON skeleton file ({exc})") from None
-        return cls.from_dict(data, rest, str(p))
+            joints, end_effectors, labels = _core.parse_skeleton(data, len(rest))
+        except FormatError as exc:
+            raise FormatError(f"{source}: {exc}") from None
+        except InputError as exc:
+            raise InputError(f"{source}: {exc}") from None
+        joints = [{"name": n, "control": c, "parent": p} for n, c, p in joints]
+        try:
+            return cls(joints, end_effectors, rest, labels)
+        except InputError as exc:
+            raise InputError(f"{source}: {exc}") from None
 
     # ------------------------------------------------------------------ properties
     @property

@@ -124,11 +124,45 @@ def save_frames(path: PathLike, vertices, faces) -> list[Path]:
             temp = p.with_name(f".{p.stem}.{uuid.uuid4().hex[:12]}.part{p.suffix}")
             staged.append((temp, p))
             save_mesh(temp, frame, faces)
-        for temp, p in staged:
-            os.replace(temp, p)
+        _replace_all(staged)
     except BaseException:
         for temp, _ in staged:
             with contextlib.suppress(OSError):
                 temp.unlink()
         raise
     return paths
+
+
+def _replace_all(staged: list[tuple[Path, Path]]) -> None:
+    """Move every ``temp`` onto its ``target``, all or none.
+
+    The existing targets are first moved aside under hidden names; if any move fails (a
+    folder in the way, a permission), everything done so far is undone, so the old frames
+    are all still there and none of the new ones is.
+    """
+    for _, target in staged:
+        if target.is_dir():
+            raise FormatError(f"cannot write {target}: it is a folder")
+    aside: list[tuple[Path, Path]] = []
+    placed: list[Path] = []
+    try:
+        for _, target in staged:
+            if target.exists():
+                backup = target.with_name(f".{target.name}.{uuid.uuid4().hex[:12]}.old")
+                os.replace(target, backup)
+                aside.append((backup, target))
+        for temp, target in staged:
+            os.replace(temp, target)
+            placed.append(target)
+    except OSError as exc:
+        for target in placed:
+            with contextlib.suppress(OSError):
+                target.unlink()
+        for backup, target in aside:
+            with contextlib.suppress(OSError):
+                os.replace(backup, target)
+        raise FormatError(f"cannot write {staged[len(placed)][1] if len(placed) < len(staged) else staged[0][1]}: "
+                          f"{exc.strerror or exc} (no frame was changed)") from None
+    for backup, _ in aside:
+        with contextlib.suppress(OSError):
+            backup.unlink()

@@ -24,6 +24,7 @@ as its reference position; any other needs its position in the model's rest fram
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import os
 import warnings
@@ -114,8 +115,9 @@ def from_c3d(path: PathLike, *, scale: float = 1.0) -> Track:
             n_points = int(reader.point_used)
             rate = float(reader.point_rate)
             labels = [str(s).strip() for s in reader.point_labels][:n_points]
+            n_frames = _c3d_frames(reader, p)
             positions, visible = [], []
-            for _, points, _ in reader.read_frames(copy=True):
+            for _, points, _ in itertools.islice(reader.read_frames(copy=True), n_frames):
                 points = np.asarray(points, dtype=np.float64)
                 ok = points[:, 3] >= 0
                 xyz = np.where(ok[:, None], points[:, :3] * scale, np.nan)
@@ -133,6 +135,32 @@ def from_c3d(path: PathLike, *, scale: float = 1.0) -> Track:
         return Track(np.stack(positions), np.stack(visible), rate, labels)
     except InputError as exc:
         raise InputError(f"{p}: {str(exc).removeprefix('track: ')}") from None
+
+
+def _c3d_frames(reader, path: Path) -> int:
+    """The number of frames of a C3D file, checked against the bytes it holds.
+
+    The header's last frame is a 16-bit field: 0xFFFF there means "see the parameters", so
+    ``POINT:FRAMES`` then gives the count when it is smaller (rather than reading the zero
+    padding of the last 512-byte block as frames). A file that holds fewer frames than it
+    claims is truncated and refused, instead of silently reading what is there.
+    """
+    n = int(reader.frame_count)
+    if int(reader.header.last_frame) == 0xFFFF:
+        param = reader.get("POINT:FRAMES")
+        if param is not None:
+            stated = int(param.float_value) if param.bytes_per_element >= 4 else int(param.uint16_value)
+            if 0 < stated < n:
+                n = stated
+    if n < 1:
+        raise FormatError(f"{path}: the C3D header gives {n} frames")
+    word = 4 if reader.point_scale < 0 else 2
+    frame_bytes = word * (4 * int(reader.point_used) + int(reader.analog_used) * int(reader.analog_per_frame))
+    data = os.path.getsize(path) - (int(reader.header.data_block) - 1) * 512
+    held = data // frame_bytes if frame_bytes > 0 else n
+    if held < n:
+        raise FormatError(f"{path}: the C3D file is truncated: its header gives {n} frames, but it holds data for {max(held, 0)}")
+    return n
 
 
 def to_c3d(path: PathLike, track: Track, *, scale: float = 1.0) -> None:
@@ -164,6 +192,10 @@ def to_c3d(path: PathLike, track: Track, *, scale: float = 1.0) -> None:
 # Resampling and keyframes
 
 
+# The most (frame, point) samples resample makes (about 1.6 GB less than that in memory).
+MAX_RESAMPLED_SLOTS = 20_000_000
+
+
 def resample(track: Track, fps: float) -> Track:
     """The track at another rate, over the same time span (frame 0 stays at time 0).
 
@@ -183,6 +215,9 @@ def resample(track: Track, fps: float) -> Track:
     ratio = track.fps / float(fps)  # input frames per output frame
     last = track.n_frames - 1
     n_out = int(np.floor(last / ratio + 1e-9)) + 1
+    if n_out * track.n_points > MAX_RESAMPLED_SLOTS:
+        raise InputError(f"resample: {float(fps):g} fps would make {n_out} frames of {track.n_points} points from "
+                         f"{track.n_frames} frames at {track.fps:g} fps (at most {MAX_RESAMPLED_SLOTS} point samples)")
     s = np.arange(n_out) * ratio  # output times in input-frame units
     nearest = np.rint(s)
     exact = np.abs(s - nearest) < 1e-9

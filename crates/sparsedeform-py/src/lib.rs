@@ -26,6 +26,8 @@ use sparsedeform::registration::{register_scan as core_register_scan, RegisterOp
 use sparsedeform::template_fitting::{FitOptions, Marker};
 use sparsedeform::detail_layer::{DetailMesh, DetailMode, DetailOptions, DetailSource};
 use sparsedeform::taubin_smoothing::TaubinOptions;
+use sparsedeform::skeleton_format::SkeletonFile;
+use sparsedeform::track_format::Track;
 
 pyo3::import_exception!(sparsedeform.errors, InputError);
 pyo3::import_exception!(sparsedeform.errors, FormatError);
@@ -799,6 +801,31 @@ struct DetailArgs {
     shrinkage: bool,
 }
 
+/// Parses a track CSV (the core's `track_format`): `(positions (F, K, 3), visible (F, K),
+/// fps, labels or None)`; raises FormatError / InputError naming the line.
+#[pyfunction]
+fn parse_track_csv<'py>(py: Python<'py>, data: &[u8]) -> PyResult<(Bound<'py, PyArray3<f64>>, Bound<'py, PyArray2<bool>>, f64, Option<Vec<String>>)> {
+    let t = py.allow_threads(|| Track::from_csv(data)).map_err(to_py)?;
+    let (f, k) = (t.n_frames, t.n_points);
+    let flat: Vec<f64> = t.positions.iter().flatten().copied().collect();
+    let positions = numpy::ndarray::Array3::from_shape_vec((f, k, 3), flat).expect("F×K×3").into_pyarray(py);
+    let visible = numpy::ndarray::Array2::from_shape_vec((f, k), t.visible).expect("F×K").into_pyarray(py);
+    Ok((positions, visible, t.fps, t.labels))
+}
+
+/// Parses a skeleton file (the core's `skeleton_format`): `(joints as (name, control, parent)
+/// tuples, end_effectors, labels or None)`; with `n_controls`, also checks every index and
+/// the label count against a model of that many control points.
+#[pyfunction]
+#[pyo3(signature = (data, n_controls=None))]
+fn parse_skeleton(data: &[u8], n_controls: Option<usize>) -> PyResult<(Vec<(String, usize, Option<usize>)>, Vec<usize>, Option<Vec<String>>)> {
+    let s = SkeletonFile::from_json(data).map_err(to_py)?;
+    if let Some(k) = n_controls {
+        s.check_controls(k).map_err(to_py)?;
+    }
+    Ok((s.joints.into_iter().map(|j| (j.name, j.control, j.parent)).collect(), s.end_effectors, s.labels))
+}
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
@@ -815,6 +842,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(register_scan, m)?)?;
     m.add_function(wrap_pyfunction!(fit_defaults, m)?)?;
     m.add_function(wrap_pyfunction!(surface_distances, m)?)?;
+    m.add_function(wrap_pyfunction!(parse_track_csv, m)?)?;
+    m.add_function(wrap_pyfunction!(parse_skeleton, m)?)?;
     m.add_class::<Model>()?;
     m.add_class::<Skeleton>()?;
     m.add("METHODS", Method::ALL.iter().map(|m| m.name()).collect::<Vec<_>>())?;

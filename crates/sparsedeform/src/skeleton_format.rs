@@ -117,7 +117,7 @@ impl SkeletonFile {
             }
         }
         if let Some(&e) = self.end_effectors.iter().find(|&&e| e >= n_controls) {
-            return Err(Error::InvalidInput(format!("skeleton end effector {e} is out of range (the model has {n_controls} controls)")));
+            return Err(Error::InvalidInput(format!("skeleton end effector index {e} is out of range (the model has {n_controls} controls)")));
         }
         if let Some(l) = &self.labels {
             if l.len() != n_controls {

@@ -292,28 +292,21 @@ fn crafted_weight_counts_that_wrap_are_refused() {
 #[test]
 fn a_model_whose_synthesis_overflows_raises_instead_of_returning_nan() {
     let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    for seed in &model_seeds()[..3] {
-        // Every stored rotation regressor's projection set to 1e308: finite, so it loads,
-        // but the prediction overflows.
-        let mut bad = seed.clone();
-        let mut at = 28;
-        while let Some(p) = bad[at..].windows(4).position(|w| w == b"KCpr") {
-            let start = at + p + 4;
-            let n = u64::from_le_bytes(bad[start..start + 8].try_into().unwrap()) as usize;
-            for i in 0..n {
-                let q = start + 8 + 8 * i;
-                bad[q..q + 8].copy_from_slice(&1e308f64.to_le_bytes());
-            }
-            at = start;
-        }
-        reseal(&mut bad);
-        let m = Model::from_bytes(&bad).unwrap();
-        let c: Vec<Vec3> = m.controls().iter().map(|&i| [m.rest()[i][0] + 0.3, m.rest()[i][1] - 0.2, m.rest()[i][2]]).collect();
-        match m.synthesize(&c) {
-            Ok(v) => assert!(v.iter().flatten().all(|x| x.is_finite())),
-            Err(e) => assert!(matches!(e, Error::Numerical(_)) && e.to_string().contains("non-finite"), "{e}"),
-        }
+    // The ridge baseline's stored examples all set to 1e308: finite, so the file loads, but
+    // any pose away from the examples blends them past the largest float.
+    let ridge = &model_seeds()[3];
+    let mut bad = ridge.clone();
+    let start = field(&bad, b"VEXM") + 4;
+    let n = u64::from_le_bytes(bad[start..start + 8].try_into().unwrap()) as usize;
+    for i in 0..n {
+        let q = start + 8 + 8 * i;
+        bad[q..q + 8].copy_from_slice(&1e308f64.to_le_bytes());
     }
+    reseal(&mut bad);
+    let m = Model::from_bytes(&bad).unwrap();
+    let c: Vec<Vec3> = m.controls().iter().map(|&i| m.rest()[i].map(|x| 50.0 * x)).collect();
+    let e = m.synthesize(&c).unwrap_err();
+    assert!(matches!(e, Error::Numerical(_)) && e.to_string().contains("non-finite vertex"), "{e}");
 }
 
 #[test]
