@@ -8,7 +8,11 @@ this package holds the public API, the file formats, the CLI and the built-in de
 
 from __future__ import annotations
 
-from ._core import __version__
+from . import _startup
+
+_startup.defer_interrupts()  # delivered at the end of this file
+
+from ._core import __version__  # noqa: E402
 from .errors import FormatError, InputError, NumericalError, SparseDeformError
 from .formats import (
     ExampleSet,
@@ -93,3 +97,6 @@ def generate_hand(out_dir=None, *, seed: int = 0, resolution: str = "default", n
 
     return _generate(out_dir, seed=seed, resolution=resolution, n_track_frames=n_track_frames,
                      subdivisions=subdivisions)
+
+
+_startup.deliver_interrupts()

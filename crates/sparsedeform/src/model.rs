@@ -283,6 +283,7 @@ impl Model {
             }
         }
         validate_controls(controls, nv)?;
+        crate::connected_pieces::require_controlled_pieces(faces, nv, controls)?;
         options.validate()?;
         // Put the reference first: it is the rest pose of every bone.
         let mut ordered: Vec<Vec<Vec3>> = Vec::with_capacity(examples.len());
@@ -401,7 +402,8 @@ impl Model {
 
     /// [`Self::synthesize`] with the time of each stage.
     pub fn synthesize_timed(&self, c: &[Vec3]) -> Result<(Vec<Vec3>, StageTimes)> {
-        self.synthesize_base(c, false).map(|(v, t, _)| (v, t))
+        let (v, t, _) = self.synthesize_base(c, false)?;
+        Ok((finite_synthesis(v, "vertex")?, t))
     }
 
     /// Errors unless `c` is #K finite control positions.
@@ -421,7 +423,14 @@ impl Model {
     /// the vertex baselines (no bones), or a detail mode the model cannot give.
     pub fn rig_frame(&self, c: &[Vec3], detail: Option<DetailMode>) -> Result<RigFrame> {
         self.check_controls(c)?;
-        self.rig_frame_timed(c, detail).map(|(f, _)| f)
+        let (frame, _) = self.rig_frame_timed(c, detail)?;
+        let transforms_finite = frame.pose_from_rest.iter().all(|t| t.rotation.iter().chain(t.translation.iter()).all(|x| x.is_finite()));
+        let weights_finite = frame.detail.as_ref().is_none_or(|d| d.weights.iter().all(|x| x.is_finite()));
+        if !(transforms_finite && weights_finite) {
+            // As `finite_synthesis`: no NaN leaves the library, for the exporters either.
+            return Err(Error::Numerical("the rig frame is not finite: the model's values overflow for this pose (a damaged or hand-made model file?)".into()));
+        }
+        Ok(frame)
     }
 
     /// [`Self::rig_frame`] (controls already checked) with the rotation and translation times.
@@ -638,8 +647,10 @@ impl Model {
             let counts = r.usizes(b"WCNT")?;
             let wb = r.usizes(b"WBON")?;
             let wv = r.f64s(b"WVAL")?;
+            // Checked: crafted counts must not wrap around to the right total.
+            let total = counts.iter().try_fold(0usize, |s, &c| if c > nb { None } else { s.checked_add(c) });
             if counts.len() != nv
-                || counts.iter().sum::<usize>() != wb.len()
+                || total != Some(wb.len())
                 || wb.len() != wv.len()
                 || wb.iter().any(|&b| b >= nb)
                 || wv.iter().any(|w| !(w.is_finite() && *w >= 0.0))
@@ -874,12 +885,12 @@ impl Model {
             let base = lbs(&self.rest, &rig.weights, &frame.pose_from_rest);
             times.skinning = t2.elapsed().as_secs_f64();
             let (detailed, detail) = layer.synthesize_weighted(&base, mode, frame.detail.as_ref().map(|d| d.weights.as_slice()))?;
-            return Ok((base, detailed, DetailedStageTimes { base: times, detail }));
+            return Ok((finite_synthesis(base, "vertex")?, finite_synthesis(detailed, "detailed vertex")?, DetailedStageTimes { base: times, detail }));
         }
         let (base, times, _) = self.synthesize_base(c, false)?;
         let x: Vec<f64> = c.iter().flatten().copied().collect();
         let (detailed, detail) = layer.synthesize(&base, mode, &x, None)?;
-        Ok((base, detailed, DetailedStageTimes { base: times, detail }))
+        Ok((finite_synthesis(base, "vertex")?, finite_synthesis(detailed, "detailed vertex")?, DetailedStageTimes { base: times, detail }))
     }
 
     /// The detailed mesh as an engine rig for `mode` ([`BlendShapeRig`]): weights cut to
@@ -1141,6 +1152,17 @@ fn nearest(rows: &[f64], dim: usize, x: &[f64], k: usize) -> Vec<usize> {
 
 fn squared_distance(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(p, q)| (p - q) * (p - q)).sum()
+}
+
+/// `v` unchanged when every coordinate is finite, else a numerical error naming the first
+/// vertex: no NaN leaves the library, whatever a (checksum-valid, crafted) model holds.
+fn finite_synthesis(v: Vec<Vec3>, what: &str) -> Result<Vec<Vec3>> {
+    match v.iter().position(|q| q.iter().any(|x| !x.is_finite())) {
+        None => Ok(v),
+        Some(i) => Err(Error::Numerical(format!(
+            "synthesis gave a non-finite {what} {i}: the model's values overflow for this pose (a damaged or hand-made model file?)"
+        ))),
+    }
 }
 
 fn triples(flat: Vec<f64>) -> Option<Vec<Vec3>> {
