@@ -41,7 +41,7 @@ def test_detailed_synthesis_shapes_and_modes(detailed, examples, high):
         np.testing.assert_array_equal(base, detailed.synthesize(c[1]))
     np.testing.assert_array_equal(batch[1], detailed.synthesize(c[1], details=True))
     _, _, t = detailed.synthesize_detailed_timed(c[0])
-    assert set(t) == {"rotations", "translations", "skinning", "subdivide", "normals", "displace"}
+    assert set(t) == {"rotations", "translations", "skinning", "subdivide", "normals_displace"}
 
 
 def test_training_poses_get_their_details(detailed, examples, high):

@@ -75,9 +75,9 @@ def test_bench_with_details(hand_dir, tmp_path):
     assert r["detailed_vertices"] == 11514 and r["subdivisions"] == 1 and r["upsample"] == 0
     assert r["bytes_per_detailed_vertex"] == 44
     ms = r["synth_ms"]
-    for stage in ("rotations", "translations", "skinning", "subdivide", "normals", "displace"):
+    for stage in ("rotations", "translations", "skinning", "subdivide", "normals_displace"):
         assert ms[stage] >= 0
-    assert ms["total"] >= ms["subdivide"] + ms["normals"] + ms["displace"]
+    assert ms["total"] >= ms["subdivide"] + ms["normals_displace"]
 
 
 @pytest.mark.parametrize("args, message", [

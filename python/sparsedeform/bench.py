@@ -5,7 +5,8 @@ bone rotations (regression), the Poisson translation solve and the skinning. :fu
 measures the same stages with :meth:`Model.synthesize_timed`, optionally after Loop
 subdivision of the examples to reach that scale (``upsample``). With ``details`` it trains the
 fine-scale layer too and times the detailed frame (:meth:`Model.synthesize_detailed_timed`):
-the stages ``subdivide``, ``normals`` and ``displace`` join the three above in ``synth_ms``
+the stages ``subdivide`` and ``normals_displace`` (the normals of the subdivided base and
+the displacements along them, one fused pass) join the three above in ``synth_ms``
 and in its ``total``.
 """
 
@@ -29,7 +30,7 @@ __all__ = ["run_bench", "subdivided_examples", "interpolated_poses", "machine_in
 #: The stages every benchmark reports (``synth_ms`` also has ``total``, their per-frame sum).
 STAGES = ("rotations", "translations", "skinning")
 #: The further stages of a detailed benchmark (Eq. 4).
-DETAIL_STAGES = ("subdivide", "normals", "displace")
+DETAIL_STAGES = ("subdivide", "normals_displace")
 
 
 def subdivided_examples(examples: ExampleSet, levels: int) -> ExampleSet:
@@ -115,6 +116,8 @@ def run_bench(examples, controls=None, *, method: Optional[str] = None, bones: O
         machine), ``synth_wall_ms`` (median wall-clock ms of a whole call), ``options``, and the
         :func:`machine_info` fields. With ``details`` also ``details`` (the source),
         ``subdivisions``, ``detail_mode``, ``detailed_vertices``, ``bytes_per_detailed_vertex``,
+        ``memory_bytes_per_detailed_vertex`` (with the operators built on loading),
+        ``frame_bytes_per_detailed_vertex`` (the bytes one detailed frame reads or writes),
         ``model_bytes``, ``base_train_seconds`` (the same model without details, trained
         separately), ``detail_train_seconds`` (the difference), ``ray_fallbacks``, and the
         detail stages in ``synth_ms``.
@@ -203,6 +206,11 @@ def run_bench(examples, controls=None, *, method: Optional[str] = None, bones: O
             "detail_mode": detail_mode,
             "detailed_vertices": int(info["detailed_vertices"]),
             "bytes_per_detailed_vertex": int(info["bytes_per_vertex"]),
+            # With the operators rebuilt on loading (subdivision stencils, normal fans).
+            "memory_bytes_per_detailed_vertex": (int(info["bytes_per_vertex"]) * int(info["detailed_vertices"])
+                                                 + int(info.get("operator_bytes", 0))) / int(info["detailed_vertices"]),
+            # What one detailed frame reads or writes: model data, operators, base, buffers.
+            "frame_bytes_per_detailed_vertex": int(info.get("frame_bytes", 0)) / int(info["detailed_vertices"]),
             "model_bytes": model_bytes,
             "base_train_seconds": base_seconds,
             "detail_train_seconds": train_seconds - base_seconds,

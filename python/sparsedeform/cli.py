@@ -132,6 +132,11 @@ def _parser() -> argparse.ArgumentParser:
     _add_detail_options(bench, mode=True)
     bench.add_argument("--frames", type=int, default=50, help="novel poses to time (default: %(default)s)")
     bench.add_argument("--json", required=True, metavar="OUT.json", help="the benchmark report")
+    bench.add_argument("--compare", metavar="OTHER", default=None,
+                       help="time another build side by side: its virtual environment or Python executable "
+                            "(e.g. an older commit installed there); reports per-stage ratios (sparsedeform.bench_compare)")
+    bench.add_argument("--rounds", type=int, default=10,
+                       help="with --compare: alternating rounds of --frames poses per build (default: %(default)s)")
     bench.set_defaults(run=_bench)
 
     gen = sub.add_parser("generate", help="generate built-in data sets")
@@ -462,6 +467,19 @@ def _bench(args: argparse.Namespace) -> None:
     ex, idx = _load_examples_and_controls(args)
     if detail:
         detail["detail_mode"] = args.detail_mode
+    if args.compare is not None:
+        from .bench_compare import format_table, run_compare
+
+        if args.rounds < 1:
+            raise InputError(f"--rounds must be at least 1, got {args.rounds}")
+        result = run_compare(ex, args.compare, idx, method=args.method, bones=args.bones, upsample=args.upsample,
+                             frames=args.frames, rounds=args.rounds, **detail,
+                             progress=lambda m: print(m, file=sys.stderr, flush=True))
+        result["examples"] = str(args.examples)
+        write_json(out, result)
+        print(format_table(result))
+        print(f"written to {out}")
+        return
     result = run_bench(ex, idx, method=args.method, bones=args.bones, upsample=args.upsample,
                        frames=args.frames, **detail)
     result["examples"] = str(args.examples)

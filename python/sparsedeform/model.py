@@ -197,7 +197,7 @@ class Model:
 
     def synthesize_detailed_timed(self, controls, mode: str = DEFAULT_DETAIL_MODE) -> tuple[np.ndarray, np.ndarray, dict]:
         """One detailed frame with the seconds of every stage (the large-scale ones and
-        ``subdivide``, ``normals``, ``displace``)."""
+        ``subdivide``, ``normals_displace``: the normals and displacements are one pass)."""
         self._require_details()
         return self._m.synthesize_detailed_timed(np.ascontiguousarray(controls, dtype=np.float64),
                                                  check_detail_mode(mode))

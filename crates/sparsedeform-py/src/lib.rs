@@ -485,8 +485,7 @@ impl Model {
         dict.set_item("translations", t.base.translations)?;
         dict.set_item("skinning", t.base.skinning)?;
         dict.set_item("subdivide", t.detail.subdivide)?;
-        dict.set_item("normals", t.detail.normals)?;
-        dict.set_item("displace", t.detail.displace)?;
+        dict.set_item("normals_displace", t.detail.normals_and_displace)?;
         Ok((points_out(py, &b), points_out(py, &d), dict))
     }
 
@@ -510,6 +509,8 @@ impl Model {
         out.set_item("levels", d.levels())?;
         out.set_item("detailed_vertices", d.n_detailed())?;
         out.set_item("bytes_per_vertex", d.bytes_per_vertex())?;
+        out.set_item("operator_bytes", d.operator_bytes())?;
+        out.set_item("frame_bytes", d.frame_bytes())?;
         out.set_item("source", if d.smoothing().is_some() { "smooth" } else { "meshes" })?;
         match d.smoothing() {
             Some(t) => {

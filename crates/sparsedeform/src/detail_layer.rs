@@ -139,9 +139,10 @@ pub struct ExtractionStats {
 /// Per-frame time of each detail stage, in seconds.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct DetailTimes {
+    /// Loop subdivision of the base.
     pub subdivide: f64,
-    pub normals: f64,
-    pub displace: f64,
+    /// The normals of the subdivided base and the displacements along them: one pass.
+    pub normals_and_displace: f64,
 }
 
 /// The trained fine-scale layer.
@@ -167,9 +168,9 @@ pub struct DetailLayer {
     /// Smoothing of the `Smooth` source (None: separate high-res meshes).
     smoothing: Option<TaubinOptions>,
     stats: ExtractionStats,
-    /// Per-frame work buffers (face cross products, normals), reused so that a frame does
-    /// not page-fault fresh megabytes; a concurrent call finds it taken and allocates its own.
-    scratch: std::sync::Mutex<(Vec<Vec3>, Vec<Vec3>)>,
+    /// The per-frame subdivided base (#V_fine), reused so that a frame does not page-fault
+    /// fresh megabytes; a concurrent call finds it taken and allocates its own.
+    scratch: std::sync::Mutex<Vec<Vec3>>,
 }
 
 /// A frame's weights over the training examples and the per-vertex gains (None: gain 1).
@@ -324,6 +325,20 @@ impl DetailLayer {
         16 + 2 * self.n_examples
     }
 
+    /// Bytes of the per-frame operators rebuilt from the topology when a model is loaded
+    /// (the subdivision stencils and the normals' fans; not in the model file).
+    pub fn operator_bytes(&self) -> usize {
+        self.subdivision.bytes() + self.normals.bytes()
+    }
+
+    /// Bytes a detailed frame reads or writes once each: the per-vertex model data, the
+    /// operators, the base (#V × 24), the kept subdivided buffer and the output (#V_fine × 24
+    /// each).
+    pub fn frame_bytes(&self) -> usize {
+        let nf = self.n_detailed();
+        self.bytes_per_vertex() * nf + self.operator_bytes() + 24 * self.subdivision.n_coarse() + 48 * nf
+    }
+
     /// The shared per-frame part of `mode`'s displacements: weights over the training
     /// examples (`n`) and the per-vertex gains (None: static, gain 1). `None` for no detail.
     fn frame_weights(&self, mode: DetailMode, control_x: &[f64], bone_x: Option<&[f64]>) -> Result<Option<FrameWeights<'_>>> {
@@ -389,33 +404,34 @@ impl DetailLayer {
         let weights = self.frame_weights(mode, control_x, bone_x)?;
         let mut times = DetailTimes::default();
         let t0 = Instant::now();
-        let mut fine = self.subdivision.apply(base);
-        times.subdivide = t0.elapsed().as_secs_f64();
-        let Some((w, gains)) = weights else { return Ok((fine, times)) };
-        let t1 = Instant::now();
-        let mut own = None;
-        let mut guard = self.scratch.try_lock().ok();
-        let (cross, nrm) = match guard.as_deref_mut() {
-            Some(buffers) => (&mut buffers.0, &mut buffers.1),
-            None => {
-                let b = own.insert((Vec::new(), Vec::new()));
-                (&mut b.0, &mut b.1)
-            }
+        let Some((w, gains)) = weights else {
+            let fine = self.subdivision.apply(base);
+            times.subdivide = t0.elapsed().as_secs_f64();
+            return Ok((fine, times));
         };
-        nrm.resize(fine.len(), [0.0; 3]);
-        self.normals.compute_into(&fine, cross, nrm);
-        times.normals = t1.elapsed().as_secs_f64();
-        let t2 = Instant::now();
-        let nrm = &nrm[..];
-        fine.par_iter_mut().enumerate().with_min_len(4096).for_each(|(i, v)| {
-            let d = self.displacement(i, &w, gains);
-            let n = nrm[i];
-            for k in 0..3 {
-                v[k] += d * n[k];
-            }
-        });
-        times.displace = t2.elapsed().as_secs_f64();
-        Ok((fine, times))
+        // The subdivided base goes to a buffer kept between frames (a fresh one would cost a
+        // page fault per 4 KiB); the detailed mesh is then written once, by one pass that
+        // takes each vertex's normal from its neighbours in that buffer and displaces it.
+        let mut own = Vec::new();
+        let mut guard = self.scratch.try_lock().ok();
+        let fine = guard.as_deref_mut().unwrap_or(&mut own);
+        fine.resize(self.n_detailed(), [0.0; 3]);
+        self.subdivision.apply_into(base, fine);
+        times.subdivide = t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        let fine = &fine[..];
+        let detailed: Vec<Vec3> = (0..fine.len())
+            .into_par_iter()
+            .with_min_len(4096)
+            .map(|i| {
+                let n = self.normals.normal_at(i, fine);
+                let d = self.displacement(i, &w, gains);
+                let p = fine[i];
+                [p[0] + d * n[0], p[1] + d * n[1], p[2] + d * n[2]]
+            })
+            .collect();
+        times.normals_and_displace = t1.elapsed().as_secs_f64();
+        Ok((detailed, times))
     }
 
     /// Appends the layer to a model file payload.
@@ -670,6 +686,37 @@ mod tests {
             assert!(h[i] >= lo - 1e-9 && h[i] <= hi + 1e-9, "vertex {i}: {} not in [{lo}, {hi}]", h[i]);
         }
         assert_eq!(layer.bytes_per_vertex(), 22);
+    }
+
+    #[test]
+    fn fused_synthesis_equals_the_straightforward_path() {
+        // The per-frame pass (subdivision into a kept buffer, then per-vertex fan normals and
+        // displacement in one pass) against the plain stages: subdivide, scatter every face's
+        // cross product to its corners, normalise, displace. Far from the origin, so that a
+        // normal that lost translation invariance would show; twice, so the reused buffer is.
+        let (base0, faces) = sphere_base(1);
+        let base: Vec<Vec3> = base0.iter().map(|q| [q[0] * 2.0 + 300.0, q[1] - 50.0, q[2] * 0.5 + 20.0]).collect();
+        let amp = [0.0, 0.5, 1.0];
+        let details: Vec<(Vec<Vec3>, Vec<[usize; 3]>)> =
+            amp.iter().map(|&a| offset(&base, &faces, 1, |i, _| 0.01 * a * ((i % 7) as f64 - 3.0))).collect();
+        let meshes: Vec<DetailMesh> = details.iter().map(|(v, f)| DetailMesh { vertices: v, faces: f }).collect();
+        let layer = DetailLayer::fit(&vec![base.clone(); 3], &faces, &meshes, &amp, None, None, &DetailOptions::default()).unwrap();
+        let posed: Vec<Vec3> = base.iter().map(|q| [q[0] + 0.1 * q[1].sin(), q[1] * 1.1, q[2] - 0.05 * q[0].cos()]).collect();
+        let sub = LoopSubdivision::new(&faces, base.len(), 1).unwrap();
+        let fine = sub.apply(&posed);
+        let nrm = crate::normals::vertex_normals_of(&fine, sub.fine_faces(), crate::normals::NormalWeighting::Area);
+        let (lo, hi) = bounding_box(&fine);
+        let side = (0..3).map(|k| hi[k] - lo[k]).fold(0.0, f64::max);
+        for x in [0.3, 0.8] {
+            let h = layer.displacements(DetailMode::Predicted, &[x], None).unwrap();
+            let (got, _) = layer.synthesize(&posed, DetailMode::Predicted, &[x], None).unwrap();
+            for i in 0..fine.len() {
+                for k in 0..3 {
+                    let want = fine[i][k] + h[i] * nrm[i][k];
+                    assert!((got[i][k] - want).abs() < 1e-12 * side, "vertex {i}: {:?} vs {want}", got[i]);
+                }
+            }
+        }
     }
 
     #[test]

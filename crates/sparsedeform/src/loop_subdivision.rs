@@ -20,9 +20,10 @@ use rayon::prelude::*;
 pub struct LoopSubdivision {
     n_coarse: usize,
     levels: usize,
-    /// CSR rows of `fine_from_coarse`: row `i` is `weights[offsets[i]..offsets[i+1]]`.
-    offsets: Vec<usize>,
-    columns: Vec<usize>,
+    /// CSR rows of `fine_from_coarse`: row `i` is `weights[offsets[i]..offsets[i+1]]`
+    /// (32-bit indices: a frame reads the operator once, so its size is the stage's cost).
+    offsets: Vec<u32>,
+    columns: Vec<u32>,
     weights: Vec<f64>,
     fine_faces: Vec<[usize; 3]>,
 }
@@ -56,15 +57,21 @@ impl LoopSubdivision {
             n = rows.len();
             current_faces = next_faces;
         }
+        let entries: usize = rows.iter().map(|r| r.len()).sum();
+        if entries >= u32::MAX as usize || n_vertices >= u32::MAX as usize {
+            return Err(crate::Error::InvalidInput(format!(
+                "Loop subdivision of {n_vertices} vertices to {levels} levels has {entries} stencil entries, more than 2³² − 1"
+            )));
+        }
         let mut offsets = Vec::with_capacity(rows.len() + 1);
         offsets.push(0);
-        let (mut columns, mut weights) = (Vec::new(), Vec::new());
+        let (mut columns, mut weights) = (Vec::with_capacity(entries), Vec::with_capacity(entries));
         for row in rows {
             for (c, w) in row {
-                columns.push(c);
+                columns.push(c as u32);
                 weights.push(w);
             }
-            offsets.push(columns.len());
+            offsets.push(columns.len() as u32);
         }
         Ok(Self { n_coarse: n_vertices, levels, offsets, columns, weights, fine_faces: current_faces })
     }
@@ -90,27 +97,42 @@ impl LoopSubdivision {
 
     /// Row `i` of `fine_from_coarse`: `(coarse vertex, weight)` pairs summing to 1.
     pub fn stencil(&self, i: usize) -> impl Iterator<Item = (usize, f64)> + '_ {
-        let r = self.offsets[i]..self.offsets[i + 1];
-        self.columns[r.clone()].iter().copied().zip(self.weights[r].iter().copied())
+        let r = self.offsets[i] as usize..self.offsets[i + 1] as usize;
+        self.columns[r.clone()].iter().map(|&c| c as usize).zip(self.weights[r].iter().copied())
+    }
+
+    /// Bytes of the operator's per-frame data (rows, columns, weights).
+    pub fn bytes(&self) -> usize {
+        4 * (self.offsets.len() + self.columns.len()) + 8 * self.weights.len()
     }
 
     /// Subdivides one set of coarse positions (#V, unchecked beyond the count): #V_fine.
     #[track_caller]
     pub fn apply(&self, coarse: &[Vec3]) -> Vec<Vec3> {
+        let mut out = vec![[0.0; 3]; self.n_fine()];
+        self.apply_into(coarse, &mut out);
+        out
+    }
+
+    /// [`Self::apply`] into `out` (#V_fine), e.g. a buffer kept between frames.
+    #[track_caller]
+    pub fn apply_into(&self, coarse: &[Vec3], out: &mut [Vec3]) {
         assert_eq!(coarse.len(), self.n_coarse, "coarse vertex count");
-        (0..self.n_fine())
-            .into_par_iter()
-            .with_min_len(1024)
-            .map(|i| {
-                let mut q = [0.0; 3];
-                for (c, w) in self.stencil(i) {
-                    for k in 0..3 {
-                        q[k] += w * coarse[c][k];
-                    }
+        assert_eq!(out.len(), self.n_fine(), "fine vertex count");
+        out.par_chunks_mut(4096).enumerate().for_each(|(chunk, out)| {
+            let first = chunk * 4096;
+            for (i, q) in out.iter_mut().enumerate() {
+                let r = self.offsets[first + i] as usize..self.offsets[first + i + 1] as usize;
+                let mut s = [0.0; 3];
+                for (&c, &w) in self.columns[r.clone()].iter().zip(&self.weights[r]) {
+                    let p = &coarse[c as usize];
+                    s[0] += w * p[0];
+                    s[1] += w * p[1];
+                    s[2] += w * p[2];
                 }
-                q
-            })
-            .collect()
+                *q = s;
+            }
+        });
     }
 }
 

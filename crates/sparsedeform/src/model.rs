@@ -19,7 +19,7 @@ use crate::quaternion::{blend, from_vec4, hemisphere_aligned, relative_rotation,
 use crate::rbf::{RbfOptions, RbfRegressor};
 use crate::ridge::{RidgeOptions, RidgeRegressor};
 use crate::rigid_alignment::RigidTransform;
-use crate::skinning_weights::{lbs, lbs_errors, refit_bone_transforms, skinning_weights, SkinningOptions, SkinningWeights};
+use crate::skinning_weights::{lbs_errors, refit_bone_transforms, skinning_weights, LbsOperator, SkinningOptions, SkinningWeights};
 use crate::regressor::Regressor;
 use crate::{Error, Result, TriMesh, Vec3};
 use nalgebra::{Matrix3, Quaternion, Rotation3, UnitQuaternion, Vector3};
@@ -229,6 +229,8 @@ struct BoneRig {
     /// Bone of each triangle, #T (for display: the paper's Fig. 4a).
     face_bone: Vec<usize>,
     weights: SkinningWeights,
+    /// `weights` compact, for the per-frame skinning; rebuilt when loaded.
+    lbs: LbsOperator,
     bones: Vec<BoneModel>,
     /// LBS fitting error of each training example (Table 2 measure), #F.
     lbs_errors: Vec<f64>,
@@ -427,7 +429,7 @@ impl Model {
                     .zip(&translations)
                     .map(|(r, t)| RigidTransform { rotation: *r, translation: *t, scale: 1.0 })
                     .collect();
-                let v = lbs(&self.rest, &rig.weights, &transforms);
+                let v = rig.lbs.apply(&self.rest, &transforms);
                 times.rotations = (t1 - t0).as_secs_f64();
                 times.translations = (t2 - t1).as_secs_f64();
                 times.skinning = t2.elapsed().as_secs_f64();
@@ -645,7 +647,8 @@ impl Model {
                 None
             };
             let groups = kernel_groups(&bones);
-            Predictor::Bones(BoneRig { face_bone, weights, bones, lbs_errors, poisson, stretch, groups })
+            let lbs = LbsOperator::new(&weights).map_err(|e| Error::Format(format!("model file: skinning weights: {e}")))?;
+            Predictor::Bones(BoneRig { face_bone, weights, lbs, bones, lbs_errors, poisson, stretch, groups })
         } else {
             let regressor = match method {
                 Method::Ridge => VertexRegressor::Ridge(RidgeRegressor::read(&mut r)?),
@@ -852,7 +855,8 @@ impl BoneRig {
             None
         };
         let groups = kernel_groups(&models);
-        Ok(BoneRig { face_bone: bones.face_bone, weights, bones: models, lbs_errors: errors, poisson, stretch, groups })
+        let lbs = LbsOperator::new(&weights)?;
+        Ok(BoneRig { face_bone: bones.face_bone, weights, lbs, bones: models, lbs_errors: errors, poisson, stretch, groups })
     }
 
     /// Every bone's predicted rotation for control positions `c` (#K), #B, and with a

@@ -56,23 +56,37 @@ pub fn vertex_normals_of(vertices: &[Vec3], faces: &[[usize; 3]], weighting: Nor
 }
 
 /// Area-weighted unit vertex normals of one fixed topology, for per-frame use (the
-/// fine-scale layer, Eq. 4): the vertex–face incidence is built once, and a frame computes
-/// the face cross products and gathers them per vertex, both in parallel. Extraction and
-/// synthesis of details use this same operator, so their normals agree exactly.
+/// fine-scale layer, Eq. 4). Built once: every vertex's incident triangles as fans of its
+/// neighbours (a closed fan `n_0, n_1, …, n_0` around an interior vertex, open fans at a
+/// border, one fan per triangle where the neighbourhood is not a disc), so that a frame
+/// computes each vertex's normal as a gather over its own fans,
+/// `n_i ∝ Σ_t (p_{n_t} − p_i) × (p_{n_{t+1}} − p_i)`: the sum of its triangles' cross
+/// products (each taken at corner `i`), with no per-face buffer written and read back and
+/// nothing shared between vertices, so [`Self::normal_at`] can be fused into a caller's pass.
+/// Extraction and synthesis of details use this same operator, so their normals agree exactly.
 #[derive(Debug, Clone)]
 pub struct VertexNormalsOperator {
-    faces: Vec<[usize; 3]>,
-    /// CSR of the incident faces of each vertex: vertex `i` has `incident[offsets[i]..offsets[i+1]]`.
-    offsets: Vec<usize>,
-    incident: Vec<u32>,
+    /// Vertex `i`'s fans are `fans[offsets[i]..offsets[i + 1]]`: neighbour indices, the
+    /// first of each fan marked with [`FAN_START`].
+    offsets: Vec<u32>,
+    fans: Vec<u32>,
 }
 
+/// Marks the first neighbour of a fan (no triangle closes on it).
+const FAN_START: u32 = 1 << 31;
+
 impl VertexNormalsOperator {
-    /// For `faces` (#T) over `n_vertices` vertices (validated).
+    /// For `faces` (#T) over `n_vertices` vertices (validated; fewer than 2³¹ vertices).
     pub fn new(faces: &[[usize; 3]], n_vertices: usize) -> crate::Result<Self> {
+        use rayon::prelude::*;
         crate::mesh::validate_faces(faces, n_vertices)?;
-        if faces.len() > u32::MAX as usize {
-            return Err(crate::Error::InvalidInput(format!("{} faces are too many for the normals operator", faces.len())));
+        // At most two entries per corner: the offsets fit in 32 bits below this.
+        if n_vertices >= FAN_START as usize || faces.len() > (u32::MAX as usize) / 6 {
+            return Err(crate::Error::InvalidInput(format!(
+                "{} vertices and {} faces are too many for the normals operator",
+                n_vertices,
+                faces.len()
+            )));
         }
         let mut counts = vec![0usize; n_vertices + 1];
         for t in faces {
@@ -83,16 +97,29 @@ impl VertexNormalsOperator {
         for i in 0..n_vertices {
             counts[i + 1] += counts[i];
         }
-        let offsets = counts.clone();
-        let mut fill = counts;
-        let mut incident = vec![0u32; 3 * faces.len()];
-        for (f, t) in faces.iter().enumerate() {
-            for &i in t {
-                incident[fill[i]] = f as u32;
+        // Each vertex's corners as (next, previous) neighbour, in face order.
+        let mut fill = counts.clone();
+        let mut corners = vec![[0u32; 2]; 3 * faces.len()];
+        for t in faces {
+            for k in 0..3 {
+                let i = t[k];
+                corners[fill[i]] = [t[(k + 1) % 3] as u32, t[(k + 2) % 3] as u32];
                 fill[i] += 1;
             }
         }
-        Ok(Self { faces: faces.to_vec(), offsets, incident })
+        let per_vertex: Vec<Vec<u32>> = (0..n_vertices)
+            .into_par_iter()
+            .with_min_len(1024)
+            .map(|i| fans_of(&corners[counts[i]..counts[i + 1]]))
+            .collect();
+        let mut offsets = Vec::with_capacity(n_vertices + 1);
+        offsets.push(0u32);
+        let mut fans = Vec::with_capacity(4 * faces.len());
+        for f in per_vertex {
+            fans.extend_from_slice(&f);
+            offsets.push(fans.len() as u32);
+        }
+        Ok(Self { offsets, fans })
     }
 
     /// #V.
@@ -100,41 +127,77 @@ impl VertexNormalsOperator {
         self.offsets.len() - 1
     }
 
-    /// Normals of `vertices` (#V) into `out` (#V); `cross` is a reusable #T work buffer.
+    /// Bytes of the operator's per-frame data (the fans and their offsets).
+    pub fn bytes(&self) -> usize {
+        4 * (self.offsets.len() + self.fans.len())
+    }
+
+    /// The unit normal of vertex `i` of `vertices` (#V, unchecked beyond the indexing);
+    /// zero where its faces cancel out.
+    #[inline]
+    pub fn normal_at(&self, i: usize, vertices: &[Vec3]) -> Vec3 {
+        let p = vertices[i];
+        let mut s = [0.0f64; 3];
+        let mut prev = [0.0f64; 3];
+        for &e in &self.fans[self.offsets[i] as usize..self.offsets[i + 1] as usize] {
+            let q = vertices[(e & !FAN_START) as usize];
+            let d = [q[0] - p[0], q[1] - p[1], q[2] - p[2]];
+            if e & FAN_START == 0 {
+                s[0] += prev[1] * d[2] - prev[2] * d[1];
+                s[1] += prev[2] * d[0] - prev[0] * d[2];
+                s[2] += prev[0] * d[1] - prev[1] * d[0];
+            }
+            prev = d;
+        }
+        let len = (s[0] * s[0] + s[1] * s[1] + s[2] * s[2]).sqrt();
+        if len > 0.0 { [s[0] / len, s[1] / len, s[2] / len] } else { [0.0; 3] }
+    }
+
+    /// Normals of `vertices` (#V) into `out` (#V), in parallel.
     /// A vertex whose faces cancel out gets a zero normal.
     #[track_caller]
-    pub fn compute_into(&self, vertices: &[Vec3], cross: &mut Vec<Vec3>, out: &mut [Vec3]) {
+    pub fn compute_into(&self, vertices: &[Vec3], out: &mut [Vec3]) {
         use rayon::prelude::*;
         assert_eq!(vertices.len(), self.n_vertices(), "normals: vertex count");
         assert_eq!(out.len(), self.n_vertices(), "normals: output length");
-        cross.resize(self.faces.len(), [0.0; 3]);
-        cross.par_iter_mut().zip(self.faces.par_iter()).with_min_len(4096).for_each(|(c, t)| {
-            let (a, b, d) = (vertices[t[0]], vertices[t[1]], vertices[t[2]]);
-            let u = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
-            let v = [d[0] - a[0], d[1] - a[1], d[2] - a[2]];
-            *c = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
-        });
-        let cross = &cross[..];
-        out.par_iter_mut().enumerate().with_min_len(4096).for_each(|(i, n)| {
-            let mut s = [0.0; 3];
-            for &f in &self.incident[self.offsets[i]..self.offsets[i + 1]] {
-                let c = cross[f as usize];
-                s[0] += c[0];
-                s[1] += c[1];
-                s[2] += c[2];
-            }
-            let len = (s[0] * s[0] + s[1] * s[1] + s[2] * s[2]).sqrt();
-            *n = if len > 0.0 { [s[0] / len, s[1] / len, s[2] / len] } else { [0.0; 3] };
-        });
+        out.par_iter_mut().enumerate().with_min_len(4096).for_each(|(i, n)| *n = self.normal_at(i, vertices));
     }
 
     /// Normals of `vertices` (#V), a new vector.
     #[track_caller]
     pub fn compute(&self, vertices: &[Vec3]) -> Vec<Vec3> {
         let mut out = vec![[0.0; 3]; vertices.len()];
-        self.compute_into(vertices, &mut Vec::new(), &mut out);
+        self.compute_into(vertices, &mut out);
         out
     }
+}
+
+/// One vertex's corners (`(next, previous)` neighbour of each incident triangle) chained
+/// into fans: a triangle follows the one whose previous neighbour is its next. Every corner
+/// is used exactly once, so the fans' cross products are the triangles' whatever the
+/// topology; fans start at a corner no other corner leads to (a border), else anywhere.
+fn fans_of(corners: &[[u32; 2]]) -> Vec<u32> {
+    let mut used = vec![false; corners.len()];
+    let mut out = Vec::with_capacity(corners.len() + 1);
+    let mut left = corners.len();
+    while left > 0 {
+        let start = (0..corners.len())
+            .find(|&c| !used[c] && !corners.iter().enumerate().any(|(o, q)| !used[o] && o != c && q[1] == corners[c][0]))
+            .or_else(|| (0..corners.len()).find(|&c| !used[c]))
+            .expect("a corner is left");
+        used[start] = true;
+        left -= 1;
+        out.push(corners[start][0] | FAN_START);
+        out.push(corners[start][1]);
+        let mut at = corners[start][1];
+        while let Some(c) = (0..corners.len()).find(|&c| !used[c] && corners[c][0] == at) {
+            used[c] = true;
+            left -= 1;
+            out.push(corners[c][1]);
+            at = corners[c][1];
+        }
+    }
+    out
 }
 
 #[cfg(test)]
@@ -179,5 +242,43 @@ mod tests {
             }
         }
         assert!(VertexNormalsOperator::new(&[[0, 1, 7]], 3).is_err());
+    }
+
+    /// The straightforward area-weighted normals: every face's cross product scattered to
+    /// its corners, in face order (the reference of the fan gather).
+    fn scattered_normals(v: &[Vec3], faces: &[[usize; 3]]) -> Vec<Vec3> {
+        vertex_normals_of(v, faces, NormalWeighting::Area)
+    }
+
+    #[test]
+    fn fans_match_the_scatter_on_borders_and_non_manifold_fans() {
+        // A subdivided sphere (closed), the same with a cap of faces removed (a border), and
+        // with a second sheet glued at one vertex and a fin on one edge (not discs).
+        let sphere = crate::geodesic::tests::sphere(2);
+        let (mut v, faces) = (sphere.vertices().to_vec(), sphere.faces().to_vec());
+        let mut seed = 7u64;
+        for q in v.iter_mut() {
+            for x in q.iter_mut() {
+                seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                *x = *x * 3.0 + 100.0 + 0.05 * ((seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5);
+            }
+        }
+        let open: Vec<[usize; 3]> = faces.iter().copied().filter(|t| t.iter().all(|&i| v[i][2] < 102.0)).collect();
+        let mut odd = open.clone();
+        let n = v.len();
+        v.extend_from_slice(&[[110.0, 100.0, 100.0], [110.0, 101.0, 100.0], [99.0, 99.0, 110.0], [99.0, 102.0, 90.0]]);
+        odd.push([0, n, n + 1]);
+        odd.push([open[0][0], open[0][1], n + 2]);
+        odd.push([open[0][1], open[0][0], n + 3]);
+        for f in [&faces, &open, &odd] {
+            let op = VertexNormalsOperator::new(f, v.len()).unwrap();
+            let want = scattered_normals(&v, f);
+            let got = op.compute(&v);
+            for (i, (a, b)) in got.iter().zip(&want).enumerate() {
+                for k in 0..3 {
+                    assert!((a[k] - b[k]).abs() < 1e-9, "vertex {i}: {a:?} vs {b:?}");
+                }
+            }
+        }
     }
 }

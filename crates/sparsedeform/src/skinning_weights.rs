@@ -314,6 +314,86 @@ pub fn lbs(rest: &[Vec3], weights: &SkinningWeights, transforms: &[RigidTransfor
         .collect()
 }
 
+/// [`lbs`] for per-frame use: the weights as one compact CSR (32-bit bone indices, no
+/// per-vertex allocation to chase), built once per model. Each vertex blends its bones'
+/// `[s R | t]` (3 × 4) and applies the blend once: `v_i = (Σ_j w_ij [s_j R_j | t_j]) v_r,i`,
+/// Eq. (1) regrouped (equal to [`lbs`] up to rounding).
+#[derive(Debug, Clone)]
+pub struct LbsOperator {
+    /// Vertex `i`'s influences are `bone[offsets[i]..offsets[i + 1]]`, `weight[..]`, #V rows.
+    offsets: Vec<u32>,
+    bone: Vec<u32>,
+    weight: Vec<f64>,
+    n_bones: usize,
+}
+
+impl LbsOperator {
+    /// For `weights` (#V rows over #B bones; fewer than 2³² influences in all).
+    pub fn new(weights: &SkinningWeights) -> Result<Self> {
+        let total: usize = weights.influences.iter().map(|r| r.len()).sum();
+        if total >= u32::MAX as usize || weights.n_bones >= u32::MAX as usize {
+            return Err(Error::InvalidInput(format!("{total} skinning influences over {} bones are too many", weights.n_bones)));
+        }
+        let mut offsets = Vec::with_capacity(weights.influences.len() + 1);
+        offsets.push(0u32);
+        let (mut bone, mut weight) = (Vec::with_capacity(total), Vec::with_capacity(total));
+        for row in &weights.influences {
+            for &(b, w) in row {
+                if b >= weights.n_bones {
+                    return Err(Error::IndexOutOfRange { what: "bone (in LBS weights)", index: b, len: weights.n_bones });
+                }
+                bone.push(b as u32);
+                weight.push(w);
+            }
+            offsets.push(bone.len() as u32);
+        }
+        Ok(Self { offsets, bone, weight, n_bones: weights.n_bones })
+    }
+
+    /// #V.
+    pub fn n_vertices(&self) -> usize {
+        self.offsets.len() - 1
+    }
+
+    /// The skinned positions of `rest` (#V) under `transforms` (#B `posed_from_rest`).
+    #[track_caller]
+    pub fn apply(&self, rest: &[Vec3], transforms: &[RigidTransform]) -> Vec<Vec3> {
+        assert_eq!(rest.len(), self.n_vertices(), "lbs: vertex count of rest and weights");
+        assert_eq!(transforms.len(), self.n_bones, "lbs: one transform per bone");
+        // Row-major [s R | t] of every bone.
+        let m: Vec<[f64; 12]> = transforms
+            .iter()
+            .map(|t| {
+                let r = t.rotation * t.scale;
+                let v = t.translation;
+                [r[(0, 0)], r[(0, 1)], r[(0, 2)], v.x, r[(1, 0)], r[(1, 1)], r[(1, 2)], v.y, r[(2, 0)], r[(2, 1)], r[(2, 2)], v.z]
+            })
+            .collect();
+        let mut out = vec![[0.0; 3]; rest.len()];
+        out.par_chunks_mut(4096).enumerate().for_each(|(chunk, out)| {
+            let first = chunk * 4096;
+            for (i, o) in out.iter_mut().enumerate() {
+                let v = first + i;
+                let r = self.offsets[v] as usize..self.offsets[v + 1] as usize;
+                let mut a = [0.0; 12];
+                for (&b, &w) in self.bone[r.clone()].iter().zip(&self.weight[r]) {
+                    let mb = &m[b as usize];
+                    for k in 0..12 {
+                        a[k] += w * mb[k];
+                    }
+                }
+                let q = rest[v];
+                *o = [
+                    a[0] * q[0] + a[1] * q[1] + a[2] * q[2] + a[3],
+                    a[4] * q[0] + a[5] * q[1] + a[6] * q[2] + a[7],
+                    a[8] * q[0] + a[9] * q[1] + a[10] * q[2] + a[11],
+                ];
+            }
+        });
+        out
+    }
+}
+
 /// The LBS fitting error of every example (#F): the RMS vertex distance between
 /// `lbs(reference, weights, transforms[f])` and `examples[f]`, over the largest side of
 /// `reference`'s bounding box (crate::rms_error, the paper's Table 2 measure).
@@ -430,6 +510,25 @@ mod tests {
                 assert!((0..3).all(|k| (a[k] - b[k]).abs() < 1e-14));
             }
         }
+    }
+
+    #[test]
+    fn lbs_operator_equals_lbs() {
+        // Far from the origin and scaled, so that a regrouping that lost translation
+        // invariance would show.
+        let (mesh, bones, truth, _) = known_lbs(3);
+        let rest: Vec<Vec3> = mesh.vertices().iter().map(|q| [q[0] + 500.0, q[1] - 300.0, q[2] + 40.0]).collect();
+        let op = LbsOperator::new(&truth).unwrap();
+        let (lo, hi) = crate::mesh::bounding_box(&rest);
+        let side = (0..3).map(|k| hi[k] - lo[k]).fold(0.0, f64::max);
+        for tr in &bones.transforms {
+            let tr: Vec<RigidTransform> = tr.iter().map(|t| RigidTransform { scale: 1.3, ..*t }).collect();
+            for (a, b) in op.apply(&rest, &tr).iter().zip(&lbs(&rest, &truth, &tr)) {
+                assert!((0..3).all(|k| (a[k] - b[k]).abs() < 1e-12 * side), "{a:?} vs {b:?}");
+            }
+        }
+        let bad = SkinningWeights { influences: vec![vec![(4, 1.0)]], n_bones: 4 };
+        assert!(matches!(LbsOperator::new(&bad), Err(Error::IndexOutOfRange { .. })));
     }
 
     #[test]

@@ -221,15 +221,14 @@ pub fn taubin_smoothing(vertices: &[Vec3], faces: &[[usize; 3]], fixed: &[usize]
     let mut b = vec![[0.0; 3]; vertices.len()];
     let normals_op = if options.normal_only { Some(crate::normals::VertexNormalsOperator::new(faces, vertices.len())?) } else { None };
     let mut normals = vec![[0.0; 3]; vertices.len()];
-    let mut cross = Vec::new();
     for _ in 0..options.iterations {
         let n = normals_op.as_ref().map(|op| {
-            op.compute_into(&a, &mut cross, &mut normals);
+            op.compute_into(&a, &mut normals);
             &normals[..]
         });
         umbrella.step(&a, &mut b, options.lambda, n);
         let n = normals_op.as_ref().map(|op| {
-            op.compute_into(&b, &mut cross, &mut normals);
+            op.compute_into(&b, &mut normals);
             &normals[..]
         });
         umbrella.step(&b, &mut a, options.mu, n);
