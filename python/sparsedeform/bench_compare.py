@@ -101,6 +101,7 @@ class _Worker:
         line = self.proc.stdout.readline()
         if not line:
             code = self.proc.wait()
+            self.close()
             raise InputError(f"the {self.name} build's benchmark worker failed (exit code {code}); its error is above")
         return json.loads(line)
 
@@ -117,6 +118,11 @@ class _Worker:
             except BrokenPipeError:
                 pass
             self.proc.wait(timeout=60)
+        for f in (self.proc.stdin, self.proc.stdout):
+            try:
+                f.close()
+            except BrokenPipeError:
+                pass
 
 
 def _round_medians(stages: list[dict]) -> dict:
@@ -190,8 +196,8 @@ def run_compare(examples, other, controls=None, *, method: Optional[str] = None,
         mode = detail_mode if details is not None else "-"
         workers = []
         try:
-            workers = [_Worker(sys.executable, tmp / "model.sdm", tmp / "poses.npy", mode, "this"),
-                       _Worker(other_python, tmp / "model.sdm", tmp / "poses.npy", mode, "other")]
+            workers.append(_Worker(sys.executable, tmp / "model.sdm", tmp / "poses.npy", mode, "this"))
+            workers.append(_Worker(other_python, tmp / "model.sdm", tmp / "poses.npy", mode, "other"))
             per_round = {k: {"this": [], "other": []} for k in kinds}
             for r in range(int(rounds)):
                 order = workers if r % 2 == 0 else workers[::-1]
