@@ -477,7 +477,7 @@ impl Model {
     }
 
     /// One detailed frame with per-stage seconds: (base, detailed, {"rotations", "translations",
-    /// "skinning", "subdivide", "normals", "displace"}).
+    /// "skinning", "subdivide", "normals_displace"}).
     fn synthesize_detailed_timed<'py>(&self, py: Python<'py>, controls: PyReadonlyArray2<f64>, mode: &str) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, Bound<'py, PyDict>)> {
         let c = points(&controls, "controls")?;
         let mode = DetailMode::parse(mode).map_err(to_py)?;
@@ -487,8 +487,7 @@ impl Model {
         dict.set_item("translations", t.base.translations)?;
         dict.set_item("skinning", t.base.skinning)?;
         dict.set_item("subdivide", t.detail.subdivide)?;
-        dict.set_item("normals", t.detail.normals)?;
-        dict.set_item("displace", t.detail.displace)?;
+        dict.set_item("normals_displace", t.detail.normals_and_displace)?;
         Ok((points_out(py, &b), points_out(py, &d), dict))
     }
 
@@ -581,6 +580,8 @@ impl Model {
         out.set_item("levels", d.levels())?;
         out.set_item("detailed_vertices", d.n_detailed())?;
         out.set_item("bytes_per_vertex", d.bytes_per_vertex())?;
+        out.set_item("operator_bytes", d.operator_bytes())?;
+        out.set_item("frame_bytes", d.frame_bytes())?;
         out.set_item("source", if d.smoothing().is_some() { "smooth" } else { "meshes" })?;
         match d.smoothing() {
             Some(t) => {

@@ -21,7 +21,7 @@ use crate::rbf::{RbfOptions, RbfRegressor};
 use crate::ridge::{RidgeOptions, RidgeRegressor};
 use crate::rig_frame::{DetailWeights, RigFrame};
 use crate::rigid_alignment::RigidTransform;
-use crate::skinning_weights::{lbs, lbs_errors, refit_bone_transforms, skinning_weights, SkinningOptions, SkinningWeights};
+use crate::skinning_weights::{lbs_errors, refit_bone_transforms, skinning_weights, LbsOperator, SkinningOptions, SkinningWeights};
 use crate::regressor::Regressor;
 use crate::{Error, Result, TriMesh, Vec3};
 use nalgebra::{Matrix3, Quaternion, Rotation3, UnitQuaternion, Vector3};
@@ -231,6 +231,8 @@ struct BoneRig {
     /// Bone of each triangle, #T (for display: the paper's Fig. 4a).
     face_bone: Vec<usize>,
     weights: SkinningWeights,
+    /// `weights` compact, for the per-frame skinning; rebuilt when loaded.
+    lbs: LbsOperator,
     bones: Vec<BoneModel>,
     /// LBS fitting error of each training example (Table 2 measure), #F.
     lbs_errors: Vec<f64>,
@@ -486,7 +488,7 @@ impl Model {
         if frame.pose_from_rest.len() != rig.weights.n_bones {
             return Err(Error::ShapeMismatch { what: "rig frame bone count", expected: rig.weights.n_bones, got: frame.pose_from_rest.len() });
         }
-        Ok(lbs(&self.rest, &rig.weights, &frame.pose_from_rest))
+        Ok(rig.lbs.apply(&self.rest, &frame.pose_from_rest))
     }
 
     /// A frame applied with its detail: the base ([`Self::skin`], #V) and the detailed mesh
@@ -513,7 +515,7 @@ impl Model {
             Predictor::Bones(rig) => {
                 let (frame, mut times) = self.rig_frame_timed(c, None)?;
                 let t2 = Instant::now();
-                let v = lbs(&self.rest, &rig.weights, &frame.pose_from_rest);
+                let v = rig.lbs.apply(&self.rest, &frame.pose_from_rest);
                 times.skinning = t2.elapsed().as_secs_f64();
                 Ok((v, times, want_transforms.then_some(frame.pose_from_rest)))
             }
@@ -731,7 +733,8 @@ impl Model {
                 None
             };
             let groups = kernel_groups(&bones);
-            Predictor::Bones(BoneRig { face_bone, weights, bones, lbs_errors, poisson, stretch, groups })
+            let lbs = LbsOperator::new(&weights).map_err(|e| Error::Format(format!("model file: skinning weights: {e}")))?;
+            Predictor::Bones(BoneRig { face_bone, weights, lbs, bones, lbs_errors, poisson, stretch, groups })
         } else {
             let regressor = match method {
                 Method::Ridge => VertexRegressor::Ridge(RidgeRegressor::read(&mut r)?),
@@ -882,7 +885,7 @@ impl Model {
             self.check_controls(c)?;
             let (frame, mut times) = self.rig_frame_timed(c, Some(mode))?;
             let t2 = Instant::now();
-            let base = lbs(&self.rest, &rig.weights, &frame.pose_from_rest);
+            let base = rig.lbs.apply(&self.rest, &frame.pose_from_rest);
             times.skinning = t2.elapsed().as_secs_f64();
             let (detailed, detail) = layer.synthesize_weighted(&base, mode, frame.detail.as_ref().map(|d| d.weights.as_slice()))?;
             return Ok((finite_synthesis(base, "vertex")?, finite_synthesis(detailed, "detailed vertex")?, DetailedStageTimes { base: times, detail }));
@@ -958,7 +961,8 @@ impl BoneRig {
             None
         };
         let groups = kernel_groups(&models);
-        Ok(BoneRig { face_bone: bones.face_bone, weights, bones: models, lbs_errors: errors, poisson, stretch, groups })
+        let lbs = LbsOperator::new(&weights)?;
+        Ok(BoneRig { face_bone: bones.face_bone, weights, lbs, bones: models, lbs_errors: errors, poisson, stretch, groups })
     }
 
     /// Every bone's predicted rotation for control positions `c` (#K), #B, and with a
@@ -1561,7 +1565,7 @@ mod tests {
             None => rig.poisson.solve(&rotations, c, prior.as_deref(), None).unwrap(),
         };
         let ts: Vec<RigidTransform> = rotations.iter().zip(&translations).map(|(r, t)| RigidTransform { rotation: *r, translation: *t, scale: 1.0 }).collect();
-        let base = lbs(&m.rest, &rig.weights, &ts);
+        let base = rig.lbs.apply(&m.rest, &ts);
         let x: Vec<f64> = c.iter().flatten().copied().collect();
         let length = m.rest_length();
         let bone_x: Vec<f64> = ts.iter().flat_map(|t| bone_feature(&t.rotation, &t.translation, length)).collect();
