@@ -187,22 +187,117 @@ def test_ik_reaches_a_reachable_target_on_the_hand(skeleton):
     rot = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
     moved = (rest - rest[0]) @ rot.T + rest[0] + [0.01, -0.02, 0.03]
     targets = moved[skeleton.end_effectors]
-    sol = skeleton.solve_ik(targets)
+    sol = skeleton.solve_ik(targets, method="dls")
     assert sol.max_error <= 1e-3 * skeleton.scale
     np.testing.assert_allclose(sol.controls[skeleton.end_effectors], targets, atol=1e-3 * skeleton.scale)
     np.testing.assert_allclose(_bone_lengths(skeleton, sol.controls), _bone_lengths(skeleton, rest), atol=1e-9)
+    # The pose prior (the default with a Model's skeleton) reaches them too.
+    assert skeleton.has_prior
+    for method in ("prior", "prior_start"):
+        sol = skeleton.solve_ik(targets, method=method)
+        assert sol.max_error <= 1e-3 * skeleton.scale
+        np.testing.assert_allclose(sol.controls[skeleton.end_effectors], targets, atol=1e-3 * skeleton.scale)
+
+
+def test_the_pose_prior_reproduces_every_training_pose_from_its_effectors(model, skeleton):
+    examples = model.example_controls
+    ee = skeleton.end_effectors
+    sol = skeleton.solve_ik(examples[:, ee])
+    assert sol.controls.shape == examples.shape and (sol.max_error == 0).all()
+    np.testing.assert_array_equal(sol.controls[:, ee], examples[:, ee])
+    err = np.linalg.norm(sol.controls - examples, axis=2) / skeleton.scale
+    # Controls whose residual leave-one-out kept are interpolated: exact up to examples that
+    # show a chain's tip at one place with slightly different joints (their mean there).
+    choices = skeleton.prior_choices
+    assert {c for c, *_ in choices} == set(skeleton.internal_controls)
+    kept = [c for c, _, _, width in choices if width > 0]
+    if kept:
+        assert err[:, kept].max() < 1e-4, err[:, kept].max(axis=0)
+    # The others are a smooth fit: near the examples, still nearer than the rigid plain DLS.
+    dls = skeleton.solve_ik(examples[:, ee], method="dls")
+    dls_err = np.linalg.norm(dls.controls - examples, axis=2) / skeleton.scale
+    assert err.mean() < 0.5 * dls_err.mean(), (err.mean(), dls_err.mean())
+
+
+def test_the_pose_prior_keeps_far_and_absurd_targets_finite(skeleton):
+    rest = skeleton.rest
+    targets = rest[skeleton.end_effectors].copy()
+    targets[2] = rest[0] + 20 * (rest[7] - rest[0])
+    for t in (targets, np.where(np.arange(6)[:, None] == 3, 1e300, targets)):
+        sol = skeleton.solve_ik(t)
+        assert np.isfinite(sol.controls).all()
+        assert np.linalg.norm(sol.controls - rest[0], axis=1).max() < 3 * skeleton.scale
+    sol = skeleton.solve_ik(targets)
+    dls = skeleton.solve_ik(targets, method="dls")
+    assert abs(sol.max_error - dls.max_error) < 1e-3 * skeleton.scale  # as near as the rigid chain gets
+    bare = Skeleton(skeleton.joints, skeleton.end_effectors, rest)
+    assert not bare.has_prior and bare.solve_ik(targets).iterations > 0  # DLS without examples
+    with pytest.raises(InputError, match="needs the training examples"):
+        bare.solve_ik(targets, method="prior")
+    with pytest.raises(InputError, match="unknown IK method"):
+        skeleton.solve_ik(targets, method="magic")
+    with pytest.raises(InputError, match=r"examples must have shape \(P, 20, 3\)"):
+        Skeleton(skeleton.joints, skeleton.end_effectors, rest, examples=np.zeros((3, 19, 3)))
+
+
+def test_suggested_skeleton_is_a_tree_rooted_at_the_first_effector(model, tmp_path):
+    from sparsedeform.skeleton import suggest_skeleton
+
+    ee = [3, 0, 7, 11, 15, 19]
+    for metric in ("geodesic", "euclidean"):
+        sk = suggest_skeleton(model, ee, metric=metric)
+        parents = [j["parent"] for j in sk.joints]
+        assert [j["control"] for j in sk.joints] == list(range(20))
+        assert [c for c, p in enumerate(parents) if p is None] == [3]
+        for c in range(20):  # every control reaches the root without a cycle
+            seen, x = set(), c
+            while parents[x] is not None:
+                assert x not in seen
+                seen.add(x)
+                x = parents[x]
+            assert x == 3
+        assert sk.end_effectors == ee and sk.has_prior
+        back = Skeleton.load(sk.save(tmp_path / f"{metric}.json"), model)
+        assert back.joints == sk.joints and back.end_effectors == ee
+        sol = sk.solve_ik(model.example_controls[5][ee])
+        assert sol.max_error == 0 and np.isfinite(sol.controls).all()
+    # Edge paths follow the fingers: each fingertip hangs from its own finger's controls.
+    sk = suggest_skeleton(model, [0, 3, 7, 11, 15, 19])
+    parents = [j["parent"] for j in sk.joints]
+    assert parents[7] == 6 and parents[6] == 5 and parents[19] == 18
+    with pytest.raises(InputError, match="out of range"):
+        suggest_skeleton(model, [0, 20])
+    with pytest.raises(InputError, match="twice"):
+        suggest_skeleton(model, [0, 3, 0])
+    with pytest.raises(InputError, match="needs the mesh"):
+        suggest_skeleton(model.rest[model.controls], [0, 3])
+    with pytest.raises(InputError, match="unknown skeleton metric"):
+        suggest_skeleton(model, [0], metric="manhattan")
+
+
+def test_cli_skeleton_suggest(hand_dir, model_path, tmp_path):
+    out = tmp_path / "sk.json"
+    r = run("skeleton", "suggest", str(hand_dir / "examples.npz"), "--end-effectors", "0,3,7,11,15,19", "-o", str(out))
+    assert r.returncode == 0, r.stderr
+    data = json.loads(out.read_text())
+    assert data["format"] == "sparsedeform-skeleton" and data["end_effectors"] == [0, 3, 7, 11, 15, 19]
+    assert [j["parent"] for j in data["joints"]][0] is None and len(data["labels"]) == 20
+    r = run("skeleton", "suggest", str(model_path), "--end-effectors", "0,7", "--metric", "euclidean", "-o", str(out))
+    assert r.returncode == 0, r.stderr
+    r = run("skeleton", "suggest", str(hand_dir / "examples.npz"), "--end-effectors", "0,x", "-o", str(out))
+    assert r.returncode != 0 and "comma-separated" in r.stderr
 
 
 def test_ik_is_finite_and_nearest_on_an_unreachable_target(skeleton):
     rest = skeleton.rest
     targets = rest[skeleton.end_effectors].copy()
     targets[2] = rest[0] + 20 * (rest[7] - rest[0])  # the index tip, far beyond its reach
-    sol = skeleton.solve_ik(targets)
+    sol = skeleton.solve_ik(targets, method="dls")
     assert np.isfinite(sol.controls).all()
     np.testing.assert_allclose(_bone_lengths(skeleton, sol.controls), _bone_lengths(skeleton, rest), atol=1e-9)
     # It got closer than where it started, and is stretched towards the target.
     assert np.linalg.norm(sol.controls[7] - targets[2]) < np.linalg.norm(rest[7] - targets[2])
-    seq = skeleton.solve_ik(np.stack([targets, rest[skeleton.end_effectors]]))
+    seq = skeleton.solve_ik(np.stack([targets, rest[skeleton.end_effectors]]), method="dls")
     assert seq.controls.shape == (2, 20, 3) and np.isfinite(seq.controls).all()
     assert seq.max_error[1] <= 1e-3 * skeleton.scale
 
@@ -434,9 +529,14 @@ def test_drive_eval_ik_on_the_hand(hand_dir, model, tmp_path):
 
     r = ik_eval(hand_dir, model=model)
     assert r["frames"] == 12 and r["internal_controls"] == 14
-    assert r["end_effector_reach"]["frames_within_1e-3"] == 12 and r["end_effector_reach"]["max"] <= 1e-3
-    # Six points leave the hidden joints free: worse than 20 controls, but the same hand.
-    assert r["all_controls_vs_truth"]["mean_vertex"] < r["ik_vs_truth"]["mean_vertex"] < 0.1
+    assert set(r["ik_methods"]) == {"prior", "prior_start", "dls"}
+    for m in r["ik_methods"].values():
+        assert m["end_effector_reach"]["frames_within_1e-3"] == 12 and m["end_effector_reach"]["max"] <= 1e-3
+        # Six points leave the hidden joints to the IK: worse than 20 controls, but the same hand.
+        assert r["all_controls_vs_truth"]["mean_vertex"] < m["ik_vs_truth"]["mean_vertex"] < 0.1
+    # The examples' pose prior places the hidden joints nearer the truth than the plain DLS.
+    prior, dls = r["ik_methods"]["prior"], r["ik_methods"]["dls"]
+    assert prior["internal_control_error"]["mean"] < dls["internal_control_error"]["mean"]
     out = tmp_path / "drive.json"
     assert main(["--hand", str(hand_dir), "--bones", str(BONES), "-o", str(out)]) == 0
     assert json.loads(out.read_text())["ik"]["end_effectors"] == [0, 3, 7, 11, 15, 19]

@@ -40,7 +40,7 @@ from .details import DETAIL_MODES
 from .detail_evaluation import DetailCrossvalResult, crossval_details
 from .synthesis import save_frames, synthesize_track
 from .bench import run_bench
-from .skeleton import IkResult, Skeleton
+from .skeleton import IkResult, Skeleton, save_skeleton, suggest_skeleton
 from .animation import Animation, CaptureSettings, save_animation
 from . import tracks
 from .demo import run_demo
@@ -56,7 +56,7 @@ __all__ = [
     "Model", "METHODS", "DEFAULT_METHOD", "crossval", "CrossvalResult",
     "synthesize_track", "save_frames", "run_bench", "run_demo",
     "generate_hand",
-    "Skeleton", "IkResult", "Animation", "CaptureSettings", "save_animation", "tracks",
+    "Skeleton", "IkResult", "suggest_skeleton", "save_skeleton", "Animation", "CaptureSettings", "save_animation", "tracks",
     "register", "Registration", "retile", "load_markers", "save_markers",
     "DETAIL_MODES", "crossval_details", "DetailCrossvalResult",
 ]

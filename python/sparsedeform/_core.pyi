@@ -130,7 +130,12 @@ class Skeleton:
         parents: Sequence[Optional[int]],
         end_effectors: Sequence[int],
         rest: npt.NDArray[np.float64],
+        examples: Optional[npt.NDArray[np.float64]] = None,
     ) -> None: ...
+    @property
+    def has_prior(self) -> bool: ...
+    @property
+    def prior_choices(self) -> list[tuple[int, str, float, float]]: ...
     @property
     def n_controls(self) -> int: ...
     @property
@@ -143,11 +148,11 @@ class Skeleton:
     def rest(self) -> npt.NDArray[np.float64]: ...
     def solve(
         self, start: npt.NDArray[np.float64], targets: npt.NDArray[np.float64],
-        damping: float, max_iterations: int, tolerance: float,
+        damping: float, max_iterations: int, tolerance: float, method: str,
     ) -> tuple[npt.NDArray[np.float64], int, float]: ...
     def solve_sequence(
         self, start: npt.NDArray[np.float64], targets: npt.NDArray[np.float64],
-        damping: float, max_iterations: int, tolerance: float,
+        damping: float, max_iterations: int, tolerance: float, method: str,
     ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int64], npt.NDArray[np.float64]]: ...
 
 # Scan registration (issue 7)

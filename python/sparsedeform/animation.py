@@ -128,7 +128,8 @@ class Animation:
 
 def animate(model, track: Track, *, ik: Optional[Skeleton] = None,
             capture: Union[CaptureSettings, bool, None] = None, progress: Optional[Progress] = None,
-            chunk: int = 16, source: str = "track", ik_damping: float = 0.02) -> Animation:
+            chunk: int = 16, source: str = "track", ik_damping: float = 0.02,
+            ik_method: Optional[str] = None) -> Animation:
     """Mesh frames of ``model`` driven by ``track``; see the module docstring for the steps.
 
     Parameters
@@ -147,6 +148,8 @@ def animate(model, track: Track, *, ik: Optional[Skeleton] = None,
         Called after each chunk of synthesised frames.
     ik_damping : float
         The DLS damping, a fraction of the skeleton's scale (see :meth:`Skeleton.solve_ik`).
+    ik_method : {"prior", "prior_start", "dls"}, optional
+        See :meth:`Skeleton.solve_ik`; default: the pose prior when the skeleton has one.
     """
     if capture is True:
         capture = CaptureSettings()
@@ -222,7 +225,7 @@ def animate(model, track: Track, *, ik: Optional[Skeleton] = None,
     # 5. IK
     ik_error = None
     if ik is not None:
-        sol = ik.solve_ik(points[:, ik.end_effectors], start=rest_controls, damping=ik_damping)
+        sol = ik.solve_ik(points[:, ik.end_effectors], start=rest_controls, damping=ik_damping, method=ik_method)
         points, ik_error = sol.controls, np.asarray(sol.max_error)
     if not np.isfinite(points).all():
         raise NumericalError(f"{source}: non-finite control positions after preparation (a bug)")

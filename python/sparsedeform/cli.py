@@ -94,6 +94,9 @@ def _parser() -> argparse.ArgumentParser:
     anim.add_argument("-o", "--output", required=True,
                       help="OUT.npz (vertices F x V x 3), OUT.obj/.ply (one file per frame) or OUT.usd/.usda/.usdc")
     anim.add_argument("--ik", metavar="SKELETON", help="skeleton file (skeleton.json): read only the end effectors, solve the rest")
+    anim.add_argument("--ik-method", choices=["prior", "prior_start", "dls"],
+                      help="with --ik: prior (the examples' pose prior places the internal controls; the default), "
+                           "prior_start (damped least squares from the prior's pose) or dls (the paper's plain IK)")
     anim.add_argument("--damping", type=float, default=0.02,
                       help="with --ik: the damped-least-squares damping, a fraction of the skeleton's size "
                            "(default: %(default)s)")
@@ -157,6 +160,21 @@ def _parser() -> argparse.ArgumentParser:
     sug.add_argument("--frame", type=int, default=0, help="frame to sample on (default: %(default)s)")
     sug.add_argument("-o", "--output", help="write the indices to this text file (default: print)")
     sug.set_defaults(run=_controls_suggest)
+
+    skel = sub.add_parser("skeleton", help="skeleton tools (IK)")
+    ssub = skel.add_subparsers(title="actions", metavar="ACTION")
+    ssug = ssub.add_parser("suggest", help="build a skeleton file over a model's controls for IK",
+                           description="A ball-joint tree over the control points (minimum spanning tree by edge-path "
+                                       "or straight-line distance), rooted at the first end effector.")
+    ssug.add_argument("examples", help="example set with control points (.npz, mesh folder), or a model file")
+    ssug.add_argument("--end-effectors", required=True, metavar="I,J,...",
+                      help="control indices (0-based, in the controls' order) the user drives; the first is the root")
+    ssug.add_argument("--metric", choices=["geodesic", "euclidean"], default="geodesic",
+                      help="distance between controls (default: %(default)s: edge paths on the mesh)")
+    ssug.add_argument("--controls", metavar="FILE", help="control vertex indices (default: the example set's)")
+    ssug.add_argument("--frame", type=int, default=0, help="frame whose mesh gives the distances (default: %(default)s)")
+    ssug.add_argument("-o", "--output", required=True, help="skeleton file to write (skeleton.json)")
+    ssug.set_defaults(run=_skeleton_suggest)
 
     al = sub.add_parser("align", help="rigidly align every example to a reference frame")
     al.add_argument("examples")
@@ -512,6 +530,45 @@ def _controls_suggest(args: argparse.Namespace) -> None:
         print("\n".join(str(i) for i in idx))
 
 
+def _skeleton_suggest(args: argparse.Namespace) -> None:
+    from .errors import InputError
+    from .formats import load_controls, load_examples
+    from .skeleton import suggest_skeleton
+
+    try:
+        ee = [int(x) for x in args.end_effectors.split(",") if x.strip()]
+    except ValueError:
+        raise InputError(f"--end-effectors must be comma-separated control indices, got {args.end_effectors!r}") from None
+    if _is_model_file(args.examples):
+        from .model import Model
+
+        sk = suggest_skeleton(Model.load(args.examples), ee, metric=args.metric)
+    else:
+        ex = load_examples(args.examples)
+        if not 0 <= args.frame < ex.n_frames:
+            raise InputError(f"--frame {args.frame} is out of range: {args.examples} has {ex.n_frames} frames")
+        controls = ex.controls if args.controls is None else load_controls(args.controls, ex.n_vertices)[0]
+        if controls is None:
+            raise InputError(f"{args.examples} has no control points: give --controls FILE")
+        controls = np.asarray(controls)
+        verts = np.asarray(ex.vertices[args.frame], dtype=np.float64)
+        labels = getattr(ex, "labels", None)
+        sk = suggest_skeleton(verts[controls], ee, vertices=verts, faces=ex.faces, controls=controls,
+                              metric=args.metric, labels=None if labels is None else [str(x) for x in labels])
+    sk.save(args.output)
+    leaves = sum(1 for c in range(sk.n_controls) if all(j["parent"] != c for j in sk.joints))
+    print(f"skeleton over {sk.n_controls} controls ({leaves} leaves), rooted at control {ee[0]}, "
+          f"end effectors {ee}, written to {args.output}")
+
+
+def _is_model_file(path) -> bool:
+    try:
+        with open(path, "rb") as f:
+            return f.read(8) == b"SPDFMODL"
+    except OSError:
+        return False
+
+
 def _align(args: argparse.Namespace) -> None:
     import dataclasses
 
@@ -566,7 +623,7 @@ def _animate(args: argparse.Namespace) -> None:
     t0 = time.perf_counter()
     with tqdm(total=track.n_frames, desc="animate", unit="frame", disable=None, file=sys.stderr, leave=False) as bar:
         result = model.animate(track, ik=ik, capture=capture, progress=lambda done, total: bar.update(done - bar.n),
-                               ik_damping=args.damping)
+                               ik_damping=args.damping, ik_method=args.ik_method)
     seconds = time.perf_counter() - t0
     written = save_animation(out, result, fmt)
     where = str(written[0]) if len(written) == 1 else f"{written[0]} .. {written[-1].name}"

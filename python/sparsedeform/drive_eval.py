@@ -1,12 +1,19 @@
 """The driving acceptance measures (issue 5, §8), written as JSON.
 
-``python -m sparsedeform.drive_eval --hand DIR [--samba PATH] -o drive.json``
+``python -m sparsedeform.drive_eval --hand DIR [--samba PATH] [--horse PATH] -o drive.json``
 
 * **IK on the demo hand** (:func:`ik_eval`): a model trained on ``DIR/examples.npz`` is driven
-  by the test track's six end effectors through the skeleton's damped-least-squares IK, and
-  by all 20 true controls; the mean vertex error between the two (and each against
+  by the test track's six end effectors through the skeleton's IK (every method of
+  ``IK_METHODS``: the examples' pose prior, DLS from the prior's pose, the paper's plain DLS),
+  and by all 20 true controls; the mean vertex error between the two (and each against
   ``truth.npz``) in units of the rest pose's largest bounding-box side, and how closely the IK
   reached its targets.
+* **IK on a mesh sequence** (:func:`sequence_ik_eval`, e.g. the horse gallop): trained on
+  ``n_train`` evenly spaced frames (aligned to frame 0) with the sequence's controls, driven
+  on the other frames from the five controls picked by geometry (:func:`pick_limb_effectors`:
+  the four lowest along the up axis as feet, then the highest other one as the head, the
+  root) through a suggested skeleton (:func:`sparsedeform.skeleton.suggest_skeleton`), next to
+  driving it by all the true controls.
 * **Capture robustness** (:func:`capture_eval`): a model trained on every ``stride``-th frame
   of a mesh sequence (samba), aligned to frame 0, is driven by markers at its control
   vertices taken from the raw (unaligned) frames of the whole sequence, through the capture
@@ -30,10 +37,10 @@ from .animation import CAPTURE_BETA, CaptureSettings
 from .formats import Track, load_examples, load_track
 from .geometry import align_frames, rms_error
 from .model import Model
-from .skeleton import Skeleton
+from .skeleton import IK_METHODS, Skeleton, suggest_skeleton
 from .tracks import MarkerMapping
 
-__all__ = ["ik_eval", "capture_eval", "main"]
+__all__ = ["ik_eval", "sequence_ik_eval", "pick_limb_effectors", "capture_eval", "main"]
 
 
 def _errors(a: np.ndarray, b: np.ndarray, reference: np.ndarray) -> dict:
@@ -45,8 +52,35 @@ def _errors(a: np.ndarray, b: np.ndarray, reference: np.ndarray) -> dict:
             "rms_mean": float(rms.mean()), "rms_max": float(rms.max())}
 
 
+def _ik_methods(model: Model, skeleton: Skeleton, track: Track, truth: np.ndarray, full, reference: np.ndarray) -> dict:
+    """Each IK method driven by the track's end-effector columns: errors, reach, internal controls."""
+    ee_only = Track(track.positions[:, skeleton.end_effectors], track.visible[:, skeleton.end_effectors], track.fps)
+    internal = skeleton.internal_controls
+    scale = skeleton.scale
+    out = {}
+    for method in IK_METHODS:
+        t0 = time.perf_counter()
+        driven = model.animate(ee_only, ik=skeleton, ik_method=method)
+        seconds = time.perf_counter() - t0
+        reach = driven.ik_max_error / scale
+        ctrl_err = np.linalg.norm(driven.controls[:, internal] - track.positions[:, internal], axis=2) / scale
+        out[method] = {
+            "ik_vs_all_controls": _errors(driven.vertices, full.vertices, reference),
+            "ik_vs_truth": _errors(driven.vertices, truth, reference),
+            "end_effector_reach": {
+                "unit": "largest side of the rest controls' bounding box",
+                "max": float(reach.max()), "mean": float(reach.mean()),
+                "frames_within_1e-3": int(np.sum(reach <= 1e-3)),
+            },
+            "internal_control_error": {"mean": float(ctrl_err.mean()), "max": float(ctrl_err.max())},
+            "seconds_ik_and_synthesis": seconds,
+        }
+    return out
+
+
 def ik_eval(hand_dir, *, bones: Optional[int] = None, model: Optional[Model] = None) -> dict:
-    """IK-driven (six end effectors) against 20-control-driven synthesis of the hand's test track."""
+    """IK-driven (six end effectors, every IK method) against 20-control-driven synthesis of
+    the hand's test track."""
     hand = Path(hand_dir)
     ex = load_examples(hand / "examples.npz")
     t0 = time.perf_counter()
@@ -58,16 +92,11 @@ def ik_eval(hand_dir, *, bones: Optional[int] = None, model: Optional[Model] = N
     t0 = time.perf_counter()
     full = model.animate(track)
     t1 = time.perf_counter()
-    ee_only = Track(track.positions[:, skeleton.end_effectors], track.visible[:, skeleton.end_effectors], track.fps)
-    driven = model.animate(ee_only, ik=skeleton)
-    t2 = time.perf_counter()
     with np.load(hand / "truth.npz", allow_pickle=False) as z:
         truth = z["vertices"].astype(np.float64)
     reference = np.asarray(model.rest)
-    scale = skeleton.scale
-    reach = driven.ik_max_error / scale
-    internal = skeleton.internal_controls
-    ctrl_err = np.linalg.norm(driven.controls[:, internal] - track.positions[:, internal], axis=2) / scale
+    methods = _ik_methods(model, skeleton, track, truth, full, reference)
+    full_err = _errors(full.vertices, truth, reference)
     return {
         "hand": str(hand),
         "method": model.method,
@@ -75,18 +104,70 @@ def ik_eval(hand_dir, *, bones: Optional[int] = None, model: Optional[Model] = N
         "vertices": int(len(reference)),
         "frames": track.n_frames,
         "end_effectors": skeleton.end_effectors,
-        "internal_controls": len(internal),
+        "internal_controls": len(skeleton.internal_controls),
         "train_seconds": train_seconds,
-        "ik_vs_all_controls": _errors(driven.vertices, full.vertices, reference),
-        "ik_vs_truth": _errors(driven.vertices, truth, reference),
+        "all_controls_vs_truth": full_err,
+        "ik_methods": methods,
+        "acceptance_ratio_prior": methods["prior"]["ik_vs_all_controls"]["mean_vertex"] / full_err["mean_vertex"],
+        "seconds": {"synthesis_20_controls": t1 - t0},
+    }
+
+
+def pick_limb_effectors(rest_controls: np.ndarray, *, n_feet: int = 4, up: Optional[int] = None) -> list:
+    """End effectors of a standing animal by geometry: the head (root) first, then the feet.
+
+    ``up``: the vertical axis; default the bounding-box axis of middle length (a quadruped is
+    longer than it is tall and taller than it is wide; pass ``up`` when that does not hold).
+    The feet are the ``n_feet`` controls lowest along it, the head the highest of the others.
+    """
+    r = np.asarray(rest_controls, dtype=np.float64)
+    if up is None:
+        up = int(np.argsort(np.ptp(r, axis=0))[1])
+    order = np.argsort(r[:, up], kind="stable")
+    feet = [int(c) for c in order[:n_feet]]
+    others = [int(c) for c in order[n_feet:]]
+    if not others:
+        raise ValueError(f"{len(r)} controls: need more than {n_feet}")
+    head = max(others, key=lambda c: r[c, up])
+    return [head] + sorted(feet)
+
+
+def sequence_ik_eval(sequence, *, n_train: int = 15, bones: Optional[int] = None, metric: str = "geodesic") -> dict:
+    """IK on a mesh sequence from five controls picked by geometry (see the module docstring)."""
+    ex = load_examples(sequence)
+    if ex.controls is None:
+        raise ValueError(f"{sequence}: the sequence has no control vertices")
+    aligned = align_frames(ex.vertices.astype(np.float64), 0)[0]
+    train = np.unique(np.round(np.linspace(0, ex.n_frames - 1, n_train)).astype(int))
+    test = np.setdiff1d(np.arange(ex.n_frames), train)
+    t0 = time.perf_counter()
+    model = Model.fit(aligned[train], ex.faces, ex.controls, bones=bones, align=False)
+    train_seconds = time.perf_counter() - t0
+    reference = np.asarray(model.rest)
+    rest_controls = reference[np.asarray(model.controls)]
+    effectors = pick_limb_effectors(rest_controls)
+    skeleton = suggest_skeleton(model, effectors, metric=metric)
+    k = len(ex.controls)
+    track = Track(aligned[test][:, ex.controls], np.ones((len(test), k), dtype=bool), 30.0)
+    full = model.animate(track)
+    truth = aligned[test]
+    methods = _ik_methods(model, skeleton, track, truth, full, reference)
+    return {
+        "sequence": str(sequence),
+        "frames": ex.n_frames,
+        "training_frames": train.tolist(),
+        "test_frames": len(test),
+        "vertices": ex.n_vertices,
+        "controls": k,
+        "end_effectors": effectors,
+        "skeleton_metric": metric,
+        "skeleton_parents": [j["parent"] for j in skeleton.joints],
+        "method": model.method,
+        "bones": model.n_bones,
+        "train_seconds": train_seconds,
+        "unit": "largest side of frame 0's bounding box",
         "all_controls_vs_truth": _errors(full.vertices, truth, reference),
-        "end_effector_reach": {
-            "unit": "largest side of the rest controls' bounding box",
-            "max": float(reach.max()), "mean": float(reach.mean()),
-            "frames_within_1e-3": int(np.sum(reach <= 1e-3)),
-        },
-        "internal_control_error": {"mean": float(ctrl_err.mean()), "max": float(ctrl_err.max())},
-        "seconds": {"synthesis_20_controls": t1 - t0, "ik_and_synthesis": t2 - t1},
+        "ik_methods": methods,
     }
 
 
@@ -172,19 +253,31 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m sparsedeform.drive_eval", description=__doc__.split("\n\n")[0])
     p.add_argument("--hand", help="demo hand folder (`sparsedeform generate hand --out DIR`)")
     p.add_argument("--samba", help="mesh sequence with controls, e.g. ../shared/data/samba.npz")
+    p.add_argument("--horse", help="mesh sequence with controls for IK from five picked effectors, e.g. ../shared/data/horse-gallop.npz")
     p.add_argument("--bones", type=int, help="abstract bones (default: the model's default)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("-o", "--output", required=True, help="JSON report")
     args = p.parse_args(argv)
-    if not args.hand and not args.samba:
-        p.error("give --hand and/or --samba")
+    if not args.hand and not args.samba and not args.horse:
+        p.error("give --hand, --samba and/or --horse")
     report = {}
     try:
         if args.hand:
             report["ik"] = ik_eval(args.hand, bones=args.bones)
             r = report["ik"]
-            print(f"IK (6 end effectors) vs 20 controls: mean vertex error {r['ik_vs_all_controls']['mean_vertex']:.4f} "
-                  f"of the bbox; end effectors within {r['end_effector_reach']['max']:.1e} of the bbox")
+            print(f"hand: 20 controls vs truth: mean vertex error {r['all_controls_vs_truth']['mean_vertex']:.4f} of the bbox")
+            for m, x in r["ik_methods"].items():
+                print(f"hand: IK {m} (6 end effectors) vs 20 controls: mean vertex error "
+                      f"{x['ik_vs_all_controls']['mean_vertex']:.4f}, vs truth {x['ik_vs_truth']['mean_vertex']:.4f}; "
+                      f"end effectors within {x['end_effector_reach']['max']:.1e} of the bbox")
+        if args.horse:
+            report["sequence_ik"] = sequence_ik_eval(args.horse, bones=args.bones)
+            r = report["sequence_ik"]
+            print(f"sequence: effectors {r['end_effectors']}; all controls vs truth: mean vertex error "
+                  f"{r['all_controls_vs_truth']['mean_vertex']:.4f}")
+            for m, x in r["ik_methods"].items():
+                print(f"sequence: IK {m} vs truth {x['ik_vs_truth']['mean_vertex']:.4f}, vs all controls "
+                      f"{x['ik_vs_all_controls']['mean_vertex']:.4f}; reach {x['end_effector_reach']['max']:.1e}")
         if args.samba:
             report["capture"] = capture_eval(args.samba, seed=args.seed, bones=args.bones)
             for name, r in report["capture"]["settings"].items():

@@ -309,7 +309,8 @@ class Model:
         when the model does not store them all (a control that is the input of no bone)."""
         return self._m.example_controls
 
-    def animate(self, track, *, ik=None, capture=None, progress=None, ik_damping: float = 0.02):
+    def animate(self, track, *, ik=None, capture=None, progress=None, ik_damping: float = 0.02,
+                ik_method=None):
         """Mesh frames driven by a track: keyframes, motion capture or end-effector IK.
 
         Parameters
@@ -325,6 +326,9 @@ class Model:
         progress : callable (done, total), optional
         ik_damping : float
             The IK's damping, a fraction of the skeleton's bounding box (default 0.02).
+        ik_method : {"prior", "prior_start", "dls"}, optional
+            The IK method (see :meth:`Skeleton.solve_ik`); default the pose prior from this
+            model's examples.
 
         Returns
         -------
@@ -340,7 +344,8 @@ class Model:
             track = load(track)
         if isinstance(ik, (str, os.PathLike)):
             ik = Skeleton.load(ik, self)
-        return animate(self, track, ik=ik, capture=capture, progress=progress, source=source, ik_damping=ik_damping)
+        return animate(self, track, ik=ik, capture=capture, progress=progress, source=source, ik_damping=ik_damping,
+                       ik_method=ik_method)
     @property
     def has_details(self) -> bool:
         """Whether the model has a fine-scale (detail) layer."""

@@ -9,7 +9,14 @@ The skeleton file (``skeleton.json``, as the demo hand writes it) is JSON::
 
 ``parent`` is an index into ``joints``; every joint is a ball-and-socket (3-DoF) joint. The
 rest positions (and so the bone lengths) are the model's rest control positions. The solver
-is the core's (``crates/sparsedeform/src/ik.rs``): Buss & Kim's damped least squares.
+is the core's (``crates/sparsedeform/src/ik.rs``): Buss & Kim's damped least squares, and,
+when the skeleton knows the training examples' controls (a Model gives them), the pose prior
+of ``crates/sparsedeform/src/pose_prior.rs``: every internal control regressed from the end
+effectors of its own chain, relative to the first end effector (``IK_METHODS``).
+
+:func:`suggest_skeleton` builds a skeleton for any model from its control points and chosen
+end effectors (a minimum spanning tree by edge-path or Euclidean distance, rooted at the first
+effector); :func:`save_skeleton` writes the file.
 """
 
 from __future__ import annotations
@@ -25,7 +32,12 @@ import numpy as np
 from . import _core
 from .errors import FormatError, InputError
 
-__all__ = ["Skeleton", "IkResult", "load_skeleton"]
+__all__ = ["Skeleton", "IkResult", "load_skeleton", "suggest_skeleton", "save_skeleton", "IK_METHODS"]
+
+#: The IK methods: ``"prior"`` (the pose prior places the internal controls; the default when
+#: the skeleton has examples), ``"prior_start"`` (damped least squares started from the prior's
+#: pose) and ``"dls"`` (the paper's plain damped least squares from the start pose).
+IK_METHODS = ("prior", "prior_start", "dls")
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -61,11 +73,16 @@ class Skeleton:
     end_effectors : list of int
         Control indices the user drives (the targets of :meth:`solve_ik`, in this order).
     rest : (K, 3) array, or a Model
-        Rest control positions (a Model gives ``model.rest[model.controls]``).
+        Rest control positions (a Model gives ``model.rest[model.controls]`` and its
+        ``example_controls`` as ``examples``).
     labels : list of K str, optional
+    examples : (P, K, 3) array, optional
+        The training poses' control positions, for the pose prior (default: the Model's).
     """
 
-    def __init__(self, joints: Sequence[dict], end_effectors: Sequence[int], rest, labels=None) -> None:
+    def __init__(self, joints: Sequence[dict], end_effectors: Sequence[int], rest, labels=None, examples=None) -> None:
+        if examples is None and hasattr(rest, "example_controls"):
+            examples = rest.example_controls
         rest = _rest_controls(rest)
         names, controls, parents = [], [], []
         for i, j in enumerate(joints):
@@ -79,13 +96,18 @@ class Skeleton:
         ee = [_index(e, "end effector") for e in end_effectors]
         if labels is not None and len(labels) != len(rest):
             raise InputError(f"skeleton: {len(labels)} labels for {len(rest)} control points")
-        self._s = _core.Skeleton(names, controls, parents, ee, rest)
+        if examples is not None:
+            examples = np.asarray(examples, dtype=np.float64)
+            if examples.ndim != 3 or examples.shape[1:] != rest.shape:
+                raise InputError(f"skeleton examples must have shape (P, {len(rest)}, 3), got {examples.shape}")
+            examples = np.ascontiguousarray(examples)
+        self._s = _core.Skeleton(names, controls, parents, ee, rest, examples)
         self._joints = [{"name": n, "control": c, "parent": p} for n, c, p in zip(names, controls, parents)]
         self._labels = None if labels is None else [str(x) for x in labels]
 
     # ------------------------------------------------------------------ files
     @classmethod
-    def from_dict(cls, data: dict, rest, source: str = "skeleton") -> "Skeleton":
+    def from_dict(cls, data: dict, rest, source: str = "skeleton", examples=None) -> "Skeleton":
         """A skeleton from the JSON object of a skeleton file (see the module docstring)."""
         if not isinstance(data, dict) or data.get("format") != _FORMAT:
             raise FormatError(f"{source}: not a skeleton file (expected \"format\": \"{_FORMAT}\")")
@@ -95,13 +117,14 @@ class Skeleton:
             if not isinstance(data.get(key), list):
                 raise FormatError(f"{source}: \"{key}\" must be a list")
         try:
-            return cls(data["joints"], data["end_effectors"], rest, data.get("labels"))
+            return cls(data["joints"], data["end_effectors"], rest, data.get("labels"), examples)
         except InputError as exc:
             raise InputError(f"{source}: {exc}") from None
 
     @classmethod
-    def load(cls, path: PathLike, rest) -> "Skeleton":
-        """Read a skeleton file; ``rest``: the (K, 3) rest controls or the Model it drives."""
+    def load(cls, path: PathLike, rest, examples=None) -> "Skeleton":
+        """Read a skeleton file; ``rest``: the (K, 3) rest controls or the Model it drives
+        (which also gives the examples of the pose prior)."""
         p = Path(path)
         try:
             data = json.loads(p.read_text(encoding="utf-8"))
@@ -109,7 +132,20 @@ class Skeleton:
             raise FormatError(f"{p}: no such skeleton file") from None
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise FormatError(f"{p}: not a JSON skeleton file ({exc})") from None
-        return cls.from_dict(data, rest, str(p))
+        return cls.from_dict(data, rest, str(p), examples)
+
+    def to_dict(self) -> dict:
+        """The JSON object of the skeleton file (see the module docstring)."""
+        joints = [{"name": j["name"], "control": j["control"], "parent": j["parent"], "type": "ball"} for j in self._joints]
+        out = {"format": _FORMAT, "version": 1}
+        if self._labels is not None:
+            out["labels"] = list(self._labels)
+        out.update({"joints": joints, "end_effectors": self.end_effectors})
+        return out
+
+    def save(self, path: PathLike) -> Path:
+        """Write the skeleton file (atomically); see :func:`save_skeleton`."""
+        return save_skeleton(self, path)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -140,13 +176,24 @@ class Skeleton:
         return self._s.rest
 
     @property
+    def has_prior(self) -> bool:
+        """Whether the skeleton has a pose prior (it was given the examples' controls)."""
+        return bool(self._s.has_prior)
+
+    @property
+    def prior_choices(self) -> list[tuple[int, str, float, float]]:
+        """Per internal control, the pose prior's leave-one-out choices: (control, features
+        ("affine" or "quadratic"), ridge λ, RBF residual width scale or 0 for none)."""
+        return [tuple(x) for x in self._s.prior_choices]
+
+    @property
     def scale(self) -> float:
         """The largest side of the rest controls' bounding box: the unit of damping and tolerance."""
         return self._s.scale
 
     # ------------------------------------------------------------------ solving
     def solve_ik(self, targets, *, start=None, damping: float = 0.02, max_iterations: int = 500,
-                 tolerance: float = 1e-6) -> IkResult:
+                 tolerance: float = 1e-6, method: Optional[str] = None) -> IkResult:
         """All K control positions whose end effectors best reach ``targets``.
 
         Parameters
@@ -160,9 +207,21 @@ class Skeleton:
             Fractions of :attr:`scale`: DLS damping (> 0) and the stopping distance.
         max_iterations : int
             Per frame.
+        method : {"prior", "prior_start", "dls"}, optional
+            See ``IK_METHODS``; default ``"prior"`` when the skeleton has a pose prior, else
+            ``"dls"``.
 
-        Unreachable targets give the nearest reachable pose; never NaN.
+        Unreachable targets give the nearest reachable pose (with the prior: targets the
+        rigid skeleton cannot reach to 1e-3 of :attr:`scale` are replaced by the positions it
+        reaches); never NaN. ``max_error`` is the distance from the targets.
         """
+        if method is None:
+            method = "prior" if self.has_prior else "dls"
+        if method not in IK_METHODS:
+            raise InputError(f"unknown IK method {method!r} (one of {', '.join(IK_METHODS)})")
+        if method != "dls" and not self.has_prior:
+            raise InputError(f"IK method {method!r} needs the training examples' controls (build the "
+                             f"skeleton from a Model, or pass examples=)")
         t = np.asarray(targets, dtype=np.float64)
         e = len(self.end_effectors)
         if t.ndim not in (2, 3) or t.shape[-2:] != (e, 3):
@@ -172,7 +231,7 @@ class Skeleton:
             raise InputError(f"IK start must have shape ({self.n_controls}, 3), got {s.shape}")
         if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 0:
             raise InputError(f"max_iterations must be a non-negative integer, got {max_iterations!r}")
-        args = (float(damping), int(max_iterations), float(tolerance))
+        args = (float(damping), int(max_iterations), float(tolerance), method)
         s = np.ascontiguousarray(s)
         if t.ndim == 2:
             c, it, err = self._s.solve(s, np.ascontiguousarray(t), *args)
@@ -182,12 +241,98 @@ class Skeleton:
 
     def __repr__(self) -> str:
         return (f"Skeleton(joints={len(self._joints)}, controls={self.n_controls}, "
-                f"end_effectors={self.end_effectors})")
+                f"end_effectors={self.end_effectors}, prior={self.has_prior})")
 
 
 def load_skeleton(path: PathLike, rest) -> Skeleton:
     """Read a skeleton file; see :meth:`Skeleton.load`."""
     return Skeleton.load(path, rest)
+
+
+def save_skeleton(skeleton: Skeleton, path: PathLike) -> Path:
+    """Write ``skeleton`` as a skeleton file (JSON, atomically); returns the path."""
+    from .report import write_json
+
+    p = Path(path)
+    write_json(p, skeleton.to_dict())
+    return p
+
+
+def suggest_skeleton(rest, end_effectors: Sequence[int], *, faces=None, vertices=None, controls=None,
+                     metric: str = "geodesic", labels=None, examples=None) -> Skeleton:
+    """A skeleton for any model: a tree over its K controls rooted at the first end effector.
+
+    The tree is the minimum spanning tree of the controls' pairwise distances: edge-path
+    (geodesic) distances on the mesh with ``metric="geodesic"`` (needs ``vertices``, ``faces``
+    and the control vertex indices ``controls``), straight-line ones with ``"euclidean"``.
+    Every control gets one ball joint; its parent is the next control towards the root.
+
+    Parameters
+    ----------
+    rest : (K, 3) array, or a Model
+        The controls' rest positions (a Model also gives its mesh, control vertices and
+        examples).
+    end_effectors : sequence of int
+        Control indices, the root first.
+    """
+    if hasattr(rest, "controls") and hasattr(rest, "faces"):
+        model = rest
+        vertices = np.asarray(model.rest) if vertices is None else vertices
+        faces = np.asarray(model.faces) if faces is None else faces
+        controls = np.asarray(model.controls) if controls is None else controls
+        if examples is None:
+            examples = model.example_controls
+    r = _rest_controls(rest)
+    k = len(r)
+    ee = [_index(e, "end effector") for e in end_effectors]
+    if not ee:
+        raise InputError("suggest_skeleton needs at least one end effector (the root)")
+    if any(e >= k for e in ee):
+        raise InputError(f"end effectors {[e for e in ee if e >= k]} are out of range (there are {k} controls)")
+    if len(set(ee)) != len(ee):
+        raise InputError(f"end effectors {ee} list a control twice")
+    if metric == "euclidean":
+        dist = np.linalg.norm(r[:, None] - r[None], axis=2)
+    elif metric == "geodesic":
+        if vertices is None or faces is None or controls is None:
+            raise InputError("metric=\"geodesic\" needs the mesh (vertices, faces) and the control vertex indices")
+        from .geometry import Geodesic
+
+        ctrl = np.asarray(controls, dtype=np.int64)
+        if ctrl.shape != (k,):
+            raise InputError(f"{len(ctrl)} control vertex indices for {k} control points")
+        geo = Geodesic(np.asarray(vertices, dtype=np.float64), np.asarray(faces))
+        dist = np.stack([np.asarray(geo.distance([int(c)]))[ctrl] for c in ctrl])
+        dist = 0.5 * (dist + dist.T)
+        if not np.isfinite(dist).all():
+            raise InputError("some control points are on different mesh components (no edge path joins them); "
+                             "use metric=\"euclidean\"")
+    else:
+        raise InputError(f"unknown skeleton metric {metric!r} (geodesic or euclidean)")
+    parent = _spanning_tree(dist, ee[0])
+    names = list(labels) if labels is not None else [f"c{c:02d}" for c in range(k)]
+    joints = [{"name": str(names[c]), "control": c, "parent": parent[c], "type": "ball"} for c in range(k)]
+    return Skeleton(joints, ee, r, labels=labels if labels is not None else names, examples=examples)
+
+
+def _spanning_tree(dist: np.ndarray, root: int) -> list:
+    """Prim's minimum spanning tree of a dense (K, K) distance matrix: the parent of each node
+    (None for ``root``); ties go to the lower index, so the result is deterministic."""
+    k = len(dist)
+    parent: list = [None] * k
+    inside = np.zeros(k, dtype=bool)
+    inside[root] = True
+    best = dist[root].astype(np.float64).copy()
+    via = np.full(k, root)
+    for _ in range(k - 1):
+        cand = np.where(inside, np.inf, best)
+        c = int(np.argmin(cand))
+        inside[c] = True
+        parent[c] = int(via[c])
+        closer = (dist[c] < best) & ~inside
+        best[closer] = dist[c][closer]
+        via[closer] = c
+    return parent
 
 
 def _rest_controls(rest) -> np.ndarray:

@@ -18,7 +18,8 @@ use sparsedeform::normals::{vertex_normals as core_vertex_normals, NormalWeighti
 use sparsedeform::rigid_alignment::{rigid_alignment, AlignOptions};
 use sparsedeform::kcca::KccaOptions;
 use sparsedeform::model::{Method, Model as CoreModel, ModelOptions};
-use sparsedeform::ik::{IkOptions, Joint, Skeleton as CoreSkeleton};
+use sparsedeform::ik::{IkMethod, IkOptions, Joint, Skeleton as CoreSkeleton};
+use sparsedeform::pose_prior::Features;
 use sparsedeform::{Error, TriMesh, Vec3};
 use sparsedeform::closest_point::MeshDefects;
 use sparsedeform::laplacian_smoothing::laplacian_smoothing as core_laplacian_smoothing;
@@ -538,15 +539,31 @@ struct Skeleton {
     inner: CoreSkeleton,
 }
 
-fn ik_options(damping: f64, max_iterations: usize, tolerance: f64) -> IkOptions {
-    IkOptions { damping, max_iterations, tolerance }
+fn ik_options(damping: f64, max_iterations: usize, tolerance: f64, method: &str) -> PyResult<IkOptions> {
+    let method = match method {
+        "dls" => IkMethod::Dls,
+        "prior_start" => IkMethod::PriorStart,
+        "prior" => IkMethod::Prior,
+        other => return Err(InputError::new_err(format!("unknown IK method {other:?} (prior, prior_start, dls)"))),
+    };
+    Ok(IkOptions { damping, max_iterations, tolerance, method })
 }
 
 #[pymethods]
 impl Skeleton {
-    /// Joints given as parallel lists (names, controls, parents; None for a root).
+    /// Joints given as parallel lists (names, controls, parents; None for a root); examples
+    /// (P, K, 3): the training poses' controls, for the pose prior.
     #[new]
-    fn new(names: Vec<String>, controls: Vec<usize>, parents: Vec<Option<usize>>, end_effectors: Vec<usize>, rest: PyReadonlyArray2<f64>) -> PyResult<Self> {
+    #[pyo3(signature = (names, controls, parents, end_effectors, rest, examples=None))]
+    fn new(
+        py: Python<'_>,
+        names: Vec<String>,
+        controls: Vec<usize>,
+        parents: Vec<Option<usize>>,
+        end_effectors: Vec<usize>,
+        rest: PyReadonlyArray2<f64>,
+        examples: Option<PyReadonlyArray3<f64>>,
+    ) -> PyResult<Self> {
         if names.len() != controls.len() || names.len() != parents.len() {
             return Err(InputError::new_err(format!(
                 "joint lists differ in length: {} names, {} controls, {} parents",
@@ -556,8 +573,24 @@ impl Skeleton {
             )));
         }
         let joints = names.into_iter().zip(controls).zip(parents).map(|((name, control), parent)| Joint { name, control, parent }).collect();
-        let inner = CoreSkeleton::new(joints, end_effectors, &points(&rest, "rest controls")?).map_err(to_py)?;
+        let mut inner = CoreSkeleton::new(joints, end_effectors, &points(&rest, "rest controls")?).map_err(to_py)?;
+        if let Some(ex) = examples {
+            let ex = frames(&ex, "example controls")?;
+            inner = py.allow_threads(move || inner.with_examples(&ex)).map_err(to_py)?;
+        }
         Ok(Self { inner })
+    }
+
+    #[getter]
+    fn has_prior(&self) -> bool {
+        self.inner.prior().is_some()
+    }
+
+    /// Per internal control of the pose prior: (control, "affine" or "quadratic", ridge λ, RBF width scale or 0).
+    #[getter]
+    fn prior_choices(&self) -> Vec<(usize, &'static str, f64, f64)> {
+        let name = |f: Features| if f == Features::Affine { "affine" } else { "quadratic" };
+        self.inner.prior().map(|p| p.choices().into_iter().map(|(c, f, l, w)| (c, name(f), l, w)).collect()).unwrap_or_default()
     }
 
     #[getter]
@@ -594,9 +627,10 @@ impl Skeleton {
         damping: f64,
         max_iterations: usize,
         tolerance: f64,
+        method: &str,
     ) -> PyResult<(Bound<'py, PyArray2<f64>>, usize, f64)> {
         let (s, t) = (points(&start, "start")?, points(&targets, "targets")?);
-        let o = ik_options(damping, max_iterations, tolerance);
+        let o = ik_options(damping, max_iterations, tolerance, method)?;
         let sol = py.allow_threads(|| self.inner.solve(&s, &t, &o)).map_err(to_py)?;
         Ok((points_out(py, &sol.controls), sol.iterations, sol.max_error))
     }
@@ -611,9 +645,10 @@ impl Skeleton {
         damping: f64,
         max_iterations: usize,
         tolerance: f64,
+        method: &str,
     ) -> PyResult<(Bound<'py, PyArray3<f64>>, Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<f64>>)> {
         let (s, t) = (points(&start, "start")?, frames(&targets, "targets")?);
-        let o = ik_options(damping, max_iterations, tolerance);
+        let o = ik_options(damping, max_iterations, tolerance, method)?;
         let sols = py.allow_threads(|| self.inner.solve_sequence(&s, &t, &o)).map_err(to_py)?;
         let k = self.inner.n_controls();
         let flat: Vec<f64> = sols.iter().flat_map(|x| x.controls.iter().flatten().copied()).collect();

@@ -18,7 +18,14 @@
 //! `Δθ = Jᵀ (J Jᵀ + λ² I)⁻¹ e` (with the error `e` of each effector clamped, and a step that is
 //! halved until the error does not grow), so singular and unreachable configurations give the
 //! nearest reachable pose instead of a blow-up.
+//!
+//! With example poses ([`Skeleton::with_examples`]) the IK knows the character: a
+//! [`PosePrior`] regressed from the examples gives every internal control from the end
+//! effectors of its chain ([`IkMethod::Prior`], the rigid DLS only deciding how far each
+//! target can be reached), or only the DLS's starting pose ([`IkMethod::PriorStart`]);
+//! [`IkMethod::Dls`] is the paper's plain IK.
 
+use crate::pose_prior::PosePrior;
 use crate::{Error, Result, Vec3};
 use nalgebra::{DMatrix, DVector, Matrix3, UnitQuaternion, Vector3};
 
@@ -33,6 +40,28 @@ pub struct Joint {
     pub parent: Option<usize>,
 }
 
+/// How [`Skeleton::solve`] places the internal controls.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum IkMethod {
+    /// The paper's damped least squares from the start pose, rest bone lengths (§8).
+    #[default]
+    Dls,
+    /// Damped least squares started from the pose prior's prediction instead of the start
+    /// pose (needs [`Skeleton::with_examples`]).
+    PriorStart,
+    /// The pose prior's prediction from the targets (needs [`Skeleton::with_examples`]):
+    /// the rigid DLS, started from the prior's pose, finds how far the targets can be
+    /// reached; each target it reaches to [`REACH_TOLERANCE`] is used as given, the others
+    /// are replaced by the effector positions it reached, and the prior places every
+    /// control from them. Reproduces a training pose from its own effectors.
+    Prior,
+}
+
+/// With [`IkMethod::Prior`]: targets the rigid skeleton reaches to this fraction of the
+/// [`scale`](Skeleton::scale) count as reachable and are met exactly (the examples' controls
+/// slide on the skin, so their bone lengths differ slightly from the rest pose's).
+pub const REACH_TOLERANCE: f64 = 1e-3;
+
 /// Options of [`Skeleton::solve`]. Lengths are fractions of the skeleton's
 /// [`scale`](Skeleton::scale) (the largest side of the rest controls' bounding box), so the
 /// defaults suit any unit.
@@ -46,11 +75,13 @@ pub struct IkOptions {
     /// Stop once every end effector is within this fraction of the scale of its target.
     /// Default 1e-6.
     pub tolerance: f64,
+    /// How the internal controls are placed. Default [`IkMethod::Dls`].
+    pub method: IkMethod,
 }
 
 impl Default for IkOptions {
     fn default() -> Self {
-        Self { damping: 0.02, max_iterations: 500, tolerance: 1e-6 }
+        Self { damping: 0.02, max_iterations: 500, tolerance: 1e-6, method: IkMethod::Dls }
     }
 }
 
@@ -86,6 +117,8 @@ pub struct Skeleton {
     movers: Vec<Vec<usize>>,
     /// The joints with a column in the Jacobian (ancestors of some end effector), ascending.
     active: Vec<usize>,
+    /// The pose prior of [`Self::with_examples`].
+    prior: Option<PosePrior>,
 }
 
 impl Skeleton {
@@ -225,7 +258,32 @@ impl Skeleton {
             subtree,
             movers,
             active,
+            prior: None,
         })
+    }
+
+    /// The skeleton with a [`PosePrior`] fitted to example poses (#P × #K control positions,
+    /// e.g. the model's `example_controls`), for [`IkMethod::Prior`] and
+    /// [`IkMethod::PriorStart`]. A control's prior inputs are the end effectors in the
+    /// subtrees of its joints. Errors as [`PosePrior::fit`].
+    pub fn with_examples(mut self, examples: &[Vec<Vec3>]) -> Result<Skeleton> {
+        let k = self.n_controls();
+        let mut below = vec![Vec::new(); k];
+        for (j, joint) in self.joints.iter().enumerate() {
+            for &i in &self.subtree[j] {
+                let c = self.joints[i].control;
+                if let Some(e) = self.end_effectors.iter().position(|&e| e == c && c != joint.control) {
+                    below[joint.control].push(e);
+                }
+            }
+        }
+        self.prior = Some(PosePrior::fit(&self.end_effectors, &below, examples)?);
+        Ok(self)
+    }
+
+    /// The pose prior, if [`Self::with_examples`] fitted one.
+    pub fn prior(&self) -> Option<&PosePrior> {
+        self.prior.as_ref()
     }
 
     /// The number `K` of control points.
@@ -265,6 +323,65 @@ impl Skeleton {
     /// in end_effectors() order. Unreachable targets give the nearest reachable pose, never
     /// NaN. Errors on wrong counts, non-finite input or invalid options.
     pub fn solve(&self, start: &[Vec3], targets: &[Vec3], options: &IkOptions) -> Result<IkSolution> {
+        if options.method == IkMethod::Dls {
+            return self.solve_dls(start, targets, options);
+        }
+        let prior = self.prior.as_ref().ok_or_else(|| {
+            Error::InvalidInput(format!("IK method {:?} needs the examples' poses (a pose prior); the skeleton has none", options.method))
+        })?;
+        self.check_counts(start, targets)?;
+        let guess = prior.predict(targets);
+        // Absurd targets can overflow the prior's (quadratic) prediction: start from `start`.
+        let from = if guess.iter().flatten().all(|x| x.is_finite()) { &guess } else { start };
+        let rigid = self.solve_dls(from, targets, options)?;
+        if options.method == IkMethod::PriorStart {
+            return Ok(rigid);
+        }
+        // Per effector: its target if the rigid skeleton reaches it, else where it got to.
+        let reached: Vec<Vec3> = self
+            .end_effectors
+            .iter()
+            .zip(targets)
+            .map(|(&e, &t)| if sub(rigid.controls[e], t).norm() <= REACH_TOLERANCE * self.scale { t } else { rigid.controls[e] })
+            .collect();
+        let controls = prior.predict(&reached);
+        crate::mesh::validate_points("IK solution", &controls)
+            .map_err(|_| Error::Numerical("the pose prior produced a non-finite control position".into()))?;
+        let max_error = reached.iter().zip(targets).map(|(a, b)| sub(*a, *b).norm()).fold(0.0, f64::max);
+        Ok(IkSolution { controls, iterations: rigid.iterations, max_error })
+    }
+
+    /// Moves the end effectors of `pose` (#K, e.g. a keyframe being edited) to `targets`.
+    /// With [`IkMethod::Prior`] every internal control moves by the prior's change between
+    /// the pose's own effectors and the targets, so the controls of chains whose inputs do
+    /// not move stay exactly where `pose` has them; otherwise as [`Self::solve`] from `pose`.
+    pub fn edit(&self, pose: &[Vec3], targets: &[Vec3], options: &IkOptions) -> Result<IkSolution> {
+        let mut sol = self.solve(pose, targets, options)?;
+        if options.method == IkMethod::Prior {
+            let prior = self.prior.as_ref().expect("solve checked the prior");
+            let own: Vec<Vec3> = self.end_effectors.iter().map(|&e| pose[e]).collect();
+            let before = prior.predict(&own);
+            for c in self.internal_controls() {
+                (0..3).for_each(|a| sol.controls[c][a] += pose[c][a] - before[c][a]);
+            }
+        }
+        Ok(sol)
+    }
+
+    fn check_counts(&self, start: &[Vec3], targets: &[Vec3]) -> Result<()> {
+        let k = self.n_controls();
+        if start.len() != k {
+            return Err(Error::ShapeMismatch { what: "IK start control count", expected: k, got: start.len() });
+        }
+        if targets.len() != self.end_effectors.len() {
+            return Err(Error::ShapeMismatch { what: "IK target count", expected: self.end_effectors.len(), got: targets.len() });
+        }
+        crate::mesh::validate_points("IK start position", start)?;
+        crate::mesh::validate_points("IK target", targets)
+    }
+
+    /// The plain damped least squares of [`IkMethod::Dls`] from `start`.
+    fn solve_dls(&self, start: &[Vec3], targets: &[Vec3], options: &IkOptions) -> Result<IkSolution> {
         let k = self.n_controls();
         if start.len() != k {
             return Err(Error::ShapeMismatch { what: "IK start control count", expected: k, got: start.len() });
@@ -719,5 +836,181 @@ mod tests {
         assert!(sk.solve_sequence(&sk.rest, &bad, &IkOptions::default()).unwrap_err().to_string().contains("frame 4"));
         bad[4].pop();
         assert!(sk.solve_sequence(&sk.rest, &bad, &IkOptions::default()).unwrap_err().to_string().contains("frame 4: expected 4"));
+    }
+
+    /// Example poses of the test hand: random reachable poses whose internal controls also
+    /// slide a little off the bones (as control vertices on skin do); the rest pose first.
+    fn examples(sk: &Skeleton, n: u64) -> Vec<Vec<Vec3>> {
+        let mut out = vec![sk.rest.clone()];
+        for seed in 0..n {
+            let mut pose = random_pose(sk, 200 + seed, 0.6);
+            let mut next = rng(900 + seed);
+            for c in sk.internal_controls() {
+                (0..3).for_each(|a| pose[c][a] += 0.02 * next());
+            }
+            out.push(pose);
+        }
+        out
+    }
+
+    fn with_prior() -> Skeleton {
+        let sk = skeleton();
+        let ex = examples(&sk, 9);
+        sk.with_examples(&ex).unwrap()
+    }
+
+    fn prior_options() -> IkOptions {
+        IkOptions { method: IkMethod::Prior, ..IkOptions::default() }
+    }
+
+    /// A pose of the test hand in which each chain curls by one angle (finger a, finger b,
+    /// thumb), its joints turning 1, 0.8 × that about x: a one-parameter family per chain.
+    fn curl_pose(sk: &Skeleton, angles: [f64; 3]) -> Vec<Vec3> {
+        let n = sk.joints.len();
+        let curl = |j: usize| match j {
+            2 | 3 => Some(angles[0] * if j == 2 { 1.0 } else { 0.8 }),
+            5 | 6 => Some(angles[1] * if j == 5 { 1.0 } else { 0.8 }),
+            1 | 8 => Some(angles[2] * if j == 1 { 1.0 } else { 0.8 }),
+            _ => None,
+        };
+        let mut rotation = vec![UnitQuaternion::identity(); n];
+        for &j in &sk.order {
+            let local = curl(j).map_or(UnitQuaternion::identity(), |a| UnitQuaternion::from_scaled_axis(Vector3::x() * a));
+            rotation[j] = sk.joints[j].parent.map_or(local, |p| rotation[p] * local);
+        }
+        let root = (0..n).map(|j| Vector3::from(sk.rest[sk.joints[j].control])).collect();
+        let p = sk.forward(&Pose { rotation, root });
+        (0..sk.n_controls()).map(|c| p[sk.joint_of_control[c]].into()).collect()
+    }
+
+    #[test]
+    fn the_prior_reproduces_every_training_pose_from_its_own_effectors() {
+        // Examples where each chain's joints follow its tip: the chains curl independently.
+        let sk = skeleton();
+        let a = [0.0, 0.3, 0.6, 0.9, 1.2, 0.45, 0.75, 1.05];
+        let ex: Vec<Vec<Vec3>> = (0..a.len()).map(|i| curl_pose(&sk, [a[i], a[(i + 3) % 8], a[(i + 5) % 8]])).collect();
+        let sk = sk.with_examples(&ex).unwrap();
+        let kept: Vec<usize> = sk.prior().unwrap().choices().iter().filter(|c| c.3 > 0.0).map(|c| c.0).collect();
+        assert!(!kept.is_empty(), "leave-one-out kept no interpolating residual: {:?}", sk.prior().unwrap().choices());
+        for (f, pose) in ex.iter().enumerate() {
+            let targets: Vec<Vec3> = sk.end_effectors().iter().map(|&e| pose[e]).collect();
+            let sol = sk.solve(&sk.rest, &targets, &prior_options()).unwrap();
+            assert_eq!(sol.max_error, 0.0);
+            for &c in &kept {
+                assert!(dist(sol.controls[c], pose[c]) < 1e-7 * sk.scale(), "example {f} control {c}: {}", dist(sol.controls[c], pose[c]));
+            }
+            // The others come from a smooth fit that leave-one-out preferred: close, not exact.
+            for c in sk.internal_controls() {
+                assert!(dist(sol.controls[c], pose[c]) < 0.02 * sk.scale(), "example {f} control {c}");
+            }
+        }
+        // A new combination of the examples' curls is predicted as well as the training poses.
+        let novel = curl_pose(&sk, [0.5, 1.1, 0.2]);
+        let targets: Vec<Vec3> = sk.end_effectors().iter().map(|&e| novel[e]).collect();
+        let sol = sk.solve(&sk.rest, &targets, &prior_options()).unwrap();
+        let dls = sk.solve(&sk.rest, &targets, &IkOptions::default()).unwrap();
+        let worst = |x: &[Vec3]| sk.internal_controls().iter().map(|&c| dist(x[c], novel[c])).fold(0.0, f64::max);
+        assert!(worst(&sol.controls) < 0.02 * sk.scale(), "prior {}", worst(&sol.controls));
+        assert!(worst(&sol.controls) < worst(&dls.controls), "prior {} vs dls {}", worst(&sol.controls), worst(&dls.controls));
+    }
+
+    #[test]
+    fn the_prior_reaches_reachable_targets_and_each_chain_reads_only_its_own_effectors() {
+        let sk = with_prior();
+        for seed in 1..=6 {
+            let truth = random_pose(&sk, seed, 0.5);
+            let targets: Vec<Vec3> = sk.end_effectors().iter().map(|&e| truth[e]).collect();
+            for method in [IkMethod::Prior, IkMethod::PriorStart] {
+                let sol = sk.solve(&sk.rest, &targets, &IkOptions { method, ..IkOptions::default() }).unwrap();
+                assert!(sol.max_error <= 1e-3 * sk.scale(), "{method:?} seed {seed}: {}", sol.max_error);
+                for (&e, t) in sk.end_effectors().iter().zip(&targets) {
+                    assert!(dist(sol.controls[e], *t) <= 1e-3 * sk.scale());
+                }
+                if method == IkMethod::PriorStart {
+                    assert_bone_lengths(&sk, &sol.controls);
+                }
+            }
+        }
+        // Finger a's controls (1, 2) read only its tip; finger b's (4, 5) only b's tip.
+        let prior = sk.prior().unwrap();
+        assert_eq!(prior.inputs(1), &[1]);
+        assert_eq!(prior.inputs(5), &[2]);
+        assert_eq!(prior.inputs(7), &[3]);
+        assert!(prior.inputs(0).is_empty() && prior.inputs(3).is_empty());
+        // Moving finger a's tip leaves every other control where it was.
+        let ex = examples(&sk, 9);
+        let mut targets: Vec<Vec3> = sk.end_effectors().iter().map(|&e| ex[2][e]).collect();
+        let before = sk.solve(&sk.rest, &targets, &prior_options()).unwrap().controls;
+        targets[1] = [targets[1][0] + 0.05, targets[1][1] - 0.2, targets[1][2] + 0.1];
+        let after = sk.solve(&sk.rest, &targets, &prior_options()).unwrap();
+        assert!(after.max_error <= 1e-3 * sk.scale());
+        for c in [4, 5, 7] {
+            assert_eq!(before[c], after.controls[c], "control {c} moved");
+        }
+        assert!(dist(before[2], after.controls[2]) > 1e-3);
+    }
+
+    #[test]
+    fn edit_keeps_the_controls_of_untouched_chains() {
+        let sk = with_prior();
+        // A pose the prior would not give (every control nudged): only finger b's tip moves.
+        let mut pose = random_pose(&sk, 42, 0.4);
+        let mut next = rng(7);
+        pose.iter_mut().for_each(|q| (0..3).for_each(|a| q[a] += 0.01 * next()));
+        let mut targets: Vec<Vec3> = sk.end_effectors().iter().map(|&e| pose[e]).collect();
+        let sol = sk.edit(&pose, &targets, &prior_options()).unwrap();
+        assert!(sol.controls.iter().zip(&pose).all(|(a, b)| dist(*a, *b) < 1e-12), "an unchanged target moved a control");
+        targets[2] = [targets[2][0] - 0.1, targets[2][1] - 0.15, targets[2][2] + 0.2];
+        let sol = sk.edit(&pose, &targets, &prior_options()).unwrap();
+        for c in [0, 1, 2, 3, 7, 8] {
+            assert!(dist(sol.controls[c], pose[c]) < 1e-12, "control {c} of an untouched chain moved");
+        }
+        assert!(dist(sol.controls[6], targets[2]) <= 1e-3 * sk.scale());
+        assert!(dist(sol.controls[5], pose[5]) > 1e-3);
+    }
+
+    #[test]
+    fn the_prior_keeps_unreachable_and_absurd_targets_finite() {
+        let sk = with_prior();
+        let far: Vec3 = [3.0, 40.0, -5.0];
+        let mut targets: Vec<Vec3> = sk.end_effectors().iter().map(|&e| sk.rest[e]).collect();
+        targets[1] = far;
+        let dls = sk.solve(&sk.rest, &targets, &IkOptions::default()).unwrap();
+        let sol = sk.solve(&sk.rest, &targets, &prior_options()).unwrap();
+        assert!(sol.controls.iter().flatten().all(|x| x.is_finite()));
+        // As close as the rigid skeleton gets (the tip on the straightened chain's end).
+        assert!((sol.max_error - dls.max_error).abs() < 1e-4 * sk.scale(), "{} vs {}", sol.max_error, dls.max_error);
+        assert!((dist(sol.controls[3], far) - sol.max_error).abs() < 1e-12);
+        // Absurd magnitudes: finite, with the far effector where the rigid chain reaches.
+        for big in [1e12, 1e300, -1e300] {
+            let mut t = targets.clone();
+            t[2] = [big, big, -big];
+            let sol = sk.solve(&sk.rest, &t, &prior_options()).unwrap();
+            assert!(sol.controls.iter().flatten().all(|x| x.is_finite()), "target {big}");
+            assert!(dist(sol.controls[6], sk.rest[0]) < 3.0 * sk.scale(), "target {big}: {:?}", sol.controls[6]);
+        }
+        let mut t = targets.clone();
+        t[0][1] = f64::NAN;
+        assert!(matches!(sk.solve(&sk.rest, &t, &prior_options()), Err(Error::NonFinite { what: "IK target", index: 0 })));
+    }
+
+    #[test]
+    fn prior_methods_need_valid_examples() {
+        let sk = skeleton();
+        let targets: Vec<Vec3> = sk.end_effectors().iter().map(|&e| sk.rest[e]).collect();
+        let err = sk.solve(&sk.rest, &targets, &prior_options()).unwrap_err().to_string();
+        assert!(err.contains("needs the examples"), "{err}");
+        assert!(skeleton().with_examples(&[]).unwrap_err().to_string().contains("at least one example"));
+        let mut ex = examples(&sk, 3);
+        ex[2].pop();
+        assert!(skeleton().with_examples(&ex).unwrap_err().to_string().contains("example 2 has 8 control points"));
+        let mut ex = examples(&sk, 3);
+        ex[1][4][0] = f64::NAN;
+        assert!(skeleton().with_examples(&ex).unwrap_err().to_string().contains("example 1: control 4"));
+        // One example: the prior is that pose, offset with the anchor.
+        let one = skeleton().with_examples(&[sk.rest.clone()]).unwrap();
+        let shifted: Vec<Vec3> = targets.iter().map(|t| [t[0] + 0.5, t[1], t[2]]).collect();
+        let sol = one.solve(&sk.rest, &shifted, &prior_options()).unwrap();
+        assert!(dist(sol.controls[1], [sk.rest[1][0] + 0.5, sk.rest[1][1], sk.rest[1][2]]) < 1e-9);
     }
 }

@@ -19,6 +19,7 @@ pub mod error;
 pub mod farthest_point;
 pub mod geodesic;
 pub mod ik;
+pub mod pose_prior;
 pub mod intrinsic;
 pub mod kcca;
 pub mod laplacian;
