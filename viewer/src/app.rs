@@ -699,7 +699,8 @@ mod tests {
     fn ik_mode_drags_an_end_effector_and_moves_the_internal_controls() {
         let (gfx, _) = headless::device().unwrap();
         let doc = Document::new(fixture::model(), "bar.model".into(), None, None, Some(fixture::skeleton())).unwrap();
-        let rig = IkRig::new(&doc).unwrap();
+        // The paper's plain DLS keeps the rest bone lengths (the prior's test is below).
+        let rig = IkRig::with_method(&doc, sparsedeform::ik::IkMethod::Dls).unwrap();
         let mut app = ViewerApp::new(doc, gfx, Some(rig));
         assert_eq!(app.mode, Mode::Ik);
         let ctx = egui::Context::default();
@@ -729,6 +730,39 @@ mod tests {
         assert!(dist(app.pose[1], before[1]) < 1e-4, "the other end effector stayed: {}", dist(app.pose[1], before[1]));
         // Bone lengths are kept: control 4 stays as far from 3 as at rest.
         assert!((dist(app.pose[4], app.pose[3]) - dist(before[4], before[3])).abs() < 1e-6);
+        assert_eq!(app.doc.keys.frames(), vec![0]);
+    }
+
+    #[test]
+    fn ik_mode_with_the_pose_prior_moves_the_dragged_chain_only() {
+        let (gfx, _) = headless::device().unwrap();
+        let doc = Document::new(fixture::model(), "bar.model".into(), None, None, Some(fixture::skeleton())).unwrap();
+        let rig = IkRig::new(&doc).unwrap();
+        assert_eq!(rig.method(), sparsedeform::ik::IkMethod::Prior, "the bar model keeps its examples' controls");
+        let mut app = ViewerApp::new(doc, gfx, Some(rig));
+        let ctx = egui::Context::default();
+        step(&ctx, &mut app, vec![]);
+        step(&ctx, &mut app, vec![]);
+        let before = app.pose.clone();
+        let rect = app.view_rect;
+        let size = [rect.width(), rect.height()];
+        let at = |c: usize| app.camera.project(app.pose[c], size).unwrap().0;
+        let start = rect.min + Vec2::new(at(4)[0], at(4)[1]);
+        let press = |pressed, pos| Event::PointerButton { pos, button: PointerButton::Primary, pressed, modifiers: Modifiers::NONE };
+        step(&ctx, &mut app, vec![Event::PointerMoved(start)]);
+        step(&ctx, &mut app, vec![press(true, start)]);
+        let mut pos = start;
+        for _ in 0..6 {
+            pos += Vec2::new(-4.0, -12.0);
+            step(&ctx, &mut app, vec![Event::PointerMoved(pos)]);
+        }
+        step(&ctx, &mut app, vec![press(false, pos)]);
+        step(&ctx, &mut app, vec![]);
+        let dist = |a: Vec3, b: Vec3| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt();
+        assert!(dist(app.pose[4], before[4]) > 0.05, "the end effector moved");
+        assert!(dist(app.pose[3], before[3]) > 1e-3, "the prior moved the internal control 3");
+        assert!(dist(app.pose[1], before[1]) < 1e-4, "the other end effector stayed: {}", dist(app.pose[1], before[1]));
+        assert!(app.pose.iter().flatten().all(|x| x.is_finite()));
         assert_eq!(app.doc.keys.frames(), vec![0]);
     }
 }
