@@ -54,6 +54,7 @@ nav:
       - Data and control points: guide/data.md
       - Training and choosing a method: guide/training.md
       - Driving the model: guide/driving.md
+      - Driving by IK: guide/ik.md
       - Registering raw scans: guide/registration.md
       - The detail layer: guide/details.md
       - The viewer: guide/viewer.md
@@ -63,4 +64,6 @@ nav:
   - Command line: cli.md
   - File formats: formats.md
   - Results: results.md
+  - Performance: performance.md
+  - Robustness to bad input: robustness.md
   - Method notes: method-notes.md
