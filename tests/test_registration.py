@@ -201,7 +201,7 @@ def test_a_marker_thrown_far_off_is_dropped_and_reported():
     pts[k] = truth.min(0) + truth.max(0) - pts[k]
     reg = sd.register((v, f), [(fine_truth, fine_f)], [(idx, pts)], include_template=False)
     assert reg.errors[0]["rejected_markers"] == [int(idx[k])]
-    kept = sd.register((v, f), [(fine_truth, fine_f)], [(idx, pts)], include_template=False, wrong_marker_factor=0.0)
+    kept = sd.register((v, f), [(fine_truth, fine_f)], [(idx, pts)], include_template=False, marker_stretch=0.0)
     assert kept.errors[0]["rejected_markers"] == []
     got = reg.transforms[0].inverse().apply(reg.examples.vertices[0])
     bad = kept.transforms[0].inverse().apply(kept.examples.vertices[0])
@@ -210,6 +210,8 @@ def test_a_marker_thrown_far_off_is_dropped_and_reported():
     assert clean.errors[0]["rejected_markers"] == []
     with pytest.raises(sd.InputError, match="wrong-marker factor"):
         sd.register((v, f), [(fine_truth, fine_f)], [(idx, pts)], include_template=False, wrong_marker_factor=-1.0)
+    with pytest.raises(sd.InputError, match="marker stretch"):
+        sd.register((v, f), [(fine_truth, fine_f)], [(idx, pts)], include_template=False, marker_stretch=float("nan"))
 
 
 def test_surface_distances_of_points_to_a_mesh():
@@ -351,3 +353,84 @@ def test_registration_eval_rejects_a_malformed_stiffness(tmp_path):
     with pytest.raises(sd.InputError, match="--stiffness"):
         main(["--data", str(tmp_path), "--sets", "horse-poses", "--stiffness", "10,soft", "--json", str(tmp_path / "r.json")])
     assert not (tmp_path / "r.json").exists()
+
+
+# --------------------------------------------------------------------------------------------
+# Issue 16: marker guidance, layouts, articulation
+
+
+def test_suggest_markers_spreads_points_deterministically_and_refuses_bad_counts(tmp_path):
+    from sparsedeform.registration import suggest_markers
+
+    v, f = tube(41, 12, length=8.0)
+    idx, pts = suggest_markers((v, f), 6)
+    assert idx.dtype == np.int64 and len(set(idx.tolist())) == 6 and np.array_equal(pts, v[idx])
+    again, _ = suggest_markers((v, f), 6)
+    assert np.array_equal(idx, again)
+    # Extremities first: the first two are at the tube's two ends (at least its length apart).
+    assert abs(pts[0, 0] - pts[1, 0]) >= 8.0 - 1e-9
+    # Spread: no two suggestions closer than a quarter of the even spacing along the tube.
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=2) + np.eye(6) * 1e9
+    assert d.min() > 0.25 * 9.0 / 6
+    for bad in (2, len(v) + 1, 3.5, True):
+        with pytest.raises(sd.InputError, match="suggest markers"):
+            suggest_markers((v, f), bad)
+    sd.save_mesh(tmp_path / "t.obj", v, f)
+    p = run("register", "--suggest-markers", 6, tmp_path / "t.obj")
+    assert p.returncode == 0, p.stderr
+    lines = [ln for ln in p.stdout.splitlines() if not ln.startswith("#")]
+    assert [int(ln.split(",")[0]) for ln in lines] == idx.tolist()
+    # The printed lines are a marker file (the user replaces the coordinates with the scan's).
+    (tmp_path / "m.csv").write_text(p.stdout)
+    got_idx, got_pts = sd.load_markers(tmp_path / "m.csv", len(v))
+    assert np.array_equal(got_idx, idx) and np.allclose(got_pts, pts, atol=1e-6)
+    p = run("register", "--suggest-markers", 6, tmp_path / "t.obj", tmp_path / "t.obj")
+    assert p.returncode == 1 and "only the template" in p.stderr
+    p = run("register", tmp_path / "t.obj")
+    assert p.returncode == 1 and "--suggest-markers" in p.stderr
+
+
+def test_marker_layouts_are_deterministic_distinct_and_checked():
+    from sparsedeform.registration_eval import marker_layout
+
+    v, f = tube(41, 12, length=8.0)
+    for layout in ("kmeans", "random", "farthest"):
+        a, b = marker_layout(v, f, 20, layout, seed=3), marker_layout(v, f, 20, layout, seed=3)
+        assert np.array_equal(a, b) and len(set(a.tolist())) == 20 and a.min() >= 0 and a.max() < len(v)
+    assert not np.array_equal(marker_layout(v, f, 20, "random", 1), marker_layout(v, f, 20, "random", 2))
+    with pytest.raises(sd.InputError, match="unknown marker layout"):
+        marker_layout(v, f, 20, "grid")
+    with pytest.raises(sd.InputError, match="3 to"):
+        marker_layout(v, f, 2, "random")
+
+
+def jointed(v, joint, angle):
+    """The tube's part beyond x = joint turned rigidly by ``angle`` about z through the joint."""
+    c, s = np.cos(angle), np.sin(angle)
+    rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    out = v.copy()
+    far = v[:, 0] > joint
+    out[far] = (v[far] - [joint, 0, 0]) @ rot.T + [joint, 0, 0]
+    return out
+
+
+def test_a_limb_turned_by_ninety_degrees_keeps_every_correct_marker_and_registers():
+    # A tube bent rigidly at a joint by 90° (a limb), markers on both halves: no correct marker
+    # is dropped (the straight-line tests saw the turned half as wrong), and the registration
+    # follows the turn (the linear thin-plate stage sheared it).
+    v, f = tube(61, 16, length=8.0, radius=0.4)
+    fine_v, fine_f = tube(91, 24, length=8.0, radius=0.4)
+    truth, fine_truth = jointed(v, 4.0, np.pi / 2), jointed(fine_v, 4.0, np.pi / 2)
+    side = float(np.ptp(v, axis=0).max())
+    idx = np.linspace(0, len(v) - 3, 24).astype(np.int64)
+    reg = sd.register((v, f), [(fine_truth, fine_f)], [(idx, truth[idx])], include_template=False)
+    assert reg.errors[0]["rejected_markers"] == []
+    got = reg.transforms[0].inverse().apply(reg.examples.vertices[0])
+    motion = rms(sd.rigid_align(v, truth).apply(v), truth, side)
+    assert rms(got, truth, side) < 0.1 * motion, (rms(got, truth, side), motion)
+    # Thrown across the bounding box, one marker is caught and only it (with markers this
+    # dense on a tube of this girth, every one of them is; see docs/registration-results.md).
+    pts = truth[idx].copy()
+    pts[9] = truth.min(0) + truth.max(0) - pts[9]
+    reg = sd.register((v, f), [(fine_truth, fine_f)], [(idx, pts)], include_template=False)
+    assert reg.errors[0]["rejected_markers"] == [int(idx[9])]

@@ -162,6 +162,8 @@ class RegisterOptions(TypedDict):
     marker_weight: float
     marker_rings: int
     marker_iterations: int
+    graph_nodes: int
+    graph_data: list[float]
     iterations: int
     tolerance: float
     max_normal_angle: float
@@ -169,6 +171,7 @@ class RegisterOptions(TypedDict):
     reject_boundary: bool
     point_to_plane: float
     marker_outlier: float
+    marker_stretch: float
     wrong_marker_factor: float
 
 def register_scan(template_vertices: npt.NDArray[np.float64], template_faces: npt.NDArray[np.int64],

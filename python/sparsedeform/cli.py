@@ -174,10 +174,13 @@ def _parser() -> argparse.ArgumentParser:
                         description="Rigidly align every scan to the template from its markers, fit the template "
                                     "onto it, and write the registered same-topology example set.")
     rg.add_argument("template", help="template mesh (.obj/.ply); marker files index its vertices")
-    rg.add_argument("scans", nargs="+", help="scan meshes (.obj/.ply), any topology")
-    rg.add_argument("--markers", required=True, metavar="DIR",
-                    help="folder of marker files SCAN_STEM.csv, lines template_vertex,x,y,z")
-    rg.add_argument("-o", "--output", required=True, help="registered example set to write (.npz)")
+    rg.add_argument("scans", nargs="*", help="scan meshes (.obj/.ply), any topology")
+    rg.add_argument("--markers", metavar="DIR",
+                    help="folder of marker files SCAN_STEM.csv, lines template_vertex,x,y,z (required with scans)")
+    rg.add_argument("-o", "--output", help="registered example set to write (.npz; required with scans)")
+    rg.add_argument("--suggest-markers", type=int, metavar="N",
+                    help="print N template vertices spread by geodesic farthest points (extremities first) with "
+                         "their coordinates, as template_vertex,x,y,z lines, and exit: where to place the markers")
     rg.add_argument("--json", help="fitting errors report (default: OUTPUT with .json)")
     rg.add_argument("--details", metavar="DIR", help="also write the scans, moved into the template's frame, "
                                                      "as DIR/NAME.ply (the detail meshes)")
@@ -590,9 +593,20 @@ def _view(args: argparse.Namespace) -> None:
         raise SystemExit(code)
 def _register(args: argparse.Namespace) -> None:
     from .formats import save_examples, save_mesh
-    from .registration import register
+    from .registration import register, suggest_markers
     from .report import write_json
 
+    if args.suggest_markers is not None:
+        if args.scans or args.markers or args.output:
+            raise InputError("--suggest-markers takes only the template (no scans, --markers or -o)")
+        idx, pts = suggest_markers(args.template, args.suggest_markers)
+        print("# template_vertex,x,y,z: marker suggestions, geodesic farthest points of "
+              f"{args.template}; fill in each vertex's point on a scan")
+        for i, q in zip(idx, pts):
+            print(f"{int(i)},{q[0]:.9g},{q[1]:.9g},{q[2]:.9g}")
+        return
+    if not args.scans or args.markers is None or args.output is None:
+        raise InputError("register needs SCANS, --markers DIR and -o OUTPUT (or --suggest-markers N)")
     out = _check_output(args.output, "-o", (".npz",))
     json_path = _check_output(args.json or str(out.with_suffix(".json")), "--json", (".json",))
     if args.details is not None and not Path(args.details).parent.is_dir():

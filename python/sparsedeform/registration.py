@@ -37,6 +37,7 @@ __all__ = [
     "save_markers",
     "mesh_defects",
     "check_mesh",
+    "suggest_markers",
     "FIT_DEFAULTS",
 ]
 
@@ -112,6 +113,20 @@ def save_markers(path, vertices, points) -> None:
             f.write(MARKER_HEADER + "\n")
             for i, q in zip(v, pts):
                 f.write(f"{int(i)},{q[0]:.17g},{q[1]:.17g},{q[2]:.17g}\n")
+
+
+def suggest_markers(template: "MeshLike", n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Where to place ``n`` markers on ``template`` (a path, a :class:`Mesh` or (vertices,
+    faces)): geodesic farthest points along the edges, extremities first (every limb's tip
+    before any second marker on the torso), deterministic. Returns (template vertices (n,)
+    int64, their coordinates (n, 3)). Raises InputError for ``n`` outside 3..#V."""
+    from .geometry import Geodesic
+
+    v, f, _ = _as_mesh(template, "template")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 3 <= n <= len(v):
+        raise InputError(f"suggest markers: expected 3 to {len(v)} markers (the template's vertex count), got {n!r}")
+    idx = Geodesic(v, f).farthest_points(int(n))
+    return idx.astype(np.int64), np.asarray(v, dtype=np.float64)[idx]
 
 
 # --------------------------------------------------------------------------------------------
@@ -321,20 +336,27 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
         Called as ``progress(done, total)`` after each scan.
     fit_options
         Overrides of :data:`FIT_DEFAULTS` (``stiffness``, ``marker_weight``,
-        ``marker_rings``, ``marker_iterations``, ``iterations``, ``tolerance``, ``max_normal_angle`` in degrees,
+        ``marker_rings``, ``marker_iterations``, ``graph_nodes`` (nodes of the embedded
+        deformation graph of the large-rotation stage, default 200; 0: the linear thin-plate
+        marker stage instead), ``graph_data`` (the graph's coarse-ICP data weights per level,
+        default [0.3, 1, 3]; empty: markers only), ``iterations``, ``tolerance``, ``max_normal_angle`` in degrees,
         ``distance_rejection``, ``reject_boundary``, ``point_to_plane``, ``marker_outlier``,
-        ``wrong_marker_factor``: a marker whose leave-one-out 3D thin-plate prediction from
-        the others misses it by more than this many times the median miss and 5% of the
-        template's size is dropped before the fit, default 15; 0 keeps every marker).
+        ``marker_stretch``: a marker farther from more than half of its 6 geodesically nearest
+        markers than this many times their geodesic distance on the template plus 5% of its
+        size is dropped before the fit, default 2, 0 keeps every marker; bending does not
+        change geodesic distances, so correct markers on a bent limb pass;
+        ``wrong_marker_factor``: the older leave-one-out 3D thin-plate test, default 0 (off)).
     """
     unknown = sorted(set(fit_options) - set(FIT_DEFAULTS))
     if unknown:
         raise InputError(f"unknown fitting option(s): {', '.join(unknown)} (known: {', '.join(FIT_DEFAULTS)})")
     opts = {**FIT_DEFAULTS, **fit_options}
-    opts["stiffness"] = [float(s) for s in opts["stiffness"]]
+    lists = ("stiffness", "graph_data")
+    for k in lists:
+        opts[k] = [float(s) for s in opts[k]]
     # The core's option types: the counts as int, flags as bool, the rest as float.
-    counts, flags = ("marker_rings", "marker_iterations", "iterations"), ("reject_boundary",)
-    core_options = {k: (v if k == "stiffness" else int(v) if k in counts else bool(v) if k in flags else float(v))
+    counts, flags = ("marker_rings", "marker_iterations", "graph_nodes", "iterations"), ("reject_boundary",)
+    core_options = {k: (v if k in lists else int(v) if k in counts else bool(v) if k in flags else float(v))
                     for k, v in opts.items()}
     core_options["with_scale"] = bool(with_scale)
 

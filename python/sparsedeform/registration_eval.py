@@ -39,7 +39,10 @@ from .errors import InputError
 from .formats import ExampleSet, load_examples
 from .geometry import Geodesic, rigid_align, rms_error
 
-__all__ = ["simulate_scan", "spread_vertices", "local_roughness", "evaluate_set", "main"]
+__all__ = ["simulate_scan", "spread_vertices", "marker_layout", "local_roughness", "evaluate_set", "main"]
+
+#: The marker layouts ``evaluate_set`` and ``--marker-layout`` know.
+LAYOUTS = ("kmeans", "random", "farthest")
 
 
 def simulate_scan(vertices, faces, *, keep: float, jitter: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -82,6 +85,26 @@ def spread_vertices(vertices, n: int, seed: int = 0) -> np.ndarray:
                 idx.append(int(k))
                 break
     return np.asarray(idx, dtype=np.int64)
+
+
+def marker_layout(vertices, faces, n: int, layout: str = "kmeans", seed: int = 0) -> np.ndarray:
+    """``n`` distinct template vertices to carry markers, (n,) int64, deterministic for a seed:
+    ``kmeans`` the vertices nearest to k-means centres (:func:`spread_vertices`, every region
+    covered), ``random`` uniformly drawn vertices (``numpy.random.default_rng(seed)``: markers
+    placed anywhere, limbs may get none), ``farthest`` geodesic farthest points
+    (:func:`sparsedeform.registration.suggest_markers`, extremities first; ``seed`` unused)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    if not isinstance(n, (int, np.integer)) or not 3 <= n <= len(v):
+        raise InputError(f"the marker layout needs 3 to {len(v)} markers, got {n!r}")
+    if layout == "kmeans":
+        return spread_vertices(v, int(n), seed)
+    if layout == "random":
+        return np.sort(np.random.default_rng(seed).choice(len(v), size=int(n), replace=False)).astype(np.int64)
+    if layout == "farthest":
+        from .registration import suggest_markers
+
+        return suggest_markers((v, faces), int(n))[0]
+    raise InputError(f"unknown marker layout {layout!r} (known: {', '.join(LAYOUTS)})")
 
 
 def local_roughness(rest, pose, faces) -> float:
@@ -145,18 +168,23 @@ def _cut_hole(v: np.ndarray, f: np.ndarray, centre: np.ndarray, radius: float) -
 def evaluate_set(ex: ExampleSet, *, n_markers: int = 60, keep: float = 0.6, jitter: float = 0.1, seed: int = 0,
                  radius: float = 0.1, frames: Optional[Sequence[int]] = None, crossval: bool = True,
                  robustness: bool = True, exact: bool = False, fit_options: Optional[dict] = None,
-                 log=print) -> dict:
+                 layout: str = "kmeans", log=print) -> dict:
     """The measurements above on one example set; returns a JSON-ready dict (``exact``: the
     true pose meshes are the scans; ``fit_options``: passed to every registration, e.g.
-    ``{"stiffness": [...]}``)."""
+    ``{"stiffness": [...]}``; ``layout``: the markers' :func:`marker_layout`, from ``seed``).
+    Per pose ``share`` is its RMS over its motion; ``rejected_markers`` are the markers the
+    registration dropped (all of them correct here: the simulated markers are exact)."""
     from . import _core
     from .evaluation import crossval as run_crossval
     from .registration import register
 
     v0, faces = ex.vertices[0], ex.faces
     side = float(np.max(v0.max(0) - v0.min(0)))
-    idx = spread_vertices(v0, n_markers)
+    idx = marker_layout(v0, faces, n_markers, layout, seed)
     poses = list(range(1, ex.n_frames)) if frames is None else [int(f) for f in frames]
+    bad = [f for f in poses if not 1 <= f < ex.n_frames]
+    if bad or not poses:
+        raise InputError(f"frames {bad or poses}: the poses are frames 1 to {ex.n_frames - 1}")
     scans, marker_sets = [], []
     for f in poses:
         if exact:
@@ -179,19 +207,31 @@ def evaluate_set(ex: ExampleSet, *, n_markers: int = 60, keep: float = 0.6, jitt
         # How far the template must deform: frame 0 rigidly aligned to the pose, against it.
         motion = rms_error(rigid_align(v0, truth).apply(v0), truth, v0)
         rough = local_roughness(v0, truth, faces)
-        per_pose.append({"frame": f, "rms": err, "floor": floor, "motion": motion, "roughness": rough,
-                         "scan_vertices": int(len(scans[k][0])), "fit": reg.errors[k + 1]})
-        log(f"  frame {f}: RMS {err:.5f}, floor {floor:.5f}, motion {motion:.4f}, roughness {rough:.5f} "
-            f"({len(scans[k][0])} scan vertices, {reg.errors[k + 1]['seconds']:.1f} s)")
+        dropped = reg.errors[k + 1]["rejected_markers"]
+        per_pose.append({"frame": f, "rms": err, "floor": floor, "motion": motion, "share": err / motion,
+                         "roughness": rough, "scan_vertices": int(len(scans[k][0])), "rejected_markers": dropped,
+                         "fit": reg.errors[k + 1]})
+        log(f"  frame {f}: RMS {err:.5f} ({100 * err / motion:.1f}% of the motion), floor {floor:.5f}, "
+            f"motion {motion:.4f}, roughness {rough:.5f} ({len(scans[k][0])} scan vertices, "
+            f"{reg.errors[k + 1]['seconds']:.1f} s{f', dropped markers {dropped}' if dropped else ''})")
     rms = [p["rms"] for p in per_pose]
-    out = {"vertices": ex.n_vertices, "markers": int(n_markers), "keep": keep, "jitter": jitter, "seed": seed,
+    shares = [p["share"] for p in per_pose]
+    # The issue-16 bar: a pose is over it when its error exceeds 15% of its motion or 0.003,
+    # whichever is larger (a pose that barely moves is held to the absolute bound).
+    over = [p["frame"] for p in per_pose if p["rms"] > max(0.15 * p["motion"], 0.003)]
+    out = {"vertices": ex.n_vertices, "markers": int(n_markers), "layout": layout,
+           "marker_vertices": [int(i) for i in idx], "keep": keep, "jitter": jitter, "seed": seed,
+           "max_share": float(np.max(shares)), "mean_share": float(np.mean(shares)), "over_bar": over,
+           "dropped_markers": int(sum(len(p["rejected_markers"]) for p in per_pose)),
            "register_seconds": seconds, "poses": per_pose, "mean_rms": float(np.mean(rms)),
            "max_rms": float(np.max(rms)), "bbox_side": side, "exact": bool(exact),
            "mean_floor": float(np.mean([p["floor"] for p in per_pose])),
            "mean_motion": float(np.mean([p["motion"] for p in per_pose])),
            "mean_roughness": float(np.mean([p["roughness"] for p in per_pose]))}
-    log(f"  registration RMS mean {out['mean_rms']:.5f}, max {out['max_rms']:.5f}, floor {out['mean_floor']:.5f}, "
-        f"motion {out['mean_motion']:.4f}, roughness {out['mean_roughness']:.5f} ({seconds:.1f} s)")
+    log(f"  registration RMS mean {out['mean_rms']:.5f}, max {out['max_rms']:.5f} (worst pose "
+        f"{100 * out['max_share']:.1f}% of its motion), floor {out['mean_floor']:.5f}, motion {out['mean_motion']:.4f}, "
+        f"roughness {out['mean_roughness']:.5f}, {out['dropped_markers']} correct marker(s) dropped, "
+        f"over max(15% of the motion, 0.003): {over or 'none'} ({seconds:.1f} s)")
     if crossval and frames is None:
         ctl = ex.controls
         original = run_crossval(ex, ctl)
@@ -257,13 +297,18 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--markers", type=int, default=60, help="markers per scan (default: %(default)s)")
     p.add_argument("--keep", type=float, default=0.6, help="fraction of vertices the re-mesh keeps (default: %(default)s)")
     p.add_argument("--jitter", type=float, default=0.1, help="jitter in mean scan edge lengths (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the scans' jitter and of the marker layout (default: %(default)s)")
+    p.add_argument("--marker-layout", choices=LAYOUTS, default="kmeans",
+                   help="where the markers go: k-means centres, random vertices, geodesic farthest points (default: %(default)s)")
+    p.add_argument("--frames", metavar="F,F,...", help="only these poses (default: every frame but 0; skips the leave-one-out)")
     p.add_argument("--no-crossval", action="store_true", help="skip the leave-one-out comparison")
     p.add_argument("--no-robustness", action="store_true", help="skip the wrong-marker and hole runs")
     p.add_argument("--exact", action="store_true",
                    help="register to the true pose meshes themselves (no re-meshing or jitter): the fitting's own error")
     p.add_argument("--stiffness", metavar="S,S,...",
                    help="the fitting's stiffness schedule, non-increasing (default: the core's)")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="a fitting option of sparsedeform.register (repeatable), e.g. graph_nodes=0")
     p.add_argument("--json", required=True, help="report to write")
     args = p.parse_args(argv)
     from .report import write_json
@@ -274,7 +319,23 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             fit_options["stiffness"] = [float(x) for x in args.stiffness.split(",")]
         except ValueError:
             raise InputError(f"--stiffness {args.stiffness!r}: expected comma-separated numbers") from None
-    report = {"sets": {}, "fit_options": fit_options}
+    for item in args.option:
+        key, eq, value = item.partition("=")
+        if not eq:
+            raise InputError(f"--option {item!r}: expected KEY=VALUE")
+        try:
+            key = key.strip()
+            fit_options[key] = [float(x) for x in value.split(",") if x.strip()] if key in ("stiffness", "graph_data") \
+                else float(value)
+        except ValueError:
+            raise InputError(f"--option {item!r}: the value is not a number") from None
+    frames = None
+    if args.frames:
+        try:
+            frames = [int(x) for x in args.frames.split(",")]
+        except ValueError:
+            raise InputError(f"--frames {args.frames!r}: expected comma-separated frame numbers") from None
+    report = {"sets": {}, "fit_options": fit_options, "marker_layout": args.marker_layout}
     for name in [s.strip() for s in args.sets.split(",") if s.strip()]:
         path = Path(args.data) / f"{name}.npz"
         if not path.exists():
@@ -283,7 +344,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         report["sets"][name] = evaluate_set(load_examples(path), n_markers=args.markers, keep=args.keep,
                                             jitter=args.jitter, seed=args.seed, crossval=not args.no_crossval,
                                             robustness=not args.no_robustness, exact=args.exact,
-                                            fit_options=fit_options)
+                                            fit_options=fit_options, layout=args.marker_layout, frames=frames)
     write_json(args.json, report)
     print(f"written to {args.json}")
     return 0

@@ -683,6 +683,8 @@ fn register_scan<'py>(
         marker_weight: o.marker_weight,
         marker_rings: o.marker_rings,
         marker_iterations: o.marker_iterations,
+        graph_nodes: o.graph_nodes,
+        graph_data: o.graph_data,
         iterations: o.iterations,
         tolerance: o.tolerance,
         max_normal_angle: o.max_normal_angle,
@@ -691,7 +693,7 @@ fn register_scan<'py>(
         point_to_plane: o.point_to_plane,
         marker_outlier: o.marker_outlier,
     };
-    let options = RegisterOptions { with_scale: o.with_scale, wrong_marker_factor: o.wrong_marker_factor, fit };
+    let options = RegisterOptions { with_scale: o.with_scale, marker_stretch: o.marker_stretch, wrong_marker_factor: o.wrong_marker_factor, fit };
     let r = py.allow_threads(|| core_register_scan(&template, &scan, &markers, &options)).map_err(to_py)?;
     let d = PyDict::new(py);
     let x = &r.template_from_scan;
@@ -718,6 +720,8 @@ fn fit_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     d.set_item("marker_weight", o.marker_weight)?;
     d.set_item("marker_rings", o.marker_rings)?;
     d.set_item("marker_iterations", o.marker_iterations)?;
+    d.set_item("graph_nodes", o.graph_nodes)?;
+    d.set_item("graph_data", o.graph_data)?;
     d.set_item("iterations", o.iterations)?;
     d.set_item("tolerance", o.tolerance)?;
     d.set_item("max_normal_angle", o.max_normal_angle)?;
@@ -725,6 +729,7 @@ fn fit_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     d.set_item("reject_boundary", o.reject_boundary)?;
     d.set_item("point_to_plane", o.point_to_plane)?;
     d.set_item("marker_outlier", o.marker_outlier)?;
+    d.set_item("marker_stretch", RegisterOptions::default().marker_stretch)?;
     d.set_item("wrong_marker_factor", RegisterOptions::default().wrong_marker_factor)?;
     Ok(d)
 }
@@ -739,6 +744,8 @@ struct RegisterArgs {
     marker_weight: f64,
     marker_rings: usize,
     marker_iterations: usize,
+    graph_nodes: usize,
+    graph_data: Vec<f64>,
     iterations: usize,
     tolerance: f64,
     max_normal_angle: f64,
@@ -746,6 +753,7 @@ struct RegisterArgs {
     reject_boundary: bool,
     point_to_plane: f64,
     marker_outlier: f64,
+    marker_stretch: f64,
     wrong_marker_factor: f64,
 }
 

@@ -13,6 +13,7 @@
 pub mod abstract_bones;
 pub mod closest_point;
 pub mod deformation_gradient;
+pub mod deformation_graph;
 pub mod detail_layer;
 pub mod edge_stretch;
 pub mod error;

@@ -6,6 +6,7 @@
 //! the detail mesh that the fine-scale layer reads.
 
 use crate::closest_point::ScanSurface;
+use crate::local_controls::edge_path_distances;
 use crate::rigid_alignment::{rigid_alignment, AlignOptions, RigidTransform};
 use crate::template_fitting::{fit_template, FitOptions, Marker, TemplateFit};
 use crate::{Error, Result, TriMesh};
@@ -15,11 +16,22 @@ use crate::{Error, Result, TriMesh};
 pub struct RegisterOptions {
     /// Estimate a uniform scale in the rigid alignment (a scan in other units); off by default.
     pub with_scale: bool,
-    /// Drop a grossly wrong marker before the fit: one whose leave-one-out prediction by a
+    /// Drop a wrong marker before the fit by its geodesic neighbours, a test that
+    /// articulation cannot fool: a surface that bends without stretching keeps every
+    /// geodesic distance, so the straight distance between two correct markers on the scan
+    /// is at most their geodesic distance on the template (along the edges). A marker is
+    /// dropped when its distance to more than half of its (up to 6) geodesically nearest
+    /// markers exceeds this many times their geodesic distance plus 5% of the template's
+    /// largest side, worst first, at most a quarter of the markers, never below 6 (0: keep
+    /// every marker). Default 2: on the shared horse, gallop and face sets (true poses; 40
+    /// random and 60 k-means markers) no correct pair of neighbours goes beyond 1.5 times
+    /// its geodesic distance plus 0.045 of the side.
+    pub marker_stretch: f64,
+    /// A second, older wrong-marker test, off by default (0): drop a marker whose leave-one-out prediction by a
     /// 3D thin-plate spline of the other markers' displacements misses it by more than this
     /// many times the median miss *and* by more than 5% of the template's largest side, worst
     /// first, at most a quarter of the markers, never below 6 (0: keep every marker). Default
-    /// 15: on the simulated horse and face scans (60 markers, 17 poses) correct markers miss
+    /// 0; 15 was the default before the geodesic test. On the simulated horse and face scans (60 markers, 17 poses) correct markers miss
     /// by at most 10.8× the median (0.16 of the bbox side), a marker thrown across the
     /// bounding box by 29–58× (0.45–0.89); on a tube bent by 90° (30 markers), 19×. Unlike [`FitOptions::marker_outlier`] (the same
     /// test through the mesh's own thin-plate energy) it does not see the surface, so an
@@ -31,7 +43,7 @@ pub struct RegisterOptions {
 
 impl Default for RegisterOptions {
     fn default() -> Self {
-        Self { with_scale: false, wrong_marker_factor: 15.0, fit: FitOptions::default() }
+        Self { with_scale: false, marker_stretch: 2.0, wrong_marker_factor: 0.0, fit: FitOptions::default() }
     }
 }
 
@@ -59,11 +71,31 @@ pub fn register_scan(template: &TriMesh, scan: &TriMesh, markers: &[Marker], opt
     let on_scan: Vec<_> = markers.iter().map(|m| m.point).collect();
     let on_template: Vec<_> = markers.iter().map(|m| template.vertices()[m.vertex]).collect();
     let mut template_from_scan = trimmed_alignment(&on_scan, &on_template, options.with_scale)?;
+    if !(options.marker_stretch >= 0.0 && options.marker_stretch.is_finite()) {
+        return Err(Error::InvalidInput(format!("the marker stretch must be finite and non-negative, got {}", options.marker_stretch)));
+    }
     let mut markers = markers.to_vec();
     let mut dropped = Vec::new();
+    if options.marker_stretch > 0.0 && markers.len() > 6 {
+        let moved: Vec<_> = markers.iter().map(|m| template_from_scan.apply(m.point)).collect();
+        let vertices: Vec<usize> = markers.iter().map(|m| m.vertex).collect();
+        let wrong = geodesically_inconsistent(template, &vertices, &moved, options.marker_stretch, 0.05 * template.largest_side(), markers.len() / 4)?;
+        if !wrong.is_empty() {
+            dropped.extend(wrong.iter().map(|&k| markers[k].vertex));
+            let mut k = 0;
+            markers.retain(|_| {
+                k += 1;
+                !wrong.contains(&(k - 1))
+            });
+            let on_scan: Vec<_> = markers.iter().map(|m| m.point).collect();
+            let on_template: Vec<_> = markers.iter().map(|m| template.vertices()[m.vertex]).collect();
+            template_from_scan = trimmed_alignment(&on_scan, &on_template, options.with_scale)?;
+        }
+    }
     if options.wrong_marker_factor > 0.0 {
         let floor = 0.05 * template.largest_side();
-        while markers.len() > 6 && dropped.len() < on_scan.len() / 4 {
+        let budget = on_scan.len() / 4;
+        while markers.len() > 6 && dropped.len() < budget {
             let centres: Vec<_> = markers.iter().map(|m| template.vertices()[m.vertex]).collect();
             let moved: Vec<_> = markers.iter().map(|m| template_from_scan.apply(m.point)).collect();
             let Some(miss) = thin_plate_leave_one_out(&centres, &moved) else { break };
@@ -88,6 +120,49 @@ pub fn register_scan(template: &TriMesh, scan: &TriMesh, markers: &[Marker], opt
     dropped.append(&mut fit.rejected_markers);
     fit.rejected_markers = dropped;
     Ok(ScanRegistration { template_from_scan, aligned_scan, fit })
+}
+
+/// The markers (indices into `vertices`, #M template vertices whose points on the scan are
+/// `points`, in the template's frame) to drop, worst first (see
+/// [`RegisterOptions::marker_stretch`]): marker `k` *disagrees* with marker `j` when
+/// `|z_k − z_j| > stretch · g_kj + floor`, `g_kj` their distance along the template's edges;
+/// the marker disagreeing with the largest share of its (up to 6, still kept) geodesically
+/// nearest markers goes while that share is above one half (ties: the larger summed excess),
+/// at most `budget`, never leaving fewer than 6.
+fn geodesically_inconsistent(template: &TriMesh, vertices: &[usize], points: &[crate::Vec3], stretch: f64, floor: f64, budget: usize) -> Result<Vec<usize>> {
+    let m = vertices.len();
+    let geo = edge_path_distances(template, vertices)?;
+    let chord = |a: usize, b: usize| ((points[a][0] - points[b][0]).powi(2) + (points[a][1] - points[b][1]).powi(2) + (points[a][2] - points[b][2]).powi(2)).sqrt();
+    let mut alive = vec![true; m];
+    let mut out = Vec::new();
+    while out.len() < budget && m - out.len() > 6 {
+        let mut worst: Option<(f64, f64, usize)> = None;
+        for k in 0..m {
+            if !alive[k] {
+                continue;
+            }
+            let mut near: Vec<(f64, usize)> = (0..m).filter(|&j| j != k && alive[j] && geo[k][vertices[j]].is_finite()).map(|j| (geo[k][vertices[j]], j)).collect();
+            near.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            near.truncate(6);
+            if near.is_empty() {
+                continue;
+            }
+            let excess: Vec<f64> = near.iter().map(|&(g, j)| chord(k, j) - stretch * g - floor).collect();
+            let share = excess.iter().filter(|&&e| e > 0.0).count() as f64 / near.len() as f64;
+            let total: f64 = excess.iter().map(|e| e.max(0.0)).sum();
+            if worst.is_none_or(|(s, t, _)| share > s || (share == s && total > t)) {
+                worst = Some((share, total, k));
+            }
+        }
+        match worst {
+            Some((share, _, k)) if share > 0.5 => {
+                alive[k] = false;
+                out.push(k);
+            }
+            _ => break,
+        }
+    }
+    Ok(out)
 }
 
 /// For markers at template points `centres` (#M) moved to `targets`, each marker's distance
@@ -207,7 +282,10 @@ mod tests {
         markers[9].point = [-p[0] + 1.0, -p[1], 4.0 - p[2]];
         let r = register_scan(&template, &scan, &markers, &RegisterOptions::default()).unwrap();
         assert_eq!(r.fit.rejected_markers, vec![idx[9]]);
-        let off = register_scan(&template, &scan, &markers, &RegisterOptions { wrong_marker_factor: 0.0, ..Default::default() }).unwrap();
+        let off = register_scan(&template, &scan, &markers, &RegisterOptions { marker_stretch: 0.0, ..Default::default() }).unwrap();
+        // The older thin-plate test, on its own, catches it too.
+        let tps = register_scan(&template, &scan, &markers, &RegisterOptions { marker_stretch: 0.0, wrong_marker_factor: 15.0, ..Default::default() }).unwrap();
+        assert_eq!(tps.fit.rejected_markers, vec![idx[9]]);
         assert!(off.fit.rejected_markers.is_empty());
         let err = |v: &[crate::Vec3]| {
             let s: f64 = v.iter().zip(template.vertices()).map(|(a, b)| (Vector3::from(*a) - Vector3::from(bend(b))).norm_squared()).sum();
@@ -218,6 +296,21 @@ mod tests {
             register_scan(&template, &scan, &markers, &RegisterOptions { wrong_marker_factor: f64::NAN, ..Default::default() }),
             Err(Error::InvalidInput(_))
         ));
+        assert!(register_scan(&template, &scan, &markers, &RegisterOptions { marker_stretch: -1.0, ..Default::default() }).unwrap_err().to_string().contains("marker stretch"));
+    }
+
+    #[test]
+    fn the_geodesic_test_keeps_every_marker_of_a_folded_limb_and_catches_a_thrown_one() {
+        // A tube bent into a U (180°, arc length kept): straight-line tests see the far
+        // half's markers as wrong, geodesic distances barely change.
+        let m = capsule(41, 12, 6.0, 0.4);
+        let fold = |q: &crate::Vec3| -> crate::Vec3 { crate::template_fitting::tests::bend_capped(*q, 6.0, std::f64::consts::PI) };
+        let idx: Vec<usize> = (0..20).map(|k| k * m.n_vertices() / 20 + 5).collect();
+        let mut points: Vec<crate::Vec3> = idx.iter().map(|&i| fold(&m.vertices()[i])).collect();
+        let side = m.largest_side();
+        assert!(geodesically_inconsistent(&m, &idx, &points, 2.0, 0.05 * side, 5).unwrap().is_empty());
+        points[7] = [points[7][0] + 0.0, points[7][1] + 4.0, points[7][2]];
+        assert_eq!(geodesically_inconsistent(&m, &idx, &points, 2.0, 0.05 * side, 5).unwrap(), vec![7]);
     }
 
     #[test]

@@ -1,14 +1,21 @@
 //! Non-rigid template fitting (§5): deform a template mesh onto a scan of another topology so
 //! that every template vertex lands on the corresponding surface point.
 //!
-//! # Method: a thin-plate marker stage, then ARAP non-rigid ICP with a falling stiffness
+//! # Method: a deformation graph, a thin-plate marker stage, then ARAP non-rigid ICP
 //! The unknowns are the template's new positions `x` (`#V × 3`); `p` is the template, `L`
 //! its Laplacian with cotangent weights `w_ij` (clamped positive, normalised to a mean vertex
 //! sum of 1), `z_k` the marker points of the template vertices `v_k`.
 //!
+//! 0. **Large rotations, coarse** (`graph_nodes`, `graph_data`): an embedded deformation
+//!    graph ([`crate::deformation_graph`], per-node rotations) solved from the markers, then
+//!    fitted to the scan's closest points with the markers held (coarse ICP, rejection as
+//!    below). A limb that turns by 90° turns as a chain of rigid nodes: the linear thin-plate
+//!    stage alone shears it, and a limb without a marker is carried along rigidly instead of
+//!    being left behind (40 random markers on the horse poses: the worst pose 0.077 → 0.015).
 //! 1. **Markers** (`marker_iterations` solves of one factorisation): the thin-plate energy
 //!    `|Lx − Rδ|² + m Σ_k |x_{v_k} − z_k|²`, `δ = Lp` the rest Laplacian coordinates turned by
-//!    the per-vertex rotations `R_i` of the previous solve (none in the first), `m` the
+//!    the per-vertex rotations `R_i` of the previous solve (of the graph stage's result in the
+//!    first; none without it), `m` the
 //!    marker weight. Second order, so point markers pull whole limbs: with a membrane
 //!    energy (ARAP, or Amberg's first-order stiffness) a point constraint is ill-posed — the
 //!    Laplacian's Green's function is logarithmic — and pulls a spike while the rest follows
@@ -50,6 +57,7 @@
 //! fewer unknowns than Amberg's: an 8K-vertex fit takes seconds on 2 cores.
 
 use crate::closest_point::{MeshDefects, ScanSurface};
+use crate::deformation_graph::{DeformationGraph, GraphPose, Target};
 use crate::laplacian::lumped_mass;
 use crate::mesh::p;
 use crate::normals::{vertex_normals_of, NormalWeighting};
@@ -82,8 +90,18 @@ pub struct FitOptions {
     /// A marker holds the vertices within this many edges of its vertex as a rigid patch
     /// (0: the vertex alone). Default 0.
     pub marker_rings: usize,
-    /// Iterations of the marker-only thin-plate stage (the first without rotations). Default 2.
+    /// Iterations of the marker-only thin-plate stage (the first without rotations), used
+    /// when `graph_nodes` is 0. Default 2.
     pub marker_iterations: usize,
+    /// Nodes of the embedded deformation graph ([`crate::deformation_graph`]) of the
+    /// large-rotation stage: the graph is solved from the markers, then fitted to the scan's
+    /// closest points (coarse ICP), before the per-vertex ICP; 0 replaces the stage by the
+    /// linear thin-plate marker stage (the method before issue 16). Capped at #V. Default 200.
+    pub graph_nodes: usize,
+    /// The coarse ICP's data weights `γ` (per node, relative to one graph edge), one level
+    /// each, up to `iterations` closest-point updates a level; empty: the graph follows the
+    /// markers only. Default `[0.3, 1, 3]`.
+    pub graph_data: Vec<f64>,
     /// Iterations per stiffness level at most. Default 8.
     pub iterations: usize,
     /// A level ends early once no vertex moved by more than this many mean template edge
@@ -120,6 +138,8 @@ impl Default for FitOptions {
             marker_weight: 30.0,
             marker_rings: 0,
             marker_iterations: 2,
+            graph_nodes: 200,
+            graph_data: vec![0.3, 1.0, 3.0],
             iterations: 8,
             tolerance: 0.01,
             max_normal_angle: 60.0,
@@ -169,8 +189,10 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
     // Two stiffness operators, each with its own pattern and symbolic Cholesky: L² (2-ring)
     // for the marker stage, L (1-ring, far less fill) for the ICP stages; the diagonal
     // changes with the matches.
+    // L² is built only when a stage needs it (the thin-plate marker stage or its outlier test).
+    let need_lap2 = options.marker_iterations > 0 || (options.marker_outlier > 0.0 && options.marker_rings == 0);
     let mut trip = Vec::with_capacity(n * 64);
-    for j in 0..n {
+    for j in (0..n).filter(|_| need_lap2) {
         let row = nbr_offsets[j]..nbr_offsets[j + 1];
         let mut col: Vec<(usize, f64)> = row.clone().map(|k| (nbr[k], -weight[k])).collect();
         col.push((j, row.map(|k| weight[k]).sum()));
@@ -192,9 +214,9 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
     }
     let lap1 = SparseColMat::try_new_from_triplets(n, n, &trip).map_err(|e| Error::Numerical(format!("fitting matrix assembly: {e:?}")))?;
     drop(trip);
-    let op2 = Operator::new(lap2)?;
+    let op2 = if need_lap2 { Some(Operator::new(lap2)?) } else { None };
     let op1 = Operator::new(lap1)?;
-    let lap2 = &op2;
+    let lap2 = || op2.as_ref().expect("L² is built for the stages that use it");
     let lap1 = &op1;
     let delta: Vec<Vector3<f64>> = (0..n)
         .map(|i| (nbr_offsets[i]..nbr_offsets[i + 1]).map(|k| weight[k] * (p(rest, i) - p(rest, nbr[k]))).sum())
@@ -220,7 +242,7 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
             for m in &kept {
                 diag[m.vertex] += w;
             }
-            let llt = lap2.factor(1.0, &diag)?;
+            let llt = lap2().factor(1.0, &diag)?;
             let mut rhs = lap_delta.clone();
             for m in &kept {
                 for c in 0..3 {
@@ -265,38 +287,45 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
     let to_points = |rhs: &Mat<f64>| -> Vec<Vec3> { (0..n).map(|i| [rhs[(i, 0)], rhs[(i, 1)], rhs[(i, 2)]]).collect() };
     let max_move = |a: &[Vec3], b: &[Vec3]| a.iter().zip(b).map(|(u, v)| (Vector3::from(*u) - Vector3::from(*v)).norm()).fold(0.0, f64::max);
 
-    // Stage 0: a thin-plate (L²) interpolation of the marker displacements, well-posed for
-    // point constraints, with the rest Laplacian coordinates δ = Lp turned by the per-vertex
-    // rotations of the previous iterate (none in the first).
     let mut x: Vec<Vec3> = rest.to_vec();
     let mut iterations = 0;
-    let mut diag = vec![0.0; n];
-    let mw0 = options.marker_weight;
-    for &(_, j, w) in &patches {
-        diag[j] += mw0 * w;
+    let graph = options.graph_nodes > 0;
+    if graph {
+        iterations += graph_stage(template, scan, markers, options, &mass, mean_mass, mean_edge, &mut x)?;
     }
-    let llt = lap2.factor(1.0, &diag)?;
-    for it in 0..options.marker_iterations {
-        let rot = (it > 0).then(|| rotations(rest, &x, &nbr_offsets, &nbr, &weight));
-        let rd: Vec<Vector3<f64>> = (0..n).map(|i| rot.as_ref().map_or(delta[i], |r| r[i] * delta[i])).collect();
-        let mut rhs = Mat::<f64>::zeros(n, 3);
-        for i in 0..n {
-            let mut b = Vector3::zeros();
-            for k in nbr_offsets[i]..nbr_offsets[i + 1] {
-                b += weight[k] * (rd[i] - rd[nbr[k]]);
-            }
-            for c in 0..3 {
-                rhs[(i, c)] = b[c];
-            }
+    if options.marker_iterations > 0 {
+        // Stage 0: a thin-plate (L²) interpolation of the marker displacements, well-posed for
+        // point constraints, with the rest Laplacian coordinates δ = Lp turned by the per-vertex
+        // rotations of the previous iterate (none in the first unless the graph stage ran:
+        // then it interpolates the markers exactly about the graph's rotations).
+        let mut diag = vec![0.0; n];
+        let mw0 = options.marker_weight;
+        for &(_, j, w) in &patches {
+            diag[j] += mw0 * w;
         }
-        add_markers(&mut rhs, rot.as_deref(), mw0);
-        llt.solve_in_place_with_conj(Conj::No, rhs.as_mut());
-        let next = to_points(&rhs);
-        iterations += 1;
-        let moved = max_move(&next, &x);
-        x = next;
-        if moved < options.tolerance * mean_edge {
-            break;
+        let llt = lap2().factor(1.0, &diag)?;
+        for it in 0..options.marker_iterations {
+            let rot = (it > 0 || graph).then(|| rotations(rest, &x, &nbr_offsets, &nbr, &weight));
+            let rd: Vec<Vector3<f64>> = (0..n).map(|i| rot.as_ref().map_or(delta[i], |r| r[i] * delta[i])).collect();
+            let mut rhs = Mat::<f64>::zeros(n, 3);
+            for i in 0..n {
+                let mut b = Vector3::zeros();
+                for k in nbr_offsets[i]..nbr_offsets[i + 1] {
+                    b += weight[k] * (rd[i] - rd[nbr[k]]);
+                }
+                for c in 0..3 {
+                    rhs[(i, c)] = b[c];
+                }
+            }
+            add_markers(&mut rhs, rot.as_deref(), mw0);
+            llt.solve_in_place_with_conj(Conj::No, rhs.as_mut());
+            let next = to_points(&rhs);
+            iterations += 1;
+            let moved = max_move(&next, &x);
+            x = next;
+            if moved < options.tolerance * mean_edge {
+                break;
+            }
         }
     }
     check_finite(&x)?;
@@ -390,6 +419,39 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
     Ok(TemplateFit { vertices: x, distances: matches.distances, matched: matches.accepted, rms_distance, marker_rms, iterations, rejected_markers })
 }
 
+/// The large-rotation stage: an embedded deformation graph solved from the markers (weight
+/// `marker_weight` against one graph edge), then fitted to the scan's closest points with the
+/// markers held (coarse ICP, per vertex a data weight `γ · #N / #V` times its lumped area
+/// over the mean, so the data pull on one node is about `γ`; `γ` rising over 0.3, 1, 3, up to
+/// `iterations` closest-point updates each, three local/global steps per update). Writes the
+/// deformed template into `x`; returns the steps taken.
+#[allow(clippy::too_many_arguments)]
+fn graph_stage(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], options: &FitOptions, mass: &[f64], mean_mass: f64, mean_edge: f64, x: &mut Vec<Vec3>) -> Result<usize> {
+    let n = template.n_vertices();
+    let graph = DeformationGraph::new(template, options.graph_nodes.min(n))?;
+    let mut pose = GraphPose::identity(graph.n_nodes());
+    let marker_targets: Vec<Target> = markers.iter().map(|m| Target { vertex: m.vertex, point: m.point, weight: options.marker_weight }).collect();
+    let mut steps = graph.solve(&mut pose, &marker_targets, 300, 1e-4)?;
+    *x = graph.apply(&pose);
+    let cos_max = options.max_normal_angle.to_radians().cos();
+    let per_node = graph.n_nodes() as f64 / n as f64;
+    for &gamma in &options.graph_data {
+        for _ in 0..options.iterations {
+            let matches = closest(scan, x, template.faces(), options, cos_max, mean_edge);
+            let mut targets = marker_targets.clone();
+            targets.extend((0..n).filter(|&i| matches.accepted[i]).map(|i| Target { vertex: i, point: matches.points[i], weight: gamma * per_node * mass[i] / mean_mass }));
+            steps += graph.solve(&mut pose, &targets, 3, 0.0)?;
+            let next = graph.apply(&pose);
+            let moved = next.iter().zip(x.iter()).map(|(u, v)| (Vector3::from(*u) - Vector3::from(*v)).norm()).fold(0.0, f64::max);
+            *x = next;
+            if moved < options.tolerance * mean_edge {
+                break;
+            }
+        }
+    }
+    Ok(steps)
+}
+
 /// A sparse symmetric operator with its symbolic Cholesky and the positions of its
 /// diagonal in the value array: `scale · op + diag(d)` is factorised numerically only.
 struct Operator {
@@ -445,6 +507,9 @@ fn validate(template: &TriMesh, markers: &[Marker], options: &FitOptions) -> Res
     }
     if !positive(options.marker_weight) || !positive(options.distance_rejection) || !(options.tolerance >= 0.0) {
         return Err(Error::InvalidInput("marker weight and distance rejection must be positive, the tolerance non-negative".into()));
+    }
+    if !options.graph_data.iter().all(|&g| g.is_finite() && g > 0.0) {
+        return Err(Error::InvalidInput("the graph's data weights must be positive numbers".into()));
     }
     if !(options.marker_outlier >= 0.0 && options.marker_outlier.is_finite()) {
         return Err(Error::InvalidInput(format!("the marker outlier factor must be finite and non-negative, got {}", options.marker_outlier)));
