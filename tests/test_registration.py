@@ -423,7 +423,7 @@ def test_a_limb_turned_by_ninety_degrees_keeps_every_correct_marker_and_register
     truth, fine_truth = jointed(v, 4.0, np.pi / 2), jointed(fine_v, 4.0, np.pi / 2)
     side = float(np.ptp(v, axis=0).max())
     idx = np.linspace(0, len(v) - 3, 24).astype(np.int64)
-    reg = sd.register((v, f), [(fine_truth, fine_f)], [(idx, truth[idx])], include_template=False)
+    reg = sd.register((v, f), [(fine_truth, fine_f)], [(idx, truth[idx])], include_template=False, graph_nodes=200)
     assert reg.errors[0]["rejected_markers"] == []
     got = reg.transforms[0].inverse().apply(reg.examples.vertices[0])
     motion = rms(sd.rigid_align(v, truth).apply(v), truth, side)

@@ -6,7 +6,7 @@
 //! its Laplacian with cotangent weights `w_ij` (clamped positive, normalised to a mean vertex
 //! sum of 1), `z_k` the marker points of the template vertices `v_k`.
 //!
-//! 0. **Large rotations, coarse** (`graph_nodes`, `graph_data`): an embedded deformation
+//! 0. **Large rotations, coarse** (`graph_nodes`, off by default): an embedded deformation
 //!    graph ([`crate::deformation_graph`], per-node rotations) solved from the markers, then
 //!    fitted to the scan's closest points with the markers held (coarse ICP, rejection as
 //!    below). A limb that turns by 90° turns as a chain of rigid nodes: the linear thin-plate
@@ -96,7 +96,10 @@ pub struct FitOptions {
     /// Nodes of the embedded deformation graph ([`crate::deformation_graph`]) of the
     /// large-rotation stage: the graph is solved from the markers, then fitted to the scan's
     /// closest points (coarse ICP), before the per-vertex ICP; 0 replaces the stage by the
-    /// linear thin-plate marker stage (the method before issue 16). Capped at #V. Default 200.
+    /// linear thin-plate marker stage (the method before issue 16). Capped at #V. Default 0
+    /// (off): 200 halves the error of 40 randomly placed markers on the horse poses and gallop
+    /// (worst pose 0.077 → 0.015), but costs 60 k-means markers on horse-poses 8%
+    /// (docs/registration-results.md).
     pub graph_nodes: usize,
     /// The coarse ICP's data weights `γ` (per node, relative to one graph edge), one level
     /// each, up to `iterations` closest-point updates a level; empty: the graph follows the
@@ -138,7 +141,7 @@ impl Default for FitOptions {
             marker_weight: 30.0,
             marker_rings: 0,
             marker_iterations: 2,
-            graph_nodes: 200,
+            graph_nodes: 0,
             graph_data: vec![0.3, 1.0, 3.0],
             iterations: 8,
             tolerance: 0.01,
