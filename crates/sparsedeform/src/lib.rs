@@ -15,6 +15,7 @@ pub mod blend_shape_rig;
 pub mod closest_point;
 pub mod connected_pieces;
 pub mod deformation_gradient;
+pub mod deformation_graph;
 pub mod detail_layer;
 pub mod edge_stretch;
 pub mod error;
