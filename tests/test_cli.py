@@ -367,8 +367,13 @@ def test_bench_writes_the_documented_keys(hand_dir, tmp_path):
     assert r["vertices"] == 11514 and r["bones"] == 60 and r["frames"] == 5 and r["upsample"] == 1
     assert r["method"] == DEFAULT_METHOD and r["examples"] == str(hand_dir / "examples.npz")
     assert {"rotations", "translations", "skinning", "total"} <= set(r["synth_ms"])
-    stages = sum(v for k, v in r["synth_ms"].items() if k != "total")
-    assert 0 < r["synth_ms"]["total"] <= 1.5 * stages  # median of sums vs sum of medians
+    # The total is the median of per-frame sums of the stages: never below any stage's median,
+    # and its minimum never below the sum of the stages' minima (inequalities that hold
+    # whatever the machine's load, unlike a ratio of timings).
+    stage_medians = [v for k, v in r["synth_ms"].items() if k != "total"]
+    assert 0 < max(stage_medians) <= r["synth_ms"]["total"] * (1 + 1e-12)
+    stage_minima = sum(v for k, v in r["synth_ms_min"].items() if k != "total")
+    assert stage_minima <= r["synth_ms_min"]["total"] * (1 + 1e-12)
     assert "written to" in p.stdout and _only(tmp_path) == ["bench.json"]
     assert run("info", out).stdout.startswith("bench.json: benchmark: method")
 
