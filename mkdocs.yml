@@ -56,6 +56,7 @@ nav:
       - Driving the model: guide/driving.md
       - Driving by IK: guide/ik.md
       - Registering raw scans: guide/registration.md
+      - Registration with real marker placement: registration-results.md
       - The detail layer: guide/details.md
       - The viewer: guide/viewer.md
       - Exporting rigs (glTF, USD): guide/export.md
