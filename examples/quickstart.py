@@ -22,6 +22,7 @@ sparsedeform train hand/examples.npz -o hand.model
 sparsedeform synth hand.model hand/track.npz -o frames.npz
 sparsedeform crossval hand/examples.npz --method local --out pred.npz --json crossval.json
 sparsedeform info hand.model
+sparsedeform export hand.model hand/track.npz -o hand.glb
 """
 
 VIEWER = """

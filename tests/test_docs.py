@@ -26,7 +26,7 @@ DOC_FILES = [ROOT / "README.md"] + sorted((ROOT / "docs").rglob("*.md"))
 # What each example must leave in its work folder (a new example needs a line here).
 EXAMPLE_OUTPUTS = {
     "quickstart.py": ["quickstart/hand.model", "quickstart/frames.npz", "quickstart/crossval.json",
-                      "quickstart/frame0.obj", "quickstart/hand2.model"],
+                      "quickstart/frame0.obj", "quickstart/hand2.model", "quickstart/hand.glb"],
     "train_from_obj_folder.py": ["poses/fist.obj", "controls.txt", "model.model", "pose3.obj"],
     "compare_methods.py": [],
     "drive_from_c3d.py": ["take.c3d", "markers.json", "take.npz"],

@@ -177,7 +177,7 @@ def animate(model, track: Track, *, ik: Optional[Skeleton] = None,
     """
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
         raise InputError(f"chunk must be a positive integer, got {chunk!r}")
-    d = drive(model, track, ik=ik, capture=capture, source=source, ik_damping=ik_damping)
+    d = drive(model, track, ik=ik, capture=capture, source=source, ik_damping=ik_damping, ik_method=ik_method)
     points, filled = d.controls, d.filled
     vertices, vertices_high = _synthesize(d.model, points, progress, chunk)
     return Animation(vertices=vertices, faces=np.asarray(model.faces), controls=points, fps=track.fps,
@@ -188,7 +188,7 @@ def animate(model, track: Track, *, ik: Optional[Skeleton] = None,
 
 def drive(model, track: Track, *, ik: Optional[Skeleton] = None,
           capture: Union[CaptureSettings, bool, None] = None, source: str = "track",
-          ik_damping: float = 0.02) -> DrivenControls:
+          ik_damping: float = 0.02, ik_method: Optional[str] = None) -> DrivenControls:
     """Steps 1-5 of :func:`animate` (same arguments): the controls ``track`` drives and the
     model (capture ``β``) to synthesise them with; the exporters use it for rig frames."""
     if capture is True:

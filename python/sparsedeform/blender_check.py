@@ -44,6 +44,11 @@ def run_blender(glb, out, fps: float, frames: Sequence[int], png=None, timeout: 
     # Blender must use its own Python packages, not this environment's.
     env.pop("PYTHONPATH", None)
     env.pop("PYTHONHOME", None)
+    # Blender's embedded Python finds its standard library from the first `python3` on PATH;
+    # under pyenv (or any Python whose bin folder leads PATH) that is this interpreter's, whose
+    # stdlib has none of the system's dist-packages (numpy): leave this Python's folders out.
+    own = {os.path.realpath(os.path.join(p, "bin")) for p in (sys.prefix, sys.base_prefix, sys.exec_prefix)}
+    env["PATH"] = os.pathsep.join(d for d in env.get("PATH", "").split(os.pathsep) if d and os.path.realpath(d) not in own)
     r = subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=env)
     if r.returncode != 0 or not Path(out).exists() or (png and not Path(png).exists()):
         raise RuntimeError(f"blender failed ({r.returncode}):\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}")
