@@ -389,12 +389,40 @@ def test_outputs_that_resolve_to_inputs_are_refused(files, tmp_path, monkeypatch
         ["animate", "m.model", "t.npz", "--ik", "skeleton.json", "-o", str(d / "skeleton.json")],
         ["synth", "m.model", "frames_0001.obj", "-o", "frames.obj"],
         ["align", "ex.npz", "-o", "hard.npz"],
+        ["skeleton", "suggest", "m.model", "--end-effectors", "0,1", "-o", "m.model"],
+        ["export", "m.model", "t.npz", "--ik", "skeleton.json", "-o", "skeleton.json"],
     ]
     (d / "sub").mkdir()
     for args in cases:
         clean_error(*call(*args)[::2], "would overwrite the input")
     (d / "sub").rmdir()
     assert snapshot(d) == before
+
+
+def test_skeleton_helpers_take_numpy_indices_and_check_labels(files):
+    model = Model.load(files / "m.model")
+    data = json.loads((files / "skeleton.json").read_text())
+    for j in data["joints"]:
+        j["control"] = np.int64(j["control"])
+    data["end_effectors"] = [np.int64(e) for e in data["end_effectors"]]
+    sk = sd.Skeleton.from_dict(data, model)
+    assert sk.end_effectors == [int(e) for e in data["end_effectors"]]
+    with pytest.raises(InputError, match="labels for"):
+        sd.suggest_skeleton(model, [0, 1], labels=["only one"])
+
+
+def test_register_details_never_overwrite_the_scans(tmp_path, monkeypatch):
+    # The detail meshes are written as DIR/<scan name>.ply: into the scans' own folder they
+    # would replace the scans with copies moved into the template's frame.
+    monkeypatch.chdir(tmp_path)
+    for name in ("template.obj", "scan.ply"):
+        (tmp_path / name).write_text("# a mesh\n")
+    (tmp_path / "markers").mkdir()
+    before = snapshot(tmp_path)
+    code, _, err = call("register", "template.obj", "scan.ply", "--markers", "markers", "-o", "out.npz",
+                        "--details", ".")
+    clean_error(code, err, "would overwrite the input", "scan.ply")
+    assert snapshot(tmp_path) == before
 
 
 def test_multi_frame_writes_change_all_frames_or_none(files, tmp_path):

@@ -153,6 +153,8 @@ _IO = {
     "suggest": (("examples",), ("output",)),
     "align": (("examples", "points"), ("output",)),
     "register": (("template", "scans", "markers"), ("output", "json")),
+    "skeleton_suggest": (("examples", "controls"), ("output",)),
+    "export": (("model", "track", "ik", "markers"), ("output",)),
 }
 
 
@@ -289,11 +291,13 @@ def _parser() -> argparse.ArgumentParser:
     ex.add_argument("--mode", choices=["keyframe", "capture"], default="keyframe",
                     help="how the track drives the model, as in `animate` (default: %(default)s)")
     ex.add_argument("--ik", metavar="SKELETON", help="skeleton file: the track's end effectors drive the controls by IK")
+    ex.add_argument("--ik-method", choices=["prior", "prior_start", "dls"],
+                    help="with --ik: as in `animate` (default: the pose prior learned from the model's examples)")
     ex.add_argument("--markers", metavar="MAPPING", help="marker mapping (JSON), capture mode")
     ex.add_argument("--beta", type=float, help="capture mode: the Poisson control weight (default: 0.3)")
     ex.add_argument("--bake", action="store_true",
                     help="write the synthesised frames as a time-sampled USD point cache instead of a rig (needs a track)")
-    ex.set_defaults(run=_export)
+    ex.set_defaults(run=_export, command_name="export")
 
     cv = sub.add_parser("crossval", help="leave-one-out or held-out-frame evaluation (Table 2 error)")
     cv.add_argument("examples", help="example set (.npz, mesh folder or mesh file)")
@@ -360,7 +364,7 @@ def _parser() -> argparse.ArgumentParser:
     ssug.add_argument("--controls", metavar="FILE", help="control vertex indices (default: the example set's)")
     ssug.add_argument("--frame", type=int, default=0, help="frame whose mesh gives the distances (default: %(default)s)")
     ssug.add_argument("-o", "--output", required=True, help="skeleton file to write (skeleton.json)")
-    ssug.set_defaults(run=_skeleton_suggest)
+    ssug.set_defaults(run=_skeleton_suggest, command_name="skeleton_suggest")
 
     al = sub.add_parser("align", help="rigidly align every example to a reference frame")
     al.add_argument("examples")
@@ -737,6 +741,7 @@ def _skeleton_suggest(args: argparse.Namespace) -> None:
     from .formats import load_controls, load_examples
     from .skeleton import suggest_skeleton
 
+    _check_output(args.output, "-o", (".json",))
     try:
         ee = [int(x) for x in args.end_effectors.split(",") if x.strip()]
     except ValueError:
@@ -877,7 +882,8 @@ def _export(args: argparse.Namespace) -> None:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         r = model.export(out, track, details=details, fps=args.fps, mode=args.mode, ik=args.ik, capture=capture,
-                         bake=args.bake, detail_mode=args.detail_mode, influences=args.influences)
+                         bake=args.bake, detail_mode=args.detail_mode, influences=args.influences,
+                         ik_method=args.ik_method)
     for w in caught:
         print(f"sparsedeform: warning: {w.message}", file=sys.stderr)
     seconds = time.perf_counter() - t0
@@ -914,6 +920,13 @@ def _register(args: argparse.Namespace) -> None:
     json_path = _check_output(args.json or str(out.with_suffix(".json")), "--json", (".json",))
     if args.details is not None and not Path(args.details).parent.is_dir():
         raise InputError(f"--details {args.details}: folder {Path(args.details).parent} does not exist")
+    if args.details is not None:
+        # The detail meshes are written as DIR/<scan name>.ply: never over a scan or the template.
+        for source in [args.template, *args.scans]:
+            target = Path(args.details) / (Path(source).stem + ".ply")
+            if _same_file(Path(source), target):
+                raise InputError(f"--details {args.details}: the detail mesh {target} would overwrite the input "
+                                 f"{source}; write the detail meshes to another folder")
     fit = {}
     if args.stiffness:
         fit["stiffness"] = args.stiffness

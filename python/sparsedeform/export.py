@@ -88,7 +88,8 @@ class ExportResult:
 
 def export(model, path: PathLike, track=None, *, details: Optional[bool] = None, fps: Optional[float] = None,
            mode: str = "keyframe", ik=None, capture=None, bake: bool = False,
-           detail_mode: str = "predicted", influences: Optional[int] = None, ik_damping: float = 0.02) -> ExportResult:
+           detail_mode: str = "predicted", influences: Optional[int] = None, ik_damping: float = 0.02,
+           ik_method: Optional[str] = None) -> ExportResult:
     """Write ``model`` (and the frames ``track`` drives) as a skinned rig.
 
     Parameters
@@ -122,6 +123,9 @@ def export(model, path: PathLike, track=None, *, details: Optional[bool] = None,
         have up to ~20; on the demo hand a cut to 4 adds an error 2-60x the blend-shape
         approximation itself, a cut to 8 little (``docs/guide/export.md``). Without details
         the model's own weights are written as they are.
+    ik_damping, ik_method
+        With ``ik``: as in :func:`sparsedeform.animation.animate` (default: the pose prior
+        when the skeleton has the model's examples).
 
     Returns
     -------
@@ -181,7 +185,7 @@ def export(model, path: PathLike, track=None, *, details: Optional[bool] = None,
             ik = Skeleton.load(ik, model)
         if capture is None and mode == "capture":
             capture = CaptureSettings()
-        driven = drive(model, track, ik=ik, capture=capture, source=source, ik_damping=ik_damping)
+        driven = drive(model, track, ik=ik, capture=capture, source=source, ik_damping=ik_damping, ik_method=ik_method)
         controls, driver, rate = driven.controls, driven.model, driven.fps
     rate = float(fps) if fps is not None else (rate if rate is not None else 24.0)
 
@@ -302,6 +306,9 @@ def _joint_sets(bones: np.ndarray, weights: np.ndarray):
     """Padded (V, M) influences -> glTF sets of 4: [(joints u16 (V, 4), weights f32 (V, 4))].
     Joint 0 is the root, so bone ``b`` is joint ``b + 1``; padding is joint 0 with weight 0."""
     n_sets = max(1, -(-bones.shape[1] // 4))
+    if bones.size and int(bones.max()) + 1 > np.iinfo(np.uint16).max:
+        raise InputError(f"{int(bones.max()) + 1} bones do not fit glTF's 16-bit joint indices; "
+                         "train with fewer bones (train --bones N)")
     j = np.zeros((len(bones), 4 * n_sets), dtype=np.uint16)
     w = np.zeros((len(bones), 4 * n_sets), dtype=np.float32)
     ok = bones >= 0

@@ -580,7 +580,7 @@ def _load_npz_examples(path: Path) -> ExampleSet:
 
 def _read_npz(path: Path, required: Sequence[str], optional: Sequence[str] = ()) -> dict[str, np.ndarray]:
     """The named arrays of an ``.npz``; absent optional ones are left out of the result."""
-    if not path.is_file():
+    if not path.exists():
         raise FormatError(f"{path}: no such file")
     if not path.is_file():
         raise FormatError(f"{path}: is not a regular file")

@@ -41,6 +41,10 @@ IK_METHODS = ("prior", "prior_start", "dls")
 
 PathLike = Union[str, "os.PathLike[str]"]
 
+def _unserialisable(x):
+    raise TypeError(f"Object of type {type(x).__name__} is not JSON serializable")
+
+
 #: The skeleton file's ``format`` value (the core's `skeleton_format.rs` checks it on reading).
 _FORMAT = "sparsedeform-skeleton"
 
@@ -111,7 +115,8 @@ class Skeleton:
     def from_dict(cls, data: dict, rest, source: str = "skeleton", examples=None) -> "Skeleton":
         """A skeleton from the JSON object of a skeleton file (see the module docstring)."""
         try:
-            text = json.dumps(data)
+            # numpy scalars (indices from an array) are written as the numbers they hold
+            text = json.dumps(data, default=lambda x: x.item() if isinstance(x, np.generic) else _unserialisable(x))
         except (TypeError, ValueError, RecursionError) as exc:
             raise FormatError(f"{source}: not a skeleton file ({exc})") from None
         return cls._from_bytes(text.encode(), rest, source, examples)
@@ -325,6 +330,8 @@ def suggest_skeleton(rest, end_effectors: Sequence[int], *, faces=None, vertices
     else:
         raise InputError(f"unknown skeleton metric {metric!r} (geodesic or euclidean)")
     parent = _spanning_tree(dist, ee[0])
+    if labels is not None and len(labels) != k:
+        raise InputError(f"suggest_skeleton: {len(labels)} labels for {k} control points")
     names = list(labels) if labels is not None else [f"c{c:02d}" for c in range(k)]
     joints = [{"name": str(names[c]), "control": c, "parent": parent[c], "type": "ball"} for c in range(k)]
     return Skeleton(joints, ee, r, labels=labels if labels is not None else names, examples=examples)

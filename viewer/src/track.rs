@@ -248,6 +248,10 @@ fn read_npz(path: &Path) -> Result<Track, String> {
         return Err(format!("{source}: tracks must be frames × points × 3, got shape {shape:?}"));
     };
     let (f, k) = (f as usize, k as usize);
+    if f == 0 || k == 0 {
+        // (Also keeps `3 * k` below from overflowing for an empty array of absurd width.)
+        return Err(format!("{source}: the track holds no frames or no points (tracks of shape {shape:?})"));
+    }
     let (visible, vshape) = npy_f64(get("visible")?, &format!("{source}: visible"))?;
     if vshape != [f as u64, k as u64] {
         return Err(format!("{source}: visible has shape {vshape:?}, expected [{f}, {k}]"));

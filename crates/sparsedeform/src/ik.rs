@@ -364,6 +364,8 @@ impl Skeleton {
             for c in self.internal_controls() {
                 (0..3).for_each(|a| sol.controls[c][a] += pose[c][a] - before[c][a]);
             }
+            crate::mesh::validate_points("IK solution", &sol.controls)
+                .map_err(|_| Error::Numerical("the pose prior produced a non-finite control position".into()))?;
         }
         Ok(sol)
     }

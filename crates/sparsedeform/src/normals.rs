@@ -176,22 +176,71 @@ impl VertexNormalsOperator {
 /// into fans: a triangle follows the one whose previous neighbour is its next. Every corner
 /// is used exactly once, so the fans' cross products are the triangles' whatever the
 /// topology; fans start at a corner no other corner leads to (a border), else anywhere.
+/// Always the smallest such corner, and the smallest successor: O(k log k) for k corners
+/// (a crafted model with one vertex in a million triangles must not stall its loading).
 fn fans_of(corners: &[[u32; 2]]) -> Vec<u32> {
-    let mut used = vec![false; corners.len()];
-    let mut out = Vec::with_capacity(corners.len() + 1);
-    let mut left = corners.len();
+    use std::collections::{BTreeSet, HashMap};
+    let k = corners.len();
+    // Corners by their first neighbour (ascending), with a cursor past the used ones.
+    let mut by_first: HashMap<u32, Vec<usize>> = HashMap::new();
+    let mut cursor: HashMap<u32, usize> = HashMap::new();
+    // How many unused corners lead to each neighbour (their second is it).
+    let mut leading: HashMap<u32, usize> = HashMap::new();
+    for (c, q) in corners.iter().enumerate() {
+        by_first.entry(q[0]).or_default().push(c);
+        *leading.entry(q[1]).or_default() += 1;
+    }
+    // A corner is a border start when no *other* unused corner leads to its first neighbour.
+    let leads_to = |leading: &HashMap<u32, usize>, c: usize| leading.get(&corners[c][0]).copied().unwrap_or(0) - usize::from(corners[c][1] == corners[c][0]);
+    let mut starts: BTreeSet<usize> = (0..k).filter(|&c| leads_to(&leading, c) == 0).collect();
+    let mut used = vec![false; k];
+    let mut first_unused = 0;
+    let mut out = Vec::with_capacity(k + 1);
+    let take = |c: usize, used: &mut Vec<bool>, leading: &mut HashMap<u32, usize>, starts: &mut BTreeSet<usize>| {
+        used[c] = true;
+        let v = corners[c][1];
+        let n = leading.get_mut(&v).expect("counted");
+        *n -= 1;
+        let n = *n;
+        if n <= 1 {
+            if let Some(list) = by_first.get(&v) {
+                for &o in list {
+                    if !used[o] && n - usize::from(corners[o][1] == v) == 0 {
+                        starts.insert(o);
+                    }
+                }
+            }
+        }
+    };
+    let mut left = k;
     while left > 0 {
-        let start = (0..corners.len())
-            .find(|&c| !used[c] && !corners.iter().enumerate().any(|(o, q)| !used[o] && o != c && q[1] == corners[c][0]))
-            .or_else(|| (0..corners.len()).find(|&c| !used[c]))
-            .expect("a corner is left");
-        used[start] = true;
+        let start = loop {
+            match starts.pop_first() {
+                Some(c) if used[c] => continue,
+                Some(c) => break c,
+                None => {
+                    while used[first_unused] {
+                        first_unused += 1;
+                    }
+                    break first_unused;
+                }
+            }
+        };
+        take(start, &mut used, &mut leading, &mut starts);
         left -= 1;
         out.push(corners[start][0] | FAN_START);
         out.push(corners[start][1]);
         let mut at = corners[start][1];
-        while let Some(c) = (0..corners.len()).find(|&c| !used[c] && corners[c][0] == at) {
-            used[c] = true;
+        loop {
+            let next = by_first.get(&at).and_then(|list| {
+                let i = cursor.entry(at).or_insert(0);
+                while *i < list.len() && used[list[*i]] {
+                    *i += 1;
+                }
+                list.get(*i).copied()
+            });
+            let Some(c) = next else { break };
+            take(c, &mut used, &mut leading, &mut starts);
             left -= 1;
             out.push(corners[c][1]);
             at = corners[c][1];
@@ -204,6 +253,53 @@ fn fans_of(corners: &[[u32; 2]]) -> Vec<u32> {
 mod tests {
     use super::*;
     use crate::mesh::tests::octahedron;
+
+    /// The straightforward chaining (quadratic), the reference of `fans_of`.
+    fn fans_of_reference(corners: &[[u32; 2]]) -> Vec<u32> {
+        let mut used = vec![false; corners.len()];
+        let mut out = Vec::new();
+        let mut left = corners.len();
+        while left > 0 {
+            let start = (0..corners.len())
+                .find(|&c| !used[c] && !corners.iter().enumerate().any(|(o, q)| !used[o] && o != c && q[1] == corners[c][0]))
+                .or_else(|| (0..corners.len()).find(|&c| !used[c]))
+                .unwrap();
+            used[start] = true;
+            left -= 1;
+            out.push(corners[start][0] | FAN_START);
+            out.push(corners[start][1]);
+            let mut at = corners[start][1];
+            while let Some(c) = (0..corners.len()).find(|&c| !used[c] && corners[c][0] == at) {
+                used[c] = true;
+                left -= 1;
+                out.push(corners[c][1]);
+                at = corners[c][1];
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn fans_equal_the_straightforward_chaining() {
+        // Seeded random corner sets over few neighbours: borders, repeats, several fans.
+        let mut state = 0x9e37_79b9_7f4a_7c15_u64;
+        let mut next = |m: u32| {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state % m as u64) as u32
+        };
+        for trial in 0..400 {
+            let k = 1 + trial % 12;
+            let m = 2 + (trial % 7) as u32;
+            let corners: Vec<[u32; 2]> = (0..k).map(|_| [next(m), next(m)]).collect();
+            assert_eq!(fans_of(&corners), fans_of_reference(&corners), "{corners:?}");
+        }
+        // A closed fan of a million corners chains in one pass.
+        let n = 1_000_000u32;
+        let ring: Vec<[u32; 2]> = (0..n).map(|i| [i, (i + 1) % n]).collect();
+        assert_eq!(fans_of(&ring).len(), n as usize + 1);
+    }
 
     #[test]
     fn octahedron_normals_point_along_the_vertex() {
