@@ -398,24 +398,15 @@ def _write_gltf(target: Path, rig: _Rig, fps: float, *, binary: bool) -> None:
 
 
 def _write_usd(target: Path, rig: _Rig, fps: float) -> None:
-    from .usd import _pxr
+    from .usd import _pxr, new_stage
 
-    Sdf, Usd, UsdGeom, Vt = _pxr()
+    _, _, UsdGeom, Vt = _pxr()
     from pxr import Gf, UsdSkel  # noqa: PLC0415
 
     nb = len(rig.centroids)
     joints = ["root"] + [f"root/bone_{b:04d}" for b in range(nb)]
     with atomic_write(target) as tmp:
-        layer = Sdf.Layer.CreateNew(str(tmp), args={"format": "usda"} if target.suffix.lower() == ".usda" else {})
-        if layer is None:
-            raise FormatError(f"cannot create the USD layer {tmp}")
-        stage = Usd.Stage.Open(layer)
-        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-        UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-        stage.SetTimeCodesPerSecond(float(fps))
-        stage.SetFramesPerSecond(float(fps))
-        stage.SetStartTimeCode(0)
-        stage.SetEndTimeCode(max(rig.n_frames - 1, 0))
+        layer, stage = new_stage(tmp, target, fps, rig.n_frames)
         root = UsdSkel.Root.Define(stage, "/Rig")
         stage.SetDefaultPrim(root.GetPrim())
         skel = UsdSkel.Skeleton.Define(stage, "/Rig/Skeleton")

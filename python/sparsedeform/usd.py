@@ -32,6 +32,23 @@ def usd_available() -> bool:
     return True
 
 
+def new_stage(tmp: Path, target: Path, fps: float, n_frames: int):
+    """A new USD layer at ``tmp`` (its extension, as ``target``'s, picks the file format) and its
+    stage: Y up, metres per unit 1, ``n_frames`` time codes from 0 at ``fps``."""
+    Sdf, Usd, UsdGeom, _ = _pxr()
+    layer = Sdf.Layer.CreateNew(str(tmp), args={"format": "usda"} if target.suffix.lower() == ".usda" else {})
+    if layer is None:
+        raise FormatError(f"cannot create the USD layer {tmp}")
+    stage = Usd.Stage.Open(layer)
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    stage.SetTimeCodesPerSecond(float(fps))
+    stage.SetFramesPerSecond(float(fps))
+    stage.SetStartTimeCode(0)
+    stage.SetEndTimeCode(max(n_frames - 1, 0))
+    return layer, stage
+
+
 def _pxr():
     try:
         from pxr import Sdf, Usd, UsdGeom, Vt  # noqa: PLC0415
@@ -71,19 +88,9 @@ def save_usd(path: PathLike, vertices, faces, fps: float, *, name: str = "mesh")
         raise InputError(f"{target}: frame {int(np.flatnonzero(bad)[0])} has non-finite vertices")
     if not (np.isfinite(fps) and fps > 0):
         raise InputError(f"{target}: fps must be finite and positive, got {fps!r}")
-    Sdf, Usd, UsdGeom, Vt = _pxr()
+    _, _, UsdGeom, Vt = _pxr()
     with atomic_write(target) as tmp:
-        # The temporary name keeps the extension, which picks USD's file format.
-        layer = Sdf.Layer.CreateNew(str(tmp), args={"format": "usda"} if target.suffix.lower() == ".usda" else {})
-        if layer is None:
-            raise FormatError(f"cannot create the USD layer {tmp}")
-        stage = Usd.Stage.Open(layer)
-        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-        UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-        stage.SetTimeCodesPerSecond(float(fps))
-        stage.SetFramesPerSecond(float(fps))
-        stage.SetStartTimeCode(0)
-        stage.SetEndTimeCode(len(v) - 1)
+        layer, stage = new_stage(tmp, target, fps, len(v))
         mesh = UsdGeom.Mesh.Define(stage, f"/{name}")
         stage.SetDefaultPrim(mesh.GetPrim())
         mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)

@@ -714,16 +714,7 @@ mod tests {
         assert_eq!(app.pick(at(3), size, 3.0), None);
         assert_eq!(app.pick(at(4), size, 3.0), Some(4));
         let start = rect.min + Vec2::new(at(4)[0], at(4)[1]);
-        let press = |pressed, pos| Event::PointerButton { pos, button: PointerButton::Primary, pressed, modifiers: Modifiers::NONE };
-        step(&ctx, &mut app, vec![Event::PointerMoved(start)]);
-        step(&ctx, &mut app, vec![press(true, start)]);
-        let mut pos = start;
-        for _ in 0..6 {
-            pos += Vec2::new(-4.0, -12.0);
-            step(&ctx, &mut app, vec![Event::PointerMoved(pos)]);
-        }
-        step(&ctx, &mut app, vec![press(false, pos)]);
-        step(&ctx, &mut app, vec![]);
+        drag_up_left(&ctx, &mut app, start);
         let dist = |a: Vec3, b: Vec3| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt();
         assert!(dist(app.pose[4], before[4]) > 0.05, "the end effector moved");
         assert!(dist(app.pose[3], before[3]) > 1e-3, "IK moved the internal control 3");
@@ -731,6 +722,20 @@ mod tests {
         // Bone lengths are kept: control 4 stays as far from 3 as at rest.
         assert!((dist(app.pose[4], app.pose[3]) - dist(before[4], before[3])).abs() < 1e-6);
         assert_eq!(app.doc.keys.frames(), vec![0]);
+    }
+
+    /// Presses at `start`, drags up and to the left in six moves, and releases.
+    fn drag_up_left(ctx: &egui::Context, app: &mut ViewerApp, start: egui::Pos2) {
+        let press = |pressed, pos| Event::PointerButton { pos, button: PointerButton::Primary, pressed, modifiers: Modifiers::NONE };
+        step(ctx, app, vec![Event::PointerMoved(start)]);
+        step(ctx, app, vec![press(true, start)]);
+        let mut pos = start;
+        for _ in 0..6 {
+            pos += Vec2::new(-4.0, -12.0);
+            step(ctx, app, vec![Event::PointerMoved(pos)]);
+        }
+        step(ctx, app, vec![press(false, pos)]);
+        step(ctx, app, vec![]);
     }
 
     #[test]
@@ -748,16 +753,7 @@ mod tests {
         let size = [rect.width(), rect.height()];
         let at = |c: usize| app.camera.project(app.pose[c], size).unwrap().0;
         let start = rect.min + Vec2::new(at(4)[0], at(4)[1]);
-        let press = |pressed, pos| Event::PointerButton { pos, button: PointerButton::Primary, pressed, modifiers: Modifiers::NONE };
-        step(&ctx, &mut app, vec![Event::PointerMoved(start)]);
-        step(&ctx, &mut app, vec![press(true, start)]);
-        let mut pos = start;
-        for _ in 0..6 {
-            pos += Vec2::new(-4.0, -12.0);
-            step(&ctx, &mut app, vec![Event::PointerMoved(pos)]);
-        }
-        step(&ctx, &mut app, vec![press(false, pos)]);
-        step(&ctx, &mut app, vec![]);
+        drag_up_left(&ctx, &mut app, start);
         let dist = |a: Vec3, b: Vec3| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt();
         assert!(dist(app.pose[4], before[4]) > 0.05, "the end effector moved");
         assert!(dist(app.pose[3], before[3]) > 1e-3, "the prior moved the internal control 3");

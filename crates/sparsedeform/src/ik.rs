@@ -384,15 +384,8 @@ impl Skeleton {
 
     /// The plain damped least squares of [`IkMethod::Dls`] from `start`.
     fn solve_dls(&self, start: &[Vec3], targets: &[Vec3], options: &IkOptions) -> Result<IkSolution> {
+        self.check_counts(start, targets)?;
         let k = self.n_controls();
-        if start.len() != k {
-            return Err(Error::ShapeMismatch { what: "IK start control count", expected: k, got: start.len() });
-        }
-        if targets.len() != self.end_effectors.len() {
-            return Err(Error::ShapeMismatch { what: "IK target count", expected: self.end_effectors.len(), got: targets.len() });
-        }
-        crate::mesh::validate_points("IK start position", start)?;
-        crate::mesh::validate_points("IK target", targets)?;
         if !(options.damping.is_finite() && options.damping > 0.0) {
             return Err(Error::InvalidInput(format!("IK damping must be finite and positive, got {}", options.damping)));
         }
