@@ -13,6 +13,7 @@ use sparsedeform::Vec3;
 
 use crate::camera::Camera;
 use crate::document::{Document, SKIN};
+use crate::gpu_deform::GpuDeformer;
 use crate::ik_mode::IkRig;
 use crate::render::{bounds, Dot, Scene, SceneRenderer};
 
@@ -93,8 +94,13 @@ pub struct ViewerApp {
     // derived
     /// The control positions shown, #K.
     pub pose: Vec<Vec3>,
-    /// The synthesised mesh shown, #V.
+    /// The mesh shown, #V, on the CPU path (empty on the GPU path: see
+    /// [`Self::shown_vertices`]).
     pub vertices: Vec<Vec3>,
+    /// The GPU path (`gpu_deform.rs`): None synthesises on the CPU.
+    gpu: Option<GpuDeformer>,
+    /// Why the GPU path is off, when it is.
+    pub gpu_off_reason: Option<String>,
     needs_synth: bool,
     colors_dirty: bool,
     /// Whether the mesh uploaded is the detailed one (else the base).
@@ -111,7 +117,11 @@ impl ViewerApp {
     pub fn new(doc: Document, gfx: Gfx, ik: Option<IkRig>) -> ViewerApp {
         let mut scene = SceneRenderer::new(&gfx.device, gfx.samples);
         let colors = vec![SKIN; doc.model.rest().len()];
-        scene.set_mesh(&gfx.device, doc.model.rest(), doc.model.faces(), &colors);
+        scene.set_mesh(&gfx.device, doc.model.rest().len(), doc.model.rest(), doc.model.faces(), &colors);
+        let (gpu, gpu_off_reason) = match GpuDeformer::new(&gfx.device, &gfx.queue, &doc.model) {
+            Ok(g) => (Some(g), None),
+            Err(e) => (None, Some(e)),
+        };
         let (lo, hi) = bounds(doc.model.rest());
         let save_path = default_save_path(&doc);
         let mut app = ViewerApp {
@@ -138,6 +148,8 @@ impl ViewerApp {
             ik,
             pose: Vec::new(),
             vertices: Vec::new(),
+            gpu,
+            gpu_off_reason,
             needs_synth: true,
             colors_dirty: false,
             shown_detailed: false,
@@ -161,6 +173,79 @@ impl ViewerApp {
         }
     }
 
+    /// Vertices of the mesh shown.
+    pub fn n_vertices(&self) -> usize {
+        self.scene.n_vertices()
+    }
+
+    /// Whether the mesh is synthesised on the GPU (`gpu_deform.rs`) rather than the CPU.
+    pub fn gpu_active(&self) -> bool {
+        self.gpu.is_some()
+    }
+
+    /// Switches the GPU path off (the CPU synthesis, as `synth` and Python run it) or back
+    /// on; an error says why it cannot be on.
+    pub fn set_gpu(&mut self, on: bool) -> Result<(), String> {
+        if on == self.gpu.is_some() {
+            return Ok(());
+        }
+        if on {
+            self.gpu = Some(GpuDeformer::new(&self.gfx.device, &self.gfx.queue, &self.doc.model)?);
+            self.gpu_off_reason = None;
+            self.vertices.clear();
+        } else {
+            self.gpu = None;
+            self.gpu_off_reason = Some("switched off".into());
+        }
+        self.needs_synth = true;
+        Ok(())
+    }
+
+    /// Bytes the last frame uploaded to the GPU: the rig frame on the GPU path, the
+    /// positions and normals on the CPU path.
+    pub fn last_upload_bytes(&self) -> usize {
+        match &self.gpu {
+            Some(g) => g.last_upload_bytes,
+            None => 24 * self.vertices.len(),
+        }
+    }
+
+    /// The GPU time of the last frame's synthesis in milliseconds (the GPU path, on devices
+    /// with timestamp queries); blocks until it is done.
+    pub fn last_gpu_deform_ms(&self) -> Option<f64> {
+        self.gpu.as_ref()?.last_gpu_ms(&self.gfx.device)
+    }
+
+    /// The mesh shown (#V): [`Self::vertices`] on the CPU path, read back from the GPU on
+    /// the GPU path (blocks).
+    pub fn shown_vertices(&self) -> Vec<Vec3> {
+        if self.gpu.is_none() || self.scene.n_vertices() == 0 {
+            return self.vertices.clone();
+        }
+        let rows = self.scene.read_vertices(&self.gfx.device, &self.gfx.queue).unwrap_or_default();
+        rows.iter().map(|r| [r[0] as f64, r[1] as f64, r[2] as f64]).collect()
+    }
+
+    /// The GPU path's vertex buffer read back: positions and normals (#V); None on the CPU
+    /// path.
+    pub fn gpu_vertex_rows(&self) -> Option<Vec<[f32; 6]>> {
+        self.gpu.as_ref()?;
+        self.scene.read_vertices(&self.gfx.device, &self.gfx.queue)
+    }
+
+    /// Uploads the topology of the detailed (or base) mesh when the shown one changes.
+    fn show_topology(&mut self, detailed: bool, n: usize, points: &[Vec3]) {
+        if detailed != self.shown_detailed || n != self.scene.n_vertices() {
+            let faces = match self.doc.model.detailed_faces() {
+                Some(f) if detailed => f,
+                _ => self.doc.model.faces(),
+            };
+            self.scene.set_mesh(&self.gfx.device, n, points, faces, &vec![SKIN; n]);
+            self.shown_detailed = detailed;
+            self.colors_dirty = true;
+        }
+    }
+
     /// Re-synthesises the mesh if the pose changed: bone-only while dragging, details otherwise.
     pub fn update_mesh(&mut self) {
         if !self.needs_synth {
@@ -169,25 +254,39 @@ impl ViewerApp {
         self.needs_synth = false;
         self.pose = self.pending.clone().unwrap_or_else(|| self.doc.pose(self.frame));
         let start = Instant::now();
-        match self.doc.synthesize(&self.pose, self.details && self.drag.is_none()) {
-            Ok(v) => {
-                // Details on or off switch the topology: upload the other mesh.
-                let detailed = v.len() != self.doc.model.rest().len();
-                if detailed != self.shown_detailed {
-                    let faces = match self.doc.model.detailed_faces() {
-                        Some(f) if detailed => f,
-                        _ => self.doc.model.faces(),
-                    };
-                    self.scene.set_mesh(&self.gfx.device, &v, faces, &vec![SKIN; v.len()]);
-                    self.shown_detailed = detailed;
-                    self.colors_dirty = true;
+        let want_details = self.details && self.drag.is_none() && self.doc.has_details();
+        if let Some(gpu) = &self.gpu {
+            // The CPU predicts the rig frame; the GPU skins, subdivides, displaces and shades.
+            let detailed = want_details && gpu.has_details();
+            let n = gpu.n_vertices(detailed);
+            match self.doc.rig_frame(&self.pose, detailed) {
+                Ok(frame) => {
+                    let rest = self.doc.model.rest().to_vec();
+                    self.show_topology(detailed, n, &rest);
+                    let (gpu, scene) = (self.gpu.as_mut().expect("checked"), &self.scene);
+                    let buffer = scene.vertex_buffer().expect("a mesh is always uploaded");
+                    if let Err(e) = gpu.run(&self.gfx.device, &self.gfx.queue, &frame, detailed, buffer) {
+                        self.status = format!("GPU synthesis failed: {e}");
+                    }
                 }
-                self.vertices = v;
+                Err(e) => self.status = e,
             }
-            Err(e) => {
-                self.status = e;
-                if self.vertices.is_empty() {
-                    self.vertices = self.doc.model.rest().to_vec();
+        } else {
+            match self.doc.synthesize(&self.pose, want_details) {
+                Ok(v) => {
+                    // Details on or off switch the topology: upload the other mesh.
+                    let detailed = v.len() != self.doc.model.rest().len();
+                    self.show_topology(detailed, v.len(), &v);
+                    self.vertices = v;
+                }
+                Err(e) => {
+                    self.status = e;
+                    if self.vertices.is_empty() {
+                        self.vertices = self.doc.model.rest().to_vec();
+                        let n = self.vertices.len();
+                        let rest = self.vertices.clone();
+                        self.show_topology(false, n, &rest);
+                    }
                 }
             }
         }
@@ -293,9 +392,10 @@ impl ViewerApp {
         if self.colors_dirty {
             self.colors_dirty = false;
             let bones = if self.shown_detailed { &self.doc.detailed_bone_colors } else { &self.doc.bone_colors };
+            let n = self.scene.n_vertices();
             let colors = match (bones, self.bone_colors) {
-                (Some(c), true) if c.len() == self.vertices.len() => c.clone(),
-                _ => vec![SKIN; self.vertices.len()],
+                (Some(c), true) if c.len() == n => c.clone(),
+                _ => vec![SKIN; n],
             };
             self.scene.set_colors(&self.gfx.queue, &colors);
         }
@@ -323,7 +423,8 @@ impl ViewerApp {
             }
         }
         let start = Instant::now();
-        let scene = Scene { camera: &self.camera, vertices: &self.vertices, wireframe: self.wireframe, grid: self.show_grid, segments: &segments, dots: &dots };
+        let vertices = if self.gpu.is_some() { None } else { Some(&self.vertices[..]) };
+        let scene = Scene { camera: &self.camera, vertices, wireframe: self.wireframe, grid: self.show_grid, segments: &segments, dots: &dots };
         self.scene.render(&self.gfx.device, &self.gfx.queue, size, &scene);
         self.timings.draw_ms = smooth(self.timings.draw_ms, start.elapsed().as_secs_f64() * 1e3);
     }
@@ -500,7 +601,7 @@ impl ViewerApp {
             }
             let typing = ui.ctx().wants_keyboard_input(); // keys go to the save-path field
             if response.double_clicked() || (!typing && ui.input(|i| i.key_pressed(egui::Key::F))) {
-                let (lo, hi) = bounds(&self.vertices);
+                let (lo, hi) = bounds(&self.shown_vertices());
                 let keep = (self.camera.yaw, self.camera.pitch);
                 self.camera = Camera::framing(lo, hi);
                 (self.camera.yaw, self.camera.pitch) = keep;
@@ -529,8 +630,9 @@ impl ViewerApp {
         let t = self.timings;
         let fps = if t.frame_ms > 0.0 { 1e3 / t.frame_ms } else { 0.0 };
         let text = format!(
-            "{} vertices · synth {:.1} ms · draw {:.1} ms · frame {:.1} ms ({fps:.0} fps){}",
-            self.vertices.len(),
+            "{} vertices{} · synth {:.1} ms · draw {:.1} ms · frame {:.1} ms ({fps:.0} fps){}",
+            self.scene.n_vertices(),
+            if self.gpu.is_some() { " (GPU)" } else { "" },
             t.synth_ms,
             t.draw_ms,
             t.frame_ms,
@@ -636,7 +738,7 @@ mod tests {
         let ctx = egui::Context::default();
         step(&ctx, &mut app, vec![]);
         step(&ctx, &mut app, vec![]); // panels settle on the second frame
-        let before = app.vertices.clone();
+        let before = app.shown_vertices();
         let control = 4; // the far end of the bar
         let rect = app.view_rect;
         let (p, _) = app.camera.project(app.pose[control], [rect.width(), rect.height()]).unwrap();
@@ -661,7 +763,7 @@ mod tests {
         let fwd = app.camera.forward();
         let along = (moved[0] - was[0]) * fwd.x as f64 + (moved[1] - was[1]) * fwd.y as f64 + (moved[2] - was[2]) * fwd.z as f64;
         assert!(along.abs() < 1e-3 * shift.max(1.0), "moved {along} along the view");
-        let change = before.iter().zip(&app.vertices).map(|(a, b)| (0..3).map(|d| (a[d] - b[d]).abs()).fold(0.0, f64::max)).fold(0.0, f64::max);
+        let change = before.iter().zip(&app.shown_vertices()).map(|(a, b)| (0..3).map(|d| (a[d] - b[d]).abs()).fold(0.0, f64::max)).fold(0.0, f64::max);
         assert!(change > 0.02, "the mesh moved by at most {change}");
         assert_eq!(app.doc.keys.frames(), vec![0], "auto key on release");
         // The key is kept when leaving and coming back; the saved track has it.

@@ -10,7 +10,7 @@ use crate::{headless, ik_mode, track};
 
 /// The one-line usage.
 pub const USAGE: &str = "usage: sparsedeform-viewer MODEL [TRACK] [--ik SKELETON] [--frame N] [--details on|off] \
-[--wireframe] [--bones] [--msaa 1|4] [--move CONTROL=dx,dy,dz] [--screenshot OUT.png] [--size WxH] [--bench-frames N [--json OUT]]";
+[--wireframe] [--bones] [--msaa 1|4] [--synthesis auto|gpu|cpu] [--move CONTROL=dx,dy,dz] [--screenshot OUT.png] [--size WxH] [--bench-frames N [--json OUT]]";
 
 /// Parsed command line.
 #[derive(Debug, Default, PartialEq)]
@@ -28,8 +28,22 @@ pub struct Args {
     /// `--msaa 1|4`: MSAA samples (default: 4 on a GPU, 1 on a software rasteriser).
     pub msaa: Option<u32>,
     pub bones: bool,
+    /// `--synthesis`: where the mesh is synthesised.
+    pub synthesis: Synthesis,
     /// `--move C=dx,dy,dz`: drag control C by an offset before rendering (IK in IK mode).
     pub moves: Vec<(usize, [f64; 3])>,
+}
+
+/// Where the viewer synthesises the mesh (`--synthesis`).
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub enum Synthesis {
+    /// On the GPU where the device can (compute shaders, `gpu_deform.rs`), else the CPU.
+    #[default]
+    Auto,
+    /// On the GPU, or an error saying why not.
+    Gpu,
+    /// On the CPU (the core's synthesis, as `sparsedeform synth` runs it).
+    Cpu,
 }
 
 pub fn parse_args(args: &[String]) -> Result<Args, String> {
@@ -59,6 +73,14 @@ pub fn parse_args(args: &[String]) -> Result<Args, String> {
             "--wireframe" => out.wireframe = true,
             "--msaa" => out.msaa = Some(value(a)?.parse().ok().filter(|n| [1, 4].contains(n)).ok_or_else(|| "--msaa must be 1 or 4".to_string())?),
             "--bones" => out.bones = true,
+            "--synthesis" => {
+                out.synthesis = match value(a)?.as_str() {
+                    "auto" => Synthesis::Auto,
+                    "gpu" => Synthesis::Gpu,
+                    "cpu" => Synthesis::Cpu,
+                    v => return Err(format!("--synthesis must be auto, gpu or cpu, got {v:?}")),
+                }
+            }
             "--move" => {
                 let v = value(a)?;
                 let parsed = v.split_once('=').and_then(|(c, d)| {
@@ -92,6 +114,11 @@ pub fn build_app(args: &Args, doc: Document, gfx: Gfx) -> Result<ViewerApp, Stri
         None => None,
     };
     let mut app = ViewerApp::new(doc, gfx, ik);
+    match args.synthesis {
+        Synthesis::Auto => {}
+        Synthesis::Gpu => app.set_gpu(true).map_err(|e| format!("--synthesis gpu: {e}"))?,
+        Synthesis::Cpu => app.set_gpu(false)?,
+    }
     app.set_frame(args.frame);
     app.details = args.details;
     app.wireframe = args.wireframe;

@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 use sparsedeform::detail_layer::DetailMode;
 use sparsedeform::model::Model;
+use sparsedeform::rig_frame::RigFrame;
 use sparsedeform::Vec3;
 
 use crate::skeleton_file::SkeletonFile;
@@ -98,6 +99,14 @@ impl Document {
             return self.model.synthesize_detailed(pose, DetailMode::Predicted).map(|(_, d)| d).map_err(|e| format!("detailed synthesis failed: {e}"));
         }
         self.model.synthesize(pose).map_err(|e| format!("synthesis failed: {e}"))
+    }
+
+    /// The rig frame for control positions `pose` (the GPU path's input): the bones'
+    /// transforms and, with `details` on a model that has a detail layer, the predicted
+    /// detail mode's weights.
+    pub fn rig_frame(&self, pose: &[Vec3], details: bool) -> Result<RigFrame, String> {
+        let mode = (details && self.has_details()).then_some(DetailMode::Predicted);
+        self.model.rig_frame(pose, mode).map_err(|e| format!("synthesis failed: {e}"))
     }
 
     /// The edited track: every frame's edited pose, every point visible; fps and labels kept.

@@ -1,7 +1,9 @@
 //! A small synthetic model and track for the tests (no Python, no data files): a square bar
 //! along x bent at its middle about z, trained with the core's default method.
 
+use sparsedeform::detail_layer::{DetailOptions, DetailSource};
 use sparsedeform::model::{Model, ModelOptions};
+use sparsedeform::taubin_smoothing::TaubinOptions;
 use sparsedeform::Vec3;
 
 use crate::track::Track;
@@ -50,6 +52,47 @@ pub fn model() -> Model {
     let examples: Vec<Vec<Vec3>> = angles.iter().map(|&a| bar(a).0).collect();
     let options = ModelOptions { n_bones: Some(6), kc: 4, kp: 4, ..Default::default() };
     Model::fit(&examples, &faces, &controls(), 0, &options).expect("the bar trains")
+}
+
+/// Where [`detailed_model`] sits: far from the origin, so that a test of the GPU path's
+/// `f32` arithmetic sees what a mesh far from the origin does to it.
+pub const DETAILED_OFFSET: Vec3 = [40.0, 12.0, -25.0];
+
+/// The bar with ring wrinkles that grow with the bend, trained with a detail layer (the
+/// smoothed examples as the base, one Loop level), moved by [`DETAILED_OFFSET`].
+pub fn detailed_model() -> Model {
+    let angles = [0.0, 0.3, 0.6, 0.9, -0.4, 1.2, -0.8];
+    let faces = bar(0.0).1;
+    let examples: Vec<Vec<Vec3>> = angles
+        .iter()
+        .map(|&a| {
+            let (v, _) = bar(a);
+            v.iter()
+                .enumerate()
+                .map(|(i, q)| {
+                    // alternate rings in and out, by more the more the bar bends
+                    let s = 1.0 + 0.04 * a.abs() * if (i / 4) % 2 == 0 { 1.0 } else { -1.0 };
+                    [q[0] + DETAILED_OFFSET[0], q[1] * s + DETAILED_OFFSET[1], q[2] * s + DETAILED_OFFSET[2]]
+                })
+                .collect()
+        })
+        .collect();
+    let options = ModelOptions { n_bones: Some(6), kc: 4, kp: 4, ..Default::default() };
+    let source = DetailSource::Smooth(TaubinOptions::default());
+    Model::fit_detailed(&examples, &faces, &controls(), 0, &options, &source, &DetailOptions { levels: 1, ..Default::default() }).expect("the wrinkled bar trains")
+}
+
+/// [`track`] moved by [`DETAILED_OFFSET`], for [`detailed_model`].
+pub fn detailed_track(n: usize) -> Track {
+    let mut t = track(n);
+    for frame in &mut t.positions {
+        for p in frame.iter_mut() {
+            for d in 0..3 {
+                p[d] += DETAILED_OFFSET[d];
+            }
+        }
+    }
+    t
 }
 
 /// A track bending the bar from −0.6 to 0.9 over `n` frames (its controls), at 30 fps.

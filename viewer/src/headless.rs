@@ -19,13 +19,27 @@ pub fn device() -> Result<(Gfx, String), String> {
     let info = adapter.get_info();
     let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
         label: Some("sparsedeform-viewer"),
-        required_features: wgpu::Features::empty(),
-        required_limits: wgpu::Limits::downlevel_defaults().using_resolution(adapter.limits()),
+        // Timestamps for the GPU path's timing, where the adapter has them.
+        required_features: adapter.features() & wgpu::Features::TIMESTAMP_QUERY,
+        required_limits: limits(&adapter.limits()),
         memory_hints: wgpu::MemoryHints::Performance,
         trace: wgpu::Trace::Off,
     }))
     .map_err(|e| format!("cannot open the graphics device {} ({e})", info.name))?;
     Ok((Gfx { device, queue, samples: crate::render::default_samples(&info), egui: None }, format!("{} ({:?})", info.name, info.backend)))
+}
+
+/// The limits asked of an adapter: the downlevel defaults at its texture sizes, with the
+/// storage buffers of the GPU path (`gpu_deform.rs`: 6 a shader, each up to the adapter's
+/// binding size) where it has them.
+fn limits(adapter: &wgpu::Limits) -> wgpu::Limits {
+    let base = wgpu::Limits::downlevel_defaults().using_resolution(adapter.clone());
+    wgpu::Limits {
+        max_storage_buffers_per_shader_stage: adapter.max_storage_buffers_per_shader_stage.min(8).max(base.max_storage_buffers_per_shader_stage),
+        max_storage_buffer_binding_size: adapter.max_storage_buffer_binding_size.max(base.max_storage_buffer_binding_size),
+        max_buffer_size: adapter.max_buffer_size.max(base.max_buffer_size),
+        ..base
+    }
 }
 
 /// Encodes RGBA8 rows as a PNG file, atomically.
@@ -53,8 +67,18 @@ pub struct BenchReport {
     pub width: u32,
     pub height: u32,
     pub frames: usize,
-    /// Core synthesis (large-scale layer) per frame.
+    /// Where the mesh is synthesised: "gpu" (the CPU predicts the rig frame, compute shaders
+    /// apply it) or "cpu" (the core's whole synthesis).
+    pub path: String,
+    /// CPU time of the synthesis per frame: the whole synthesis on the CPU path; the rig
+    /// frame's prediction, upload and the compute passes' encoding on the GPU path.
     pub synth_ms_median: f64,
+    /// Bytes uploaded per frame for the mesh: the rig frame (bones' transforms and detail
+    /// weights) on the GPU path, positions and normals on the CPU path.
+    pub upload_bytes_per_frame: usize,
+    /// GPU time of the compute passes (skinning, subdivision, displacement, normals) per
+    /// frame, from timestamp queries; None on the CPU path or without timestamp queries.
+    pub gpu_deform_ms_median: Option<f64>,
     /// Upload, draw and wait for the GPU per frame.
     pub render_ms_median: f64,
     /// The CPU part of the render: normals, upload, encoding and submission.
@@ -78,7 +102,8 @@ fn median(mut v: Vec<f64>) -> f64 {
 /// each stage; two warm-up frames are not counted.
 pub fn bench(app: &mut ViewerApp, adapter: String, size: [u32; 2], frames: usize) -> BenchReport {
     let n = app.doc.n_frames();
-    let (mut synth, mut cpu, mut render, mut total) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut synth, mut cpu, mut render, mut total, mut gpu) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut upload = 0;
     for i in 0..frames + 2 {
         app.set_frame((i + 1) % n);
         let t0 = Instant::now();
@@ -93,6 +118,8 @@ pub fn bench(app: &mut ViewerApp, adapter: String, size: [u32; 2], frames: usize
             cpu.push((t1b - t1).as_secs_f64() * 1e3);
             render.push((t2 - t1).as_secs_f64() * 1e3);
             total.push((t2 - t0).as_secs_f64() * 1e3);
+            upload = app.last_upload_bytes();
+            gpu.extend(app.last_gpu_deform_ms());
         }
     }
     let mean = total.iter().sum::<f64>() / total.len().max(1) as f64;
@@ -100,12 +127,15 @@ pub fn bench(app: &mut ViewerApp, adapter: String, size: [u32; 2], frames: usize
     BenchReport {
         adapter,
         samples: app.samples(),
-        vertices: app.vertices.len(),
+        vertices: app.n_vertices(),
         triangles: app.doc.model.faces().len(),
         width: size[0],
         height: size[1],
         frames,
+        path: if app.gpu_active() { "gpu" } else { "cpu" }.to_string(),
         synth_ms_median: s,
+        upload_bytes_per_frame: upload,
+        gpu_deform_ms_median: (!gpu.is_empty()).then(|| median(gpu)),
         render_ms_median: r,
         render_cpu_ms_median: median(cpu),
         frame_ms_median: t,

@@ -6,6 +6,7 @@ pub mod camera;
 pub mod cli;
 pub mod document;
 pub mod fixture;
+pub mod gpu_deform;
 pub mod headless;
 pub mod ik_mode;
 pub mod render;

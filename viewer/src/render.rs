@@ -32,8 +32,10 @@ pub struct Dot {
 /// Everything one frame of the 3D view shows.
 pub struct Scene<'a> {
     pub camera: &'a Camera,
-    /// #V posed vertices, in the faces' indexing given to [`SceneRenderer::set_mesh`].
-    pub vertices: &'a [Vec3],
+    /// #V posed vertices, in the faces' indexing given to [`SceneRenderer::set_mesh`]; None:
+    /// the vertex buffer ([`SceneRenderer::vertex_buffer`]) already holds this frame's
+    /// positions and normals (the GPU path, `gpu_deform.rs`).
+    pub vertices: Option<&'a [Vec3]>,
     pub wireframe: bool,
     pub grid: bool,
     /// Line segments (skeleton bones), each with a linear RGB colour, drawn over the mesh.
@@ -77,7 +79,8 @@ struct Targets {
     egui_view: wgpu::TextureView,
 }
 
-/// The mesh on the GPU: positions and normals rewritten every frame, colours on demand.
+/// The mesh on the GPU: positions and normals rewritten every frame (uploaded, or written by
+/// the GPU path's compute shaders), colours on demand.
 struct MeshBuffers {
     n_vertices: usize,
     faces: Vec<[usize; 3]>,
@@ -194,10 +197,9 @@ impl SceneRenderer {
         SceneRenderer { samples, globals, bind_group, mesh_pipeline, wire_pipeline, line_pipeline, overlay_pipeline, dot_pipeline, mesh: None, targets: None, staging: Vec::new() }
     }
 
-    /// Uploads a new mesh topology: `faces` (#T) over #V = `rest.len()` vertices; `rest`
-    /// places the ground grid under the mesh (+y up).
-    pub fn set_mesh(&mut self, device: &wgpu::Device, rest: &[Vec3], faces: &[[usize; 3]], colors: &[[f32; 3]]) {
-        let n = rest.len();
+    /// Uploads a new mesh topology: `faces` (#T) over `n` vertices; `rest` (any points of the
+    /// mesh) places the ground grid under it (+y up).
+    pub fn set_mesh(&mut self, device: &wgpu::Device, n: usize, rest: &[Vec3], faces: &[[usize; 3]], colors: &[[f32; 3]]) {
         let triangles: Vec<u32> = faces.iter().flatten().map(|&i| i as u32).collect();
         let mut edges: Vec<(u32, u32)> = faces.iter().flat_map(|f| [(f[0], f[1]), (f[1], f[2]), (f[2], f[0])]).map(|(a, b)| (a.min(b) as u32, a.max(b) as u32)).collect();
         edges.sort_unstable();
@@ -206,10 +208,12 @@ impl SceneRenderer {
         let grid = grid_lines(rest);
         let init = |label: &str, contents: &[u8], usage: wgpu::BufferUsages| device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(label), contents, usage });
         let vertex = wgpu::BufferUsages::VERTEX | wgpu::BufferUsages::COPY_DST;
+        // Also written by the GPU path's compute shaders, and read back by the tests.
+        let dynamic_usage = vertex | wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC;
         self.mesh = Some(MeshBuffers {
             n_vertices: n,
             faces: faces.to_vec(),
-            dynamic: device.create_buffer(&wgpu::BufferDescriptor { label: Some("positions"), size: (n * 24).max(24) as u64, usage: vertex, mapped_at_creation: false }),
+            dynamic: device.create_buffer(&wgpu::BufferDescriptor { label: Some("positions"), size: (n * 24).max(24) as u64, usage: dynamic_usage, mapped_at_creation: false }),
             colors: init("colors", bytemuck::cast_slice(colors), vertex),
             triangles: init("triangles", bytemuck::cast_slice(&triangles), wgpu::BufferUsages::INDEX),
             n_triangle_indices: triangles.len() as u32,
@@ -218,6 +222,23 @@ impl SceneRenderer {
             grid: init("grid", bytemuck::cast_slice(&grid), wgpu::BufferUsages::VERTEX),
             n_grid_vertices: grid.len() as u32,
         });
+    }
+
+    /// Vertices of the mesh uploaded by [`Self::set_mesh`] (0 before).
+    pub fn n_vertices(&self) -> usize {
+        self.mesh.as_ref().map_or(0, |m| m.n_vertices)
+    }
+
+    /// The mesh's vertex buffer: #V `(position, normal)` rows of 6 `f32`.
+    pub fn vertex_buffer(&self) -> Option<&wgpu::Buffer> {
+        self.mesh.as_ref().map(|m| &m.dynamic)
+    }
+
+    /// The vertex buffer read back (positions and normals, #V); blocks.
+    pub fn read_vertices(&self, device: &wgpu::Device, queue: &wgpu::Queue) -> Option<Vec<[f32; 6]>> {
+        let mesh = self.mesh.as_ref()?;
+        let bytes = read_buffer(device, queue, &mesh.dynamic, 24 * mesh.n_vertices as u64)?;
+        Some(bytemuck::cast_slice::<u8, [f32; 6]>(&bytes).to_vec())
     }
 
     /// Replaces the per-vertex colours (#V, linear RGB).
@@ -282,11 +303,11 @@ impl SceneRenderer {
             wire: [0.02, 0.02, 0.025, 1.0],
         };
         queue.write_buffer(&self.globals, 0, bytemuck::bytes_of(&globals));
-        if let Some(mesh) = &self.mesh {
-            assert_eq!(scene.vertices.len(), mesh.n_vertices, "the scene's vertices match the uploaded mesh");
-            let normals = vertex_normals_of(scene.vertices, &mesh.faces, NormalWeighting::Area);
+        if let (Some(mesh), Some(vertices)) = (&self.mesh, scene.vertices) {
+            assert_eq!(vertices.len(), mesh.n_vertices, "the scene's vertices match the uploaded mesh");
+            let normals = vertex_normals_of(vertices, &mesh.faces, NormalWeighting::Area);
             self.staging.clear();
-            for (p, n) in scene.vertices.iter().zip(&normals) {
+            for (p, n) in vertices.iter().zip(&normals) {
                 self.staging.extend([p[0] as f32, p[1] as f32, p[2] as f32, n[0] as f32, n[1] as f32, n[2] as f32]);
             }
             queue.write_buffer(&mesh.dynamic, 0, bytemuck::cast_slice(&self.staging));
@@ -430,4 +451,23 @@ pub fn bounds(points: &[Vec3]) -> (Vec3, Vec3) {
         }
     }
     (lo, hi)
+}
+
+/// The first `size` bytes of `buffer` (which has `COPY_SRC`), read back; blocks.
+pub fn read_buffer(device: &wgpu::Device, queue: &wgpu::Queue, buffer: &wgpu::Buffer, size: u64) -> Option<Vec<u8>> {
+    let size = size.div_ceil(wgpu::COPY_BUFFER_ALIGNMENT) * wgpu::COPY_BUFFER_ALIGNMENT;
+    let staging = device.create_buffer(&wgpu::BufferDescriptor { label: Some("readback"), size: size.max(4), usage: wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ, mapped_at_creation: false });
+    let mut encoder = device.create_command_encoder(&Default::default());
+    encoder.copy_buffer_to_buffer(buffer, 0, &staging, 0, size);
+    queue.submit([encoder.finish()]);
+    let slice = staging.slice(..);
+    let (tx, rx) = std::sync::mpsc::channel();
+    slice.map_async(wgpu::MapMode::Read, move |r| {
+        let _ = tx.send(r);
+    });
+    device.poll(wgpu::PollType::Wait).ok()?;
+    rx.recv().ok()?.ok()?;
+    let out = slice.get_mapped_range().to_vec();
+    staging.unmap();
+    Some(out)
 }

@@ -581,6 +581,11 @@ impl DetailLayer {
         &self.subdivision
     }
 
+    /// The normals operator of the detailed mesh (its fans), the one the synthesis uses.
+    pub fn normals_operator(&self) -> &VertexNormalsOperator {
+        &self.normals
+    }
+
     /// Area-weighted vertex normals of a detailed mesh (#V_fine), as the synthesis takes them.
     #[track_caller]
     pub fn detailed_normals(&self, fine: &[Vec3]) -> Vec<Vec3> {

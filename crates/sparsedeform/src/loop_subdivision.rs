@@ -101,6 +101,13 @@ impl LoopSubdivision {
         self.columns[r.clone()].iter().map(|&c| c as usize).zip(self.weights[r].iter().copied())
     }
 
+    /// `fine_from_coarse` as CSR rows, for clients that subdivide elsewhere (the viewer's
+    /// GPU path): fine vertex `i` is `Σ weights[k] · coarse[columns[k]]` over
+    /// `k ∈ offsets[i]..offsets[i + 1]` (#V_fine + 1 offsets; columns below #V_coarse).
+    pub fn csr(&self) -> (&[u32], &[u32], &[f64]) {
+        (&self.offsets, &self.columns, &self.weights)
+    }
+
     /// Bytes of the operator's per-frame data (rows, columns, weights).
     pub fn bytes(&self) -> usize {
         4 * (self.offsets.len() + self.columns.len()) + 8 * self.weights.len()

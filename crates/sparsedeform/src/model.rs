@@ -482,6 +482,15 @@ impl Model {
         }
     }
 
+    /// The per-frame skinning operator (the bone methods; None for the vertex baselines):
+    /// what a client that applies [`RigFrame`]s itself (the viewer's GPU path) skins with.
+    pub fn lbs_operator(&self) -> Option<&LbsOperator> {
+        match &self.predictor {
+            Predictor::Bones(rig) => Some(&rig.lbs),
+            Predictor::Vertex { .. } => None,
+        }
+    }
+
     /// Eq. (1) for a frame: the rest pose (#V) skinned by `frame`'s bones.
     pub fn skin(&self, frame: &RigFrame) -> Result<Vec<Vec3>> {
         let rig = self.bone_rig()?;

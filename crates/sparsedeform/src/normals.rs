@@ -73,7 +73,7 @@ pub struct VertexNormalsOperator {
 }
 
 /// Marks the first neighbour of a fan (no triangle closes on it).
-const FAN_START: u32 = 1 << 31;
+pub const FAN_START: u32 = 1 << 31;
 
 impl VertexNormalsOperator {
     /// For `faces` (#T) over `n_vertices` vertices (validated; fewer than 2³¹ vertices).
@@ -125,6 +125,15 @@ impl VertexNormalsOperator {
     /// #V.
     pub fn n_vertices(&self) -> usize {
         self.offsets.len() - 1
+    }
+
+    /// The fans, for clients that compute normals elsewhere (the viewer's GPU path): vertex
+    /// `i`'s entries are `fans[offsets[i]..offsets[i + 1]]` (#V + 1 offsets), neighbour
+    /// indices, the first of each fan with [`FAN_START`] set; as [`Self::normal_at`], the
+    /// normal is the normalised sum of `(p_prev − p_i) × (p_e − p_i)` over the entries `e`
+    /// that are not a fan's first.
+    pub fn fans(&self) -> (&[u32], &[u32]) {
+        (&self.offsets, &self.fans)
     }
 
     /// Bytes of the operator's per-frame data (the fans and their offsets).

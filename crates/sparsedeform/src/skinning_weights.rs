@@ -355,6 +355,18 @@ impl LbsOperator {
         self.offsets.len() - 1
     }
 
+    /// #B.
+    pub fn n_bones(&self) -> usize {
+        self.n_bones
+    }
+
+    /// The operator as CSR rows, for clients that skin elsewhere (the viewer's GPU path):
+    /// vertex `i`'s influences are `bones[offsets[i]..offsets[i + 1]]` with the same range
+    /// of `weights` (#V + 1 offsets; every bone index below [`Self::n_bones`]).
+    pub fn csr(&self) -> (&[u32], &[u32], &[f64]) {
+        (&self.offsets, &self.bone, &self.weight)
+    }
+
     /// The skinned positions of `rest` (#V) under `transforms` (#B `posed_from_rest`).
     #[track_caller]
     pub fn apply(&self, rest: &[Vec3], transforms: &[RigidTransform]) -> Vec<Vec3> {
