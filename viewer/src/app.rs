@@ -23,13 +23,24 @@ pub struct Gfx {
     pub queue: wgpu::Queue,
     /// MSAA samples of the 3D view (see [`crate::render::default_samples`]).
     pub samples: u32,
+    /// Whether the adapter is a software rasteriser (lavapipe): there the compute shaders
+    /// run on the same CPU cores, slower than the core's synthesis, so the GPU path is off
+    /// unless asked for.
+    pub software: bool,
     pub egui: Option<Arc<egui::mutex::RwLock<egui_wgpu::Renderer>>>,
 }
 
 impl Gfx {
     /// The window's device and egui renderer, from eframe.
     pub fn from_render_state(rs: &egui_wgpu::RenderState) -> Gfx {
-        Gfx { device: rs.device.clone(), queue: rs.queue.clone(), samples: crate::render::default_samples(&rs.adapter.get_info()), egui: Some(rs.renderer.clone()) }
+        let info = rs.adapter.get_info();
+        Gfx {
+            device: rs.device.clone(),
+            queue: rs.queue.clone(),
+            samples: crate::render::default_samples(&info),
+            software: info.device_type == wgpu::DeviceType::Cpu,
+            egui: Some(rs.renderer.clone()),
+        }
     }
 }
 
@@ -118,9 +129,13 @@ impl ViewerApp {
         let mut scene = SceneRenderer::new(&gfx.device, gfx.samples);
         let colors = vec![SKIN; doc.model.rest().len()];
         scene.set_mesh(&gfx.device, doc.model.rest().len(), doc.model.rest(), doc.model.faces(), &colors);
-        let (gpu, gpu_off_reason) = match GpuDeformer::new(&gfx.device, &gfx.queue, &doc.model) {
-            Ok(g) => (Some(g), None),
-            Err(e) => (None, Some(e)),
+        let (gpu, gpu_off_reason) = if gfx.software {
+            (None, Some("the adapter is a software rasteriser, where the CPU synthesis is faster".to_string()))
+        } else {
+            match GpuDeformer::new(&gfx.device, &gfx.queue, &doc.model) {
+                Ok(g) => (Some(g), None),
+                Err(e) => (None, Some(e)),
+            }
         };
         let (lo, hi) = bounds(doc.model.rest());
         let save_path = default_save_path(&doc);

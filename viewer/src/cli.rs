@@ -37,7 +37,8 @@ pub struct Args {
 /// Where the viewer synthesises the mesh (`--synthesis`).
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
 pub enum Synthesis {
-    /// On the GPU where the device can (compute shaders, `gpu_deform.rs`), else the CPU.
+    /// On the GPU where the device is a real GPU with compute shaders (`gpu_deform.rs`), else
+    /// the CPU (a software rasteriser runs the core's synthesis faster than its compute shaders).
     #[default]
     Auto,
     /// On the GPU, or an error saying why not.

@@ -365,7 +365,7 @@ mod tests {
         let (model, track) = if detailed { (fixture::detailed_model(), fixture::detailed_track(5)) } else { (fixture::model(), fixture::track(5)) };
         let doc = Document::new(model, "bar.model".into(), Some(track), None, None).unwrap();
         let mut app = ViewerApp::new(doc, gfx, None);
-        assert!(app.gpu_active(), "the GPU path runs on this adapter: {:?}", app.gpu_off_reason);
+        app.set_gpu(true).expect("the GPU path runs on this adapter");
         app.show_grid = false;
         app.show_controls = false;
         app

@@ -26,7 +26,8 @@ pub fn device() -> Result<(Gfx, String), String> {
         trace: wgpu::Trace::Off,
     }))
     .map_err(|e| format!("cannot open the graphics device {} ({e})", info.name))?;
-    Ok((Gfx { device, queue, samples: crate::render::default_samples(&info), egui: None }, format!("{} ({:?})", info.name, info.backend)))
+    let software = info.device_type == wgpu::DeviceType::Cpu;
+    Ok((Gfx { device, queue, samples: crate::render::default_samples(&info), software, egui: None }, format!("{} ({:?})", info.name, info.backend)))
 }
 
 /// The limits asked of an adapter: the downlevel defaults at its texture sizes, with the

@@ -46,6 +46,40 @@ fn bench_frames_prints_json_timings() {
 }
 
 #[test]
+fn synthesis_on_the_gpu_and_the_cpu_gives_the_same_screenshot_and_bench_fields() {
+    let dir = temp_dir("synthesis");
+    std::fs::write(dir.join("wrinkled.model"), fixture::detailed_model().to_bytes()).unwrap();
+    fixture::detailed_track(4).save(&dir.join("track.csv")).unwrap();
+    let mut shots = Vec::new();
+    for path in ["gpu", "cpu"] {
+        let png = format!("{path}.png");
+        let out = viewer().args(["wrinkled.model", "track.csv", "--frame", "3", "--size", "160x120", "--synthesis", path, "--screenshot", &png]).current_dir(&dir).output().unwrap();
+        assert!(out.status.success(), "{path}: {}", String::from_utf8_lossy(&out.stderr));
+        let mut decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(dir.join(&png)).unwrap())).read_info().unwrap();
+        let mut px = vec![0; decoder.output_buffer_size().unwrap()];
+        decoder.next_frame(&mut px).unwrap();
+        shots.push(px);
+
+        let out = viewer().args(["wrinkled.model", "track.csv", "--bench-frames", "2", "--size", "64x48", "--synthesis", path]).current_dir(&dir).output().unwrap();
+        assert!(out.status.success(), "{path}: {}", String::from_utf8_lossy(&out.stderr));
+        let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(report["path"], path);
+        let model = fixture::detailed_model();
+        let n_fine = model.details().unwrap().n_detailed();
+        assert_eq!(report["vertices"], n_fine);
+        // the GPU path uploads the rig frame, the CPU path every vertex's position and normal
+        let expected = if path == "gpu" { 48 * model.lbs_operator().unwrap().n_bones() + 4 * model.details().unwrap().n_examples() } else { 24 * n_fine };
+        assert_eq!(report["upload_bytes_per_frame"], expected);
+    }
+    let differing = shots[0].chunks(4).zip(shots[1].chunks(4)).filter(|(a, b)| a.iter().zip(b.iter()).any(|(&x, &y)| x.abs_diff(y) > 2)).count();
+    assert!(differing <= 20, "{differing} pixels differ between the GPU and the CPU synthesis");
+    let out = viewer().args(["wrinkled.model", "--synthesis", "tpu"]).current_dir(&dir).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--synthesis must be auto, gpu or cpu"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
 fn a_bad_model_file_is_an_error_not_a_crash() {
     let dir = temp_dir("bad");
     std::fs::write(dir.join("junk.model"), b"this is not a model").unwrap();
