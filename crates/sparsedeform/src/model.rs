@@ -668,11 +668,16 @@ impl Model {
             {
                 return Err(bad("skinning weights"));
             }
-            let mut influences = Vec::with_capacity(nv);
+            let mut influences: Vec<Vec<(usize, f64)>> = Vec::with_capacity(nv);
             let mut k = 0;
             for &cnt in &counts {
                 influences.push((k..k + cnt).map(|i| (wb[i], wv[i])).collect());
                 k += cnt;
+            }
+            // Training renormalises every row to sum to one; a row that does not (empty, all
+            // zero) would skin its vertex to the origin, and an exporter would write 0/0.
+            if let Some(v) = influences.iter().position(|row| (row.iter().map(|e| e.1).sum::<f64>() - 1.0).abs() > 1e-6) {
+                return Err(Error::Format(format!("model file: the skinning weights of vertex {v} do not sum to one (a damaged or hand-made model file?)")));
             }
             let weights = SkinningWeights { influences, n_bones: nb };
             let lbs_errors = r.f64s(b"LBSE")?;
@@ -1436,6 +1441,9 @@ mod tests {
             let e = Model::from_bytes(&patched_at(&bytes, tag, 8, f64::NAN.to_le_bytes())).err();
             assert!(matches!(e, Some(Error::Format(_))), "{}: {e:?}", String::from_utf8_lossy(tag));
         }
+        // A weight row that no longer sums to one (zeroed): refused, naming the vertex.
+        let e = Model::from_bytes(&patched_at(&bytes, b"WVAL", 8, 0f64.to_le_bytes())).err().expect("a zeroed weight accepted");
+        assert!(e.to_string().contains("do not sum to one"), "{e}");
     }
 
     #[test]
