@@ -260,6 +260,12 @@ def test_many_joints_warn_for_gltf(examples, tmp_path):
         many.export(tmp_path / "many.glb")
 
 
+def test_blender_check_needs_a_frame(tmp_path):
+    # refused before Blender is looked for, so this runs without it too
+    with pytest.raises(ValueError, match="at least one frame"):
+        run_blender(tmp_path / "x.glb", tmp_path / "out.npz", 24.0, [])
+
+
 def _blender_frames(glb, tmp_path, fps, frames, png=None):
     out = tmp_path / (Path(glb).stem + "_blender.npz")
     run_blender(glb, out, fps, frames, png)

@@ -35,6 +35,9 @@ def blender_path() -> Optional[str]:
 
 def run_blender(glb, out, fps: float, frames: Sequence[int], png=None, timeout: float = 300.0) -> None:
     """Run this file in headless Blender on ``glb``; results in ``out`` (see the module)."""
+    frames = [int(f) for f in frames]
+    if not frames:
+        raise ValueError("run_blender needs at least one frame to read back")
     exe = blender_path()
     if exe is None:
         raise FileNotFoundError("blender is not on PATH")
