@@ -248,13 +248,15 @@ impl ViewerApp {
         self.scene.read_vertices(&self.gfx.device, &self.gfx.queue)
     }
 
-    /// Uploads the topology of the detailed (or base) mesh when the shown one changes.
-    fn show_topology(&mut self, detailed: bool, n: usize, points: &[Vec3]) {
+    /// Uploads the topology of the detailed (or base) mesh when the shown one changes; the
+    /// grid goes under `points` (None: the rest pose).
+    fn show_topology(&mut self, detailed: bool, n: usize, points: Option<&[Vec3]>) {
         if detailed != self.shown_detailed || n != self.scene.n_vertices() {
             let faces = match self.doc.model.detailed_faces() {
                 Some(f) if detailed => f,
                 _ => self.doc.model.faces(),
             };
+            let points = points.unwrap_or(self.doc.model.rest());
             self.scene.set_mesh(&self.gfx.device, n, points, faces, &vec![SKIN; n]);
             self.shown_detailed = detailed;
             self.colors_dirty = true;
@@ -276,8 +278,7 @@ impl ViewerApp {
             let n = gpu.n_vertices(detailed);
             match self.doc.rig_frame(&self.pose, detailed) {
                 Ok(frame) => {
-                    let rest = self.doc.model.rest().to_vec();
-                    self.show_topology(detailed, n, &rest);
+                    self.show_topology(detailed, n, None);
                     let (gpu, scene) = (self.gpu.as_mut().expect("checked"), &self.scene);
                     let buffer = scene.vertex_buffer().expect("a mesh is always uploaded");
                     if let Err(e) = gpu.run(&self.gfx.device, &self.gfx.queue, &frame, detailed, buffer) {
@@ -291,16 +292,14 @@ impl ViewerApp {
                 Ok(v) => {
                     // Details on or off switch the topology: upload the other mesh.
                     let detailed = v.len() != self.doc.model.rest().len();
-                    self.show_topology(detailed, v.len(), &v);
+                    self.show_topology(detailed, v.len(), Some(&v));
                     self.vertices = v;
                 }
                 Err(e) => {
                     self.status = e;
                     if self.vertices.is_empty() {
                         self.vertices = self.doc.model.rest().to_vec();
-                        let n = self.vertices.len();
-                        let rest = self.vertices.clone();
-                        self.show_topology(false, n, &rest);
+                        self.show_topology(false, self.vertices.len(), None);
                     }
                 }
             }
