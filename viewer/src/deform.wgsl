@@ -100,7 +100,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
 //! displace
 // Eq. (4): each subdivided vertex moves along its normal by its displacement, the detail
 // layer's blend shapes h_i = mean_i + Σ_f w_f target_f,i (detail_layer::blend_shape_basis),
-// stored per vertex as [mean, target_0, …, target_{F−1}].
+// stored as the means (#V) followed by each target (#V).
 @group(0) @binding(1) var<storage, read> POSITIONS: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> fan_offsets: array<u32>;
 @group(0) @binding(3) var<storage, read> fans: array<u32>;
@@ -112,11 +112,13 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
     let stride = groups.x * 64u;
     let f = params.n_examples;
-    for (var i = gid.x; i < params.n; i += stride) {
-        let row = i * (f + 1u);
-        var h = detail[row];
+    let n = params.n;
+    for (var i = gid.x; i < n; i += stride) {
+        // mean, then the targets, each over all vertices: neighbouring invocations read
+        // neighbouring words
+        var h = detail[i];
         for (var k = 0u; k < f; k++) {
-            h += weights[k] * detail[row + 1u + k];
+            h += weights[k] * detail[(k + 1u) * n + i];
         }
         let p = POSITIONS[i].xyz;
         displaced[i] = vec4<f32>(p + h * normal_of(i), 0.0);

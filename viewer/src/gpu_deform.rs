@@ -188,11 +188,9 @@ impl GpuDeformer {
                 let fine = scratch("subdivided", n_fine);
                 let displaced = scratch("displaced", n_fine);
                 let (mean, targets) = layer.blend_shape_basis(DetailMode::Predicted);
-                let mut rows = Vec::with_capacity(n_fine * (n_examples + 1));
-                for i in 0..n_fine {
-                    rows.push(mean[i] as f32);
-                    rows.extend((0..n_examples).map(|f| targets[f * n_fine + i] as f32));
-                }
+                // the means, then target after target (the shader's invocations, one a
+                // vertex, read neighbouring words)
+                let rows: Vec<f32> = mean.iter().chain(&targets).map(|&x| x as f32).collect();
                 let detail_buffer = storage("blend shapes", bytemuck::cast_slice(&rows))?;
                 let weights = device.create_buffer(&wgpu::BufferDescriptor {
                     label: Some("blend-shape weights"),
