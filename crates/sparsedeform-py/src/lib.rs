@@ -81,6 +81,22 @@ fn points_out<'py>(py: Python<'py>, v: &[Vec3]) -> Bound<'py, PyArray2<f64>> {
     numpy::ndarray::Array2::from_shape_vec((v.len(), 3), flat).expect("N×3").into_pyarray(py)
 }
 
+/// A new (n, 3) float64 array for the core to fill, and its rows: no copy of a result.
+///
+/// # Safety
+/// The array is uninitialised: the caller writes every row before Python can see it (the
+/// core's `*_into` syntheses do when they return `Ok`; on an error the array is dropped).
+unsafe fn points_array(py: Python<'_>, n: usize) -> Bound<'_, PyArray2<f64>> {
+    // SAFETY: see the function's contract.
+    unsafe { PyArray2::<f64>::new(py, [n, 3], false) }
+}
+
+/// The rows of a C-contiguous (n, 3) float64 array (made by `points_array`).
+fn rows_mut<'a>(a: &'a mut numpy::PyReadwriteArray2<'_, f64>) -> &'a mut [Vec3] {
+    let flat = a.as_slice_mut().expect("a fresh array is contiguous");
+    flat.as_chunks_mut::<3>().0
+}
+
 fn triangles_out<'py>(py: Python<'py>, f: &[[usize; 3]]) -> Bound<'py, PyArray2<i64>> {
     let flat: Vec<i64> = f.iter().flatten().map(|&i| i as i64).collect();
     numpy::ndarray::Array2::from_shape_vec((f.len(), 3), flat).expect("T×3").into_pyarray(py)
@@ -253,6 +269,16 @@ struct Model {
     inner: CoreModel,
 }
 
+impl Model {
+    /// Uninitialised (V, 3) and (V', 3) arrays for one detailed frame (V' = 0 without a
+    /// detail layer; the core then refuses the synthesis).
+    fn detailed_arrays<'py>(&self, py: Python<'py>) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>)> {
+        let nf = self.inner.details().map_or(0, |d| d.n_detailed());
+        // SAFETY: `synthesize_detailed_into` writes every row of both when it returns Ok.
+        Ok(unsafe { (points_array(py, self.inner.rest().len()), points_array(py, nf)) })
+    }
+}
+
 #[pymethods]
 impl Model {
     /// Trains on examples (F, V, 3) aligned to `examples[reference]`; `options` is a dict of
@@ -269,8 +295,13 @@ impl Model {
     /// One frame: controls (K, 3) -> vertices (V, 3).
     fn synthesize<'py>(&self, py: Python<'py>, controls: PyReadonlyArray2<f64>) -> PyResult<Bound<'py, PyArray2<f64>>> {
         let c = points(&controls, "controls")?;
-        let v = py.allow_threads(|| self.inner.synthesize(&c)).map_err(to_py)?;
-        Ok(points_out(py, &v))
+        // SAFETY: `synthesize_into` writes every row when it returns Ok.
+        let v = unsafe { points_array(py, self.inner.rest().len()) };
+        let mut w = v.readwrite();
+        let out = rows_mut(&mut w);
+        py.allow_threads(|| self.inner.synthesize_into(&c, out)).map_err(to_py)?;
+        drop(w);
+        Ok(v)
     }
 
     /// A batch: controls (F, K, 3) -> vertices (F, V, 3), the GIL released throughout.
@@ -285,12 +316,17 @@ impl Model {
     /// One frame with per-stage times in seconds: (vertices, {"rotations", "translations", "skinning"}).
     fn synthesize_timed<'py>(&self, py: Python<'py>, controls: PyReadonlyArray2<f64>) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyDict>)> {
         let c = points(&controls, "controls")?;
-        let (v, t) = py.allow_threads(|| self.inner.synthesize_timed(&c)).map_err(to_py)?;
+        // SAFETY: `synthesize_into` writes every row when it returns Ok.
+        let v = unsafe { points_array(py, self.inner.rest().len()) };
+        let mut w = v.readwrite();
+        let out = rows_mut(&mut w);
+        let t = py.allow_threads(|| self.inner.synthesize_into(&c, out)).map_err(to_py)?;
+        drop(w);
         let d = PyDict::new(py);
         d.set_item("rotations", t.rotations)?;
         d.set_item("translations", t.translations)?;
         d.set_item("skinning", t.skinning)?;
-        Ok((points_out(py, &v), d))
+        Ok((v, d))
     }
 
     /// The model in the versioned binary model format.
@@ -461,8 +497,12 @@ impl Model {
     fn synthesize_detailed<'py>(&self, py: Python<'py>, controls: PyReadonlyArray2<f64>, mode: &str) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>)> {
         let c = points(&controls, "controls")?;
         let mode = DetailMode::parse(mode).map_err(to_py)?;
-        let (b, d) = py.allow_threads(|| self.inner.synthesize_detailed(&c, mode)).map_err(to_py)?;
-        Ok((points_out(py, &b), points_out(py, &d)))
+        let (b, d) = self.detailed_arrays(py)?;
+        let (mut bw, mut dw) = (b.readwrite(), d.readwrite());
+        let (bo, dout) = (rows_mut(&mut bw), rows_mut(&mut dw));
+        py.allow_threads(|| self.inner.synthesize_detailed_into(&c, mode, bo, dout)).map_err(to_py)?;
+        drop((bw, dw));
+        Ok((b, d))
     }
 
     /// A batch: controls (F, K, 3) -> detailed vertices (F, V', 3), the GIL released throughout.
@@ -482,14 +522,18 @@ impl Model {
     fn synthesize_detailed_timed<'py>(&self, py: Python<'py>, controls: PyReadonlyArray2<f64>, mode: &str) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, Bound<'py, PyDict>)> {
         let c = points(&controls, "controls")?;
         let mode = DetailMode::parse(mode).map_err(to_py)?;
-        let (b, d, t) = py.allow_threads(|| self.inner.synthesize_detailed_timed(&c, mode)).map_err(to_py)?;
+        let (b, d) = self.detailed_arrays(py)?;
+        let (mut bw, mut dw) = (b.readwrite(), d.readwrite());
+        let (bo, dout) = (rows_mut(&mut bw), rows_mut(&mut dw));
+        let t = py.allow_threads(|| self.inner.synthesize_detailed_into(&c, mode, bo, dout)).map_err(to_py)?;
+        drop((bw, dw));
         let dict = PyDict::new(py);
         dict.set_item("rotations", t.base.rotations)?;
         dict.set_item("translations", t.base.translations)?;
         dict.set_item("skinning", t.base.skinning)?;
         dict.set_item("subdivide", t.detail.subdivide)?;
         dict.set_item("normals_displace", t.detail.normals_and_displace)?;
-        Ok((points_out(py, &b), points_out(py, &d), dict))
+        Ok((b, d, dict))
     }
 
     /// Rig frames of a batch: controls (F, K, 3) -> (rotations (F, B, 3, 3), translations

@@ -34,6 +34,27 @@ use crate::{Error, Result, Vec3};
 use rayon::prelude::*;
 use std::time::Instant;
 
+/// Detailed vertices whose displacements are summed together: the lanes of the per-frame
+/// dot products (two 4-wide `f64` vectors; each lane's sum runs over the examples in order,
+/// exactly as the per-vertex sum of [`DetailLayer::displacements`]).
+const BLOCK: usize = 8;
+
+/// Detailed vertices per parallel work item of the synthesis (a multiple of [`BLOCK`]).
+const CHUNK: usize = 4096;
+
+/// Row-major (#V × F) quantised displacements in the blocked layout of `DetailLayer::quantised`.
+fn blocked(row_major: &[i16], n: usize) -> Vec<i16> {
+    let nv = if n == 0 { 0 } else { row_major.len() / n };
+    let mut out = vec![0i16; nv.div_ceil(BLOCK) * BLOCK * n];
+    for (i, row) in row_major.chunks_exact(n.max(1)).enumerate().take(nv) {
+        let base = (i / BLOCK) * BLOCK * n + i % BLOCK;
+        for (f, &q) in row.iter().enumerate() {
+            out[base + f * BLOCK] = q;
+        }
+    }
+    out
+}
+
 /// The most Loop levels of a detail layer (each multiplies the triangles by 4).
 pub const MAX_DETAIL_LEVELS: usize = 2;
 
@@ -157,7 +178,10 @@ pub struct DetailLayer {
     step: Vec<f32>,
     gain: Vec<f32>,
     cascaded_gain: Vec<f32>,
-    /// Centred training displacements in steps, #V_fine × F row-major (example 0: the reference).
+    /// Centred training displacements in steps (example 0: the reference), blocked for the
+    /// per-frame dot products: vertex `i`'s example `f` is at
+    /// `(i / BLOCK)·BLOCK·F + f·BLOCK + i % BLOCK` ([`Self::quantised_at`]), #V_fine rounded up
+    /// to [`BLOCK`] (the padding is zero) × F. The model file stores them row-major.
     quantised: Vec<i16>,
     controls: ScalarKcca,
     /// The cascaded scheme's regression over bone transforms (bone methods only).
@@ -282,6 +306,7 @@ impl DetailLayer {
             layer.cascaded_gain.push(gb);
             layer.quantised.extend_from_slice(&q);
         }
+        layer.quantised = blocked(&layer.quantised, n);
         Ok(layer)
     }
 
@@ -389,14 +414,24 @@ impl DetailLayer {
         })
     }
 
+    /// Vertex `i`'s quantised centred displacement of example `f`.
+    #[inline]
+    fn quantised_at(&self, i: usize, f: usize) -> i16 {
+        self.quantised[(i / BLOCK) * BLOCK * self.n_examples + f * BLOCK + i % BLOCK]
+    }
+
+    /// The quantised displacements row-major (#V_fine × F), as the model file stores them.
+    pub fn quantised_row_major(&self) -> Vec<i16> {
+        let n = self.n_examples;
+        (0..self.n_detailed()).flat_map(|i| (0..n).map(move |f| self.quantised_at(i, f))).collect()
+    }
+
     /// Displacement of detailed vertex `i` given [`Self::frame_weights`].
     #[inline]
     fn displacement(&self, i: usize, weights: &[f64], gains: Option<&[f32]>) -> f64 {
-        let n = self.n_examples;
-        let q = &self.quantised[i * n..(i + 1) * n];
         let mut s = 0.0;
-        for (&qi, &wi) in q.iter().zip(weights) {
-            s += qi as f64 * wi;
+        for (f, &wi) in weights.iter().enumerate() {
+            s += self.quantised_at(i, f) as f64 * wi;
         }
         let g = gains.map_or(1.0, |g| g[i] as f64);
         self.mean[i] as f64 + g * self.step[i] as f64 * s
@@ -424,8 +459,19 @@ impl DetailLayer {
     /// Eq. (4) from `mode`'s per-frame weights ([`Self::blend_weights`], #F; None: no
     /// displacement): subdivides `base` (#V), recomputes normals, displaces.
     pub fn synthesize_weighted(&self, base: &[Vec3], mode: DetailMode, weights: Option<&[f64]>) -> Result<(Vec<Vec3>, DetailTimes)> {
+        let mut out = vec![[0.0; 3]; self.n_detailed()];
+        let (times, _) = self.synthesize_weighted_into(base, mode, weights, &mut out)?;
+        Ok((out, times))
+    }
+
+    /// [`Self::synthesize_weighted`] into `out` (#V_fine, e.g. the caller's array), and
+    /// whether every coordinate written is finite (checked in the same pass).
+    pub(crate) fn synthesize_weighted_into(&self, base: &[Vec3], mode: DetailMode, weights: Option<&[f64]>, out: &mut [Vec3]) -> Result<(DetailTimes, bool)> {
         if base.len() != self.subdivision.n_coarse() {
             return Err(Error::ShapeMismatch { what: "base vertex count", expected: self.subdivision.n_coarse(), got: base.len() });
+        }
+        if out.len() != self.n_detailed() {
+            return Err(Error::ShapeMismatch { what: "detailed output vertex count", expected: self.n_detailed(), got: out.len() });
         }
         if let Some(w) = weights {
             if w.len() != self.n_examples {
@@ -436,9 +482,10 @@ impl DetailLayer {
         let mut times = DetailTimes::default();
         let t0 = Instant::now();
         let Some((w, gains)) = weights else {
-            let fine = self.subdivision.apply(base);
+            self.subdivision.apply_into(base, out);
             times.subdivide = t0.elapsed().as_secs_f64();
-            return Ok((fine, times));
+            let finite = out.par_iter().all(|q| q.iter().all(|x| x.is_finite()));
+            return Ok((times, finite));
         };
         // The subdivided base goes to a buffer kept between frames (a fresh one would cost a
         // page fault per 4 KiB); the detailed mesh is then written once, by one pass that
@@ -451,18 +498,65 @@ impl DetailLayer {
         times.subdivide = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
         let fine = &fine[..];
-        let detailed: Vec<Vec3> = (0..fine.len())
-            .into_par_iter()
-            .with_min_len(4096)
-            .map(|i| {
-                let n = self.normals.normal_at(i, fine);
-                let d = self.displacement(i, &w, gains);
-                let p = fine[i];
-                [p[0] + d * n[0], p[1] + d * n[1], p[2] + d * n[2]]
-            })
-            .collect();
+        let finite = out.par_chunks_mut(CHUNK).enumerate().map(|(c, out)| self.displace_chunk(c * CHUNK, fine, w, gains, out)).reduce(|| true, |a, b| a && b);
         times.normals_and_displace = t1.elapsed().as_secs_f64();
-        Ok((detailed, times))
+        Ok((times, finite))
+    }
+
+    /// The detailed vertices `first..first + out.len()` (`first` a multiple of [`BLOCK`]):
+    /// each one's fan normal in `fine` and displacement along it; whether all are finite.
+    /// On x86-64 CPUs with AVX2 the same code is compiled for 256-bit registers (nothing is
+    /// fused, so both give the same bits).
+    fn displace_chunk(&self, first: usize, fine: &[Vec3], w: &[f64], gains: Option<&[f32]>, out: &mut [Vec3]) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the running CPU supports AVX2, checked just above.
+            return unsafe { self.displace_chunk_avx2(first, fine, w, gains, out) };
+        }
+        self.displace_chunk_portable(first, fine, w, gains, out)
+    }
+
+    /// # Safety
+    /// The running CPU must support AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn displace_chunk_avx2(&self, first: usize, fine: &[Vec3], w: &[f64], gains: Option<&[f32]>, out: &mut [Vec3]) -> bool {
+        assert_eq!(fine.len(), self.normals.n_vertices(), "detailed vertex count");
+        // SAFETY: AVX2 is there (the caller's contract) and `fine` has the operator's size.
+        self.displace_chunk_with(first, fine, w, gains, out, |i| unsafe { self.normals.normal_at_avx2(i, fine) })
+    }
+
+    fn displace_chunk_portable(&self, first: usize, fine: &[Vec3], w: &[f64], gains: Option<&[f32]>, out: &mut [Vec3]) -> bool {
+        self.displace_chunk_with(first, fine, w, gains, out, |i| self.normals.normal_at(i, fine))
+    }
+
+    #[inline(always)]
+    fn displace_chunk_with(&self, first: usize, fine: &[Vec3], w: &[f64], gains: Option<&[f32]>, out: &mut [Vec3], normal: impl Fn(usize) -> Vec3) -> bool {
+        debug_assert_eq!(first % BLOCK, 0);
+        let n = self.n_examples;
+        // Stays 0 unless a coordinate is infinite or NaN (then NaN): no branch per vertex.
+        let mut not_finite = 0.0f64;
+        for (b, out) in out.chunks_mut(BLOCK).enumerate() {
+            let i0 = first + b * BLOCK;
+            // The block's 8 sums, lane by lane in example order (as `displacement`).
+            let mut s = [0.0f64; BLOCK];
+            for (q, &wf) in self.quantised[i0 * n..(i0 + BLOCK) * n].chunks_exact(BLOCK).zip(w) {
+                let q: &[i16; BLOCK] = q.try_into().expect("BLOCK values");
+                for k in 0..BLOCK {
+                    s[k] += q[k] as f64 * wf;
+                }
+            }
+            for (k, o) in out.iter_mut().enumerate() {
+                let i = i0 + k;
+                let g = gains.map_or(1.0, |g| g[i] as f64);
+                let d = self.mean[i] as f64 + g * self.step[i] as f64 * s[k];
+                let nrm = normal(i);
+                let p = fine[i];
+                *o = [p[0] + d * nrm[0], p[1] + d * nrm[1], p[2] + d * nrm[2]];
+                not_finite += (o[0] - o[0]) + (o[1] - o[1]) + (o[2] - o[2]);
+            }
+        }
+        not_finite == 0.0
     }
 
     /// Appends the layer to a model file payload.
@@ -488,7 +582,7 @@ impl DetailLayer {
         w.f32s(b"DSTP", &self.step);
         w.f32s(b"DGAI", &self.gain);
         w.f32s(b"DGAB", &self.cascaded_gain);
-        w.i16s(b"DQNT", &self.quantised);
+        w.i16s(b"DQNT", &self.quantised_row_major());
         w.f64s(b"DSHR", &[self.shrink.0, self.shrink.1]);
         self.controls.write(w);
         w.u64(b"DBON", self.bones.is_some() as u64);
@@ -570,6 +664,7 @@ impl DetailLayer {
             _ => return Err(bad("a cascaded regressor that does not fit the bones")),
         }
         let normals = VertexNormalsOperator::new(subdivision.fine_faces(), nf).map_err(|e| Error::Format(format!("model file: detail normals: {e}")))?;
+        let quantised = blocked(&quantised, n);
         Ok(Self { subdivision, normals, n_examples: n, mean, step, gain, cascaded_gain, quantised, controls, bones, shrink, smoothing, stats, scratch: Default::default() })
     }
 }
@@ -608,7 +703,7 @@ impl DetailLayer {
         for i in 0..nf {
             let scale = gains.map_or(1.0, |g| g[i] as f64) * self.step[i] as f64;
             for f in 0..n {
-                targets[f * nf + i] = scale * self.quantised[i * n + f] as f64;
+                targets[f * nf + i] = scale * self.quantised_at(i, f) as f64;
             }
         }
         (mean, targets)

@@ -29,36 +29,24 @@ pub struct EdgeStretch {
     blend: RbfRegressor,
     /// Rest edge vectors `d_e`, #E.
     rest: Vec<Vector3<f64>>,
-    /// #F rounded up to a multiple of [`LANES`] (the padding is zero).
-    padded: usize,
-    /// `s_e^l − d_e` quantised per edge: edge `e`'s component `k` of example `l` is
-    /// `scale[e] · quantised[(3e + k)·padded + l]`. Edge- then component-major, so a frame
-    /// streams it once, and each component is a short dot product over the examples. 16 bits
-    /// hold the stretch, a small correction to `d_e`, to 1/65,534 of the edge's largest one,
-    /// at half the bytes a frame streams (and a quarter of the model file) of `f32`/`f64`.
+    /// #F.
+    n_examples: usize,
+    /// `s_e^l − d_e` quantised per edge, in blocks of [`LANES`] edges (lane = edge): edge
+    /// `e`'s component `k` of example `l` is `scale[e] · quantised[(e / LANES)·3·F·LANES +
+    /// (k·F + l)·LANES + e % LANES]` ([`Self::quantised_at`]); #E rounded up to [`LANES`] (the
+    /// padding is zero). A frame streams it once, and each block is one vector
+    /// multiply-add per example and component. 16 bits hold the stretch, a small
+    /// correction to `d_e`, to 1/65,534 of the edge's largest one, at half the bytes a frame
+    /// streams (and a quarter of the model file) of `f32`/`f64`.
     quantised: Vec<i16>,
     /// Per edge its quantisation step, `max_{l,k} |s_e^l − d_e|_k / 32,767`, #E.
     scale: Vec<f32>,
 }
 
-/// The lane count of the per-edge dot products (the example axis is padded to it).
+/// Edges per block, the lanes of the blend (and the grouping of each edge's sum over the
+/// examples: example `l` goes to partial sum `l % LANES`, as the first model's per-edge
+/// 8-lane dot product summed them, so results are unchanged bit for bit).
 const LANES: usize = 8;
-
-/// `Σ_i q_i b_i` over equally long slices whose length is a multiple of [`LANES`], in `f32`
-/// lanes: fixed-size chunks, which the compiler keeps in vector registers (eight independent
-/// sums also hide the add latency: a sequential `f64` sum took twice as long).
-#[inline(always)]
-fn dot(q: &[i16], b: &[f32]) -> f64 {
-    let mut acc = [0.0f32; LANES];
-    for (c, b) in q.chunks_exact(LANES).zip(b.chunks_exact(LANES)) {
-        let c: &[i16; LANES] = c.try_into().expect("LANES values");
-        let b: &[f32; LANES] = b.try_into().expect("LANES values");
-        for i in 0..LANES {
-            acc[i] += c[i] as f32 * b[i];
-        }
-    }
-    (((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]))) as f64
-}
 
 /// The largest quantised magnitude.
 const Q_MAX: f64 = i16::MAX as f64;
@@ -96,11 +84,10 @@ impl EdgeStretch {
 
     /// The model from its edge-major deltas (`delta[e·n + l]`, #E × #F).
     fn quantise(blend: RbfRegressor, rest: Vec<Vector3<f64>>, delta: &[[f64; 3]], n: usize) -> Self {
-        let padded = n.div_ceil(LANES) * LANES;
         let ne = rest.len();
-        let mut quantised = vec![0i16; ne * 3 * padded];
+        let mut stored = vec![0i16; ne * 3 * n];
         let mut scale = vec![0f32; ne];
-        quantised.par_chunks_mut(3 * padded).zip(scale.par_iter_mut()).enumerate().for_each(|(e, (q, step))| {
+        stored.par_chunks_mut(3 * n).zip(scale.par_iter_mut()).enumerate().for_each(|(e, (q, step))| {
             let d = &delta[e * n..(e + 1) * n];
             let largest = d.iter().flatten().fold(0.0f64, |m, x| m.max(x.abs()));
             // The step is stored in f32: round it first so that quantising uses the same step.
@@ -109,12 +96,34 @@ impl EdgeStretch {
             if h > 0.0 {
                 for (l, v) in d.iter().enumerate() {
                     for k in 0..3 {
-                        q[k * padded + l] = (v[k] / h).round().clamp(-Q_MAX, Q_MAX) as i16;
+                        q[k * n + l] = (v[k] / h).round().clamp(-Q_MAX, Q_MAX) as i16;
                     }
                 }
             }
         });
-        Self { blend, rest, padded, quantised, scale }
+        Self::from_stored(blend, rest, scale, &stored, n)
+    }
+
+    /// The model from the file's quantised deltas (`stored[(3e + k)·n + l]`).
+    fn from_stored(blend: RbfRegressor, rest: Vec<Vector3<f64>>, scale: Vec<f32>, stored: &[i16], n: usize) -> Self {
+        let ne = rest.len();
+        let mut quantised = vec![0i16; ne.div_ceil(LANES) * LANES * 3 * n];
+        quantised.par_chunks_mut(3 * n * LANES).enumerate().for_each(|(block, q)| {
+            for lane in 0..LANES.min(ne - block * LANES) {
+                let e = block * LANES + lane;
+                for k in 0..3 {
+                    for l in 0..n {
+                        q[(k * n + l) * LANES + lane] = stored[(3 * e + k) * n + l];
+                    }
+                }
+            }
+        });
+        Self { blend, rest, n_examples: n, quantised, scale }
+    }
+
+    /// Edge `e`'s quantised component `k` of example `l`.
+    fn quantised_at(&self, e: usize, k: usize, l: usize) -> i16 {
+        self.quantised[(e / LANES) * 3 * self.n_examples * LANES + (k * self.n_examples + l) * LANES + e % LANES]
     }
 
     /// #E.
@@ -135,12 +144,10 @@ impl EdgeStretch {
         out
     }
 
-    /// `β(c)` for the full control vector `x` (3K), in `f32`, zero-padded to the lane count.
+    /// `β(c)` for the full control vector `x` (3K), in `f32` (#F).
     #[track_caller]
     pub(crate) fn coefficients(&self, x: &[f64]) -> Vec<f32> {
-        let mut beta: Vec<f32> = self.blend.predict(x).iter().map(|&b| b as f32).collect();
-        beta.resize(self.padded, 0.0);
-        beta
+        self.blend.predict(x).iter().map(|&b| b as f32).collect()
     }
 
     /// `s_e = d_e + Σ_l β_l (s_e^l − d_e)` of the edges `first..first + out.len()`, for the
@@ -166,21 +173,62 @@ impl EdgeStretch {
 
     #[inline(always)]
     fn edges_into_portable(&self, first: usize, beta: &[f32], out: &mut [Vector3<f64>]) {
-        let p = self.padded;
-        let rows = &self.quantised[3 * first * p..3 * (first + out.len()) * p];
-        for (((o, q), d), h) in out.iter_mut().zip(rows.chunks_exact(3 * p)).zip(&self.rest[first..]).zip(&self.scale[first..]) {
-            let s = [dot(&q[..p], beta), dot(&q[p..2 * p], beta), dot(&q[2 * p..], beta)];
-            *o = d + Vector3::from(s) * *h as f64;
+        let n = self.n_examples;
+        assert_eq!(beta.len(), n, "edge stretch: one coefficient per example");
+        let end = first + out.len();
+        assert!(end <= self.rest.len(), "edge stretch: edges out of range");
+        let mut e = first;
+        while e < end {
+            let block = e / LANES;
+            let q = &self.quantised[block * 3 * n * LANES..(block + 1) * 3 * n * LANES];
+            let mut s = [[0.0f32; LANES]; 3];
+            for (sk, rows) in s.iter_mut().zip(q.as_chunks::<LANES>().0.chunks_exact(n)) {
+                // Partial sums p_i = Σ_{l ≡ i mod LANES} q_l β_l, in example order, then the
+                // fixed tree over i: per lane, the sum of the former per-edge dot product.
+                let mut p = [[0.0f32; LANES]; LANES];
+                let (rc, bc) = (rows.chunks_exact(LANES), beta.chunks_exact(LANES));
+                let (rr, br) = (rc.remainder(), bc.remainder());
+                for (r8, b8) in rc.zip(bc) {
+                    for i in 0..LANES {
+                        for lane in 0..LANES {
+                            p[i][lane] += r8[i][lane] as f32 * b8[i];
+                        }
+                    }
+                }
+                // `i` a constant after unrolling, so the partial sums stay in registers.
+                for i in 0..LANES {
+                    if let (Some(r), Some(&b)) = (rr.get(i), br.get(i)) {
+                        for lane in 0..LANES {
+                            p[i][lane] += r[lane] as f32 * b;
+                        }
+                    }
+                }
+                for lane in 0..LANES {
+                    sk[lane] = ((p[0][lane] + p[1][lane]) + (p[2][lane] + p[3][lane])) + ((p[4][lane] + p[5][lane]) + (p[6][lane] + p[7][lane]));
+                }
+            }
+            let stop = end.min((block + 1) * LANES);
+            for i in e..stop {
+                let lane = i % LANES;
+                let v = Vector3::new(s[0][lane] as f64, s[1][lane] as f64, s[2][lane] as f64);
+                out[i - first] = self.rest[i] + v * self.scale[i] as f64;
+            }
+            e = stop;
         }
+    }
+
+    /// The quantised deltas in the file's order, `(3e + k)·F + l`.
+    fn stored(&self) -> Vec<i16> {
+        let n = self.n_examples;
+        (0..self.rest.len()).flat_map(|e| (0..3).flat_map(move |k| (0..n).map(move |l| self.quantised_at(e, k, l)))).collect()
     }
 
     pub(crate) fn write(&self, w: &mut Writer) {
         self.blend.write(w);
         w.f64s(b"ESRE", &self.rest.iter().flat_map(|v| v.data.0[0]).collect::<Vec<_>>());
         w.f32s(b"ESSC", &self.scale);
-        // Without the lane padding: the file does not depend on `LANES`.
-        let n = self.blend.output_dim();
-        w.i16s(b"ESDQ", &self.quantised.chunks_exact(self.padded).flat_map(|row| &row[..n]).copied().collect::<Vec<_>>());
+        // Edge-major, without the blocks: the file does not depend on `LANES`.
+        w.i16s(b"ESDQ", &self.stored());
     }
 
     /// Reads [`Self::write`]'s fields; also the first model files' unquantised `f64` deltas
@@ -213,18 +261,25 @@ impl EdgeStretch {
         if n_examples == 0 || scale.len() != n_edges || scale.iter().any(|h| !(h.is_finite() && *h >= 0.0)) || stored.len() != 3 * n_edges * n_examples {
             return Err(bad());
         }
-        let padded = n_examples.div_ceil(LANES) * LANES;
-        let mut quantised = vec![0i16; 3 * n_edges * padded];
-        for (row, q) in quantised.chunks_exact_mut(padded).zip(stored.chunks_exact(n_examples)) {
-            row[..n_examples].copy_from_slice(q);
-        }
-        Ok(Self { blend, rest, padded, quantised, scale })
+        Ok(Self::from_stored(blend, rest, scale, &stored, n_examples))
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The first layout's per-edge sum: `Σ_i q_i b_i` over slices padded to [`LANES`], in
+    /// `f32` lanes, then a fixed tree.
+    fn dot(q: &[i16], b: &[f32]) -> f64 {
+        let mut acc = [0.0f32; LANES];
+        for (c, b) in q.chunks_exact(LANES).zip(b.chunks_exact(LANES)) {
+            for i in 0..LANES {
+                acc[i] += c[i] as f32 * b[i];
+            }
+        }
+        (((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]))) as f64
+    }
 
     /// A 4 × 3 grid in the plane, one bone, and `n` examples stretching it by different
     /// factors along x and y: edges change length, rotations stay the identity.
@@ -258,7 +313,6 @@ mod tests {
         for n in [1, 5, 8, 11] {
             let (poisson, examples, rotations, xs) = stretched_grid(n);
             let stretch = EdgeStretch::fit(&examples, &rotations, &xs, &poisson).unwrap();
-            assert_eq!(stretch.padded % LANES, 0);
             let dim = xs.len() / n;
             for (l, ex) in examples.iter().enumerate() {
                 let s = stretch.predict(&xs[l * dim..(l + 1) * dim]);
@@ -288,6 +342,39 @@ mod tests {
     }
 
     #[test]
+    fn the_edge_blocks_give_the_bits_of_the_per_edge_dot_product() {
+        // The first layout kept each edge's examples contiguous, padded to 8, and summed them
+        // in 8 f32 lanes then a fixed tree; the blocks (lane = edge) must give the same bits.
+        for n in [1, 5, 8, 11, 17] {
+            let (poisson, examples, rotations, xs) = stretched_grid(n);
+            let stretch = EdgeStretch::fit(&examples, &rotations, &xs, &poisson).unwrap();
+            let dim = xs.len() / n;
+            let x: Vec<f64> = (0..dim).map(|i| 0.6 * xs[i] + 0.4 * xs[(n - 1) * dim + i] - 0.02).collect();
+            let beta = stretch.coefficients(&x);
+            let padded = n.div_ceil(LANES) * LANES;
+            let mut b = beta.clone();
+            b.resize(padded, 0.0);
+            let ne = stretch.n_edges();
+            for first in [0, 3] {
+                let mut got = vec![Vector3::zeros(); ne - first];
+                stretch.edges_into(first, &beta, &mut got);
+                for (e, g) in (first..ne).zip(&got) {
+                    let mut s = [0.0f64; 3];
+                    for (k, sk) in s.iter_mut().enumerate() {
+                        let mut q = vec![0i16; padded];
+                        for (l, v) in q.iter_mut().enumerate().take(n) {
+                            *v = stretch.quantised_at(e, k, l);
+                        }
+                        *sk = dot(&q, &b);
+                    }
+                    let want = stretch.rest[e] + Vector3::from(s) * stretch.scale[e] as f64;
+                    assert_eq!(*g, want, "n {n} edge {e}");
+                }
+            }
+        }
+    }
+
+    #[test]
     fn write_read_round_trip_is_exact_and_the_first_format_still_reads() {
         let (poisson, examples, rotations, xs) = stretched_grid(6);
         let stretch = EdgeStretch::fit(&examples, &rotations, &xs, &poisson).unwrap();
@@ -308,7 +395,7 @@ mod tests {
         w.f64s(b"ESRE", &stretch.rest.iter().flat_map(|v| v.data.0[0]).collect::<Vec<_>>());
         let legacy: Vec<f64> = (0..6)
             .flat_map(|l| (0..ne).flat_map(move |e| (0..3).map(move |k| (e, k, l))))
-            .map(|(e, k, l)| stretch.scale[e] as f64 * stretch.quantised[(3 * e + k) * stretch.padded + l] as f64)
+            .map(|(e, k, l)| stretch.scale[e] as f64 * stretch.quantised_at(e, k, l) as f64)
             .collect();
         w.f64s(b"ESDL", &legacy);
         let bytes = w.finish();

@@ -120,19 +120,38 @@ impl LoopSubdivision {
         assert_eq!(coarse.len(), self.n_coarse, "coarse vertex count");
         assert_eq!(out.len(), self.n_fine(), "fine vertex count");
         out.par_chunks_mut(4096).enumerate().for_each(|(chunk, out)| {
-            let first = chunk * 4096;
-            for (i, q) in out.iter_mut().enumerate() {
-                let r = self.offsets[first + i] as usize..self.offsets[first + i + 1] as usize;
-                let mut s = [0.0; 3];
-                for (&c, &w) in self.columns[r.clone()].iter().zip(&self.weights[r]) {
-                    let p = &coarse[c as usize];
-                    s[0] += w * p[0];
-                    s[1] += w * p[1];
-                    s[2] += w * p[2];
-                }
-                *q = s;
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the running CPU supports AVX2, checked just above.
+                return unsafe { self.rows_into_avx2(chunk * 4096, coarse, out) };
             }
+            self.rows_into(chunk * 4096, coarse, out)
         });
+    }
+
+    /// # Safety
+    /// The running CPU must support AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn rows_into_avx2(&self, first: usize, coarse: &[Vec3], out: &mut [Vec3]) {
+        self.rows_into(first, coarse, out)
+    }
+
+    /// Rows `first..first + out.len()` of the product (the same code for every target: the
+    /// AVX2 build only widens the registers, nothing is fused, the bits are the same).
+    #[inline(always)]
+    fn rows_into(&self, first: usize, coarse: &[Vec3], out: &mut [Vec3]) {
+        for (i, q) in out.iter_mut().enumerate() {
+            let r = self.offsets[first + i] as usize..self.offsets[first + i + 1] as usize;
+            let mut s = [0.0; 3];
+            for (&c, &w) in self.columns[r.clone()].iter().zip(&self.weights[r]) {
+                let p = &coarse[c as usize];
+                s[0] += w * p[0];
+                s[1] += w * p[1];
+                s[2] += w * p[2];
+            }
+            *q = s;
+        }
     }
 }
 

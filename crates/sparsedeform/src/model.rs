@@ -408,6 +408,30 @@ impl Model {
         Ok((finite_synthesis(v, "vertex")?, t))
     }
 
+    /// [`Self::synthesize_timed`] into the caller's array `out` (#V).
+    pub fn synthesize_into(&self, c: &[Vec3], out: &mut [Vec3]) -> Result<StageTimes> {
+        if out.len() != self.rest.len() {
+            return Err(Error::ShapeMismatch { what: "output vertex count", expected: self.rest.len(), got: out.len() });
+        }
+        let times = match &self.predictor {
+            Predictor::Bones(rig) => {
+                self.check_controls(c)?;
+                let (frame, mut times) = self.rig_frame_timed(c, None)?;
+                let t2 = Instant::now();
+                rig.lbs.apply_into(&self.rest, &frame.pose_from_rest, out);
+                times.skinning = t2.elapsed().as_secs_f64();
+                times
+            }
+            Predictor::Vertex { .. } => {
+                let (v, t, _) = self.synthesize_base(c, false)?;
+                out.copy_from_slice(&v);
+                t
+            }
+        };
+        check_finite(out, "vertex")?;
+        Ok(times)
+    }
+
     /// Errors unless `c` is #K finite control positions.
     fn check_controls(&self, c: &[Vec3]) -> Result<()> {
         if c.len() != self.controls.len() {
@@ -876,24 +900,43 @@ impl Model {
     /// [`Self::synthesize_detailed`] with the time of every stage.
     pub fn synthesize_detailed_timed(&self, c: &[Vec3], mode: DetailMode) -> Result<(Vec<Vec3>, Vec<Vec3>, DetailedStageTimes)> {
         let layer = self.details.as_ref().ok_or_else(|| Error::InvalidInput("this model has no detail layer (train it with details)".into()))?;
+        let (mut base, mut detailed) = (vec![[0.0; 3]; self.rest.len()], vec![[0.0; 3]; layer.n_detailed()]);
+        let times = self.synthesize_detailed_into(c, mode, &mut base, &mut detailed)?;
+        Ok((base, detailed, times))
+    }
+
+    /// [`Self::synthesize_detailed_timed`] into the caller's arrays: `base` (#V) and
+    /// `detailed` (#V_fine), e.g. arrays handed out once per frame without a copy.
+    pub fn synthesize_detailed_into(&self, c: &[Vec3], mode: DetailMode, base: &mut [Vec3], detailed: &mut [Vec3]) -> Result<DetailedStageTimes> {
+        let layer = self.details.as_ref().ok_or_else(|| Error::InvalidInput("this model has no detail layer (train it with details)".into()))?;
         let cascaded = mode == DetailMode::Cascaded;
         if cascaded && !layer.has_cascaded() {
             return Err(Error::InvalidInput(format!("the cascaded detail mode needs a bone method; this model's method is {}", self.method.name())));
         }
-        if let Predictor::Bones(rig) = &self.predictor {
+        if base.len() != self.rest.len() {
+            return Err(Error::ShapeMismatch { what: "base output vertex count", expected: self.rest.len(), got: base.len() });
+        }
+        let (times, detail) = if let Predictor::Bones(rig) = &self.predictor {
             // The rig frame applied: skinning, then the detail by the frame's weights.
             self.check_controls(c)?;
             let (frame, mut times) = self.rig_frame_timed(c, Some(mode))?;
             let t2 = Instant::now();
-            let base = rig.lbs.apply(&self.rest, &frame.pose_from_rest);
+            rig.lbs.apply_into(&self.rest, &frame.pose_from_rest, base);
             times.skinning = t2.elapsed().as_secs_f64();
-            let (detailed, detail) = layer.synthesize_weighted(&base, mode, frame.detail.as_ref().map(|d| d.weights.as_slice()))?;
-            return Ok((finite_synthesis(base, "vertex")?, finite_synthesis(detailed, "detailed vertex")?, DetailedStageTimes { base: times, detail }));
+            (times, layer.synthesize_weighted_into(base, mode, frame.detail.as_ref().map(|d| d.weights.as_slice()), detailed)?)
+        } else {
+            let (b, times, _) = self.synthesize_base(c, false)?;
+            base.copy_from_slice(&b);
+            let x: Vec<f64> = c.iter().flatten().copied().collect();
+            let weights = layer.blend_weights(mode, &x, None)?;
+            (times, layer.synthesize_weighted_into(base, mode, weights.as_deref(), detailed)?)
+        };
+        check_finite(base, "vertex")?;
+        let (detail, finite) = detail;
+        if !finite {
+            check_finite(detailed, "detailed vertex")?;
         }
-        let (base, times, _) = self.synthesize_base(c, false)?;
-        let x: Vec<f64> = c.iter().flatten().copied().collect();
-        let (detailed, detail) = layer.synthesize(&base, mode, &x, None)?;
-        Ok((finite_synthesis(base, "vertex")?, finite_synthesis(detailed, "detailed vertex")?, DetailedStageTimes { base: times, detail }))
+        Ok(DetailedStageTimes { base: times, detail })
     }
 
     /// The detailed mesh as an engine rig for `mode` ([`BlendShapeRig`]): weights cut to
@@ -1161,8 +1204,14 @@ fn squared_distance(a: &[f64], b: &[f64]) -> f64 {
 /// `v` unchanged when every coordinate is finite, else a numerical error naming the first
 /// vertex: no NaN leaves the library, whatever a (checksum-valid, crafted) model holds.
 fn finite_synthesis(v: Vec<Vec3>, what: &str) -> Result<Vec<Vec3>> {
+    check_finite(&v, what)?;
+    Ok(v)
+}
+
+/// Errors naming the first non-finite point of a synthesis.
+fn check_finite(v: &[Vec3], what: &str) -> Result<()> {
     match v.iter().position(|q| q.iter().any(|x| !x.is_finite())) {
-        None => Ok(v),
+        None => Ok(()),
         Some(i) => Err(Error::Numerical(format!(
             "synthesis gave a non-finite {what} {i}: the model's values overflow for this pose (a damaged or hand-made model file?)"
         ))),

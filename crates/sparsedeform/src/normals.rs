@@ -153,6 +153,47 @@ impl VertexNormalsOperator {
         if len > 0.0 { [s[0] / len, s[1] / len, s[2] / len] } else { [0.0; 3] }
     }
 
+    /// [`Self::normal_at`] with each difference and cross product in one 256-bit register
+    /// (`x, y, z, 0`): the same operations in the same order, so the same bits, in about half
+    /// the instructions.
+    ///
+    /// # Safety
+    /// The running CPU must support AVX2, and `vertices.len()` must be [`Self::n_vertices`]
+    /// (every fan entry is below it, by construction).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    pub(crate) unsafe fn normal_at_avx2(&self, i: usize, vertices: &[Vec3]) -> Vec3 {
+        use std::arch::x86_64::*;
+        debug_assert_eq!(vertices.len(), self.n_vertices());
+        // xyz lanes, no read past a vertex (the last one ends the buffer).
+        let mask = _mm256_setr_epi64x(-1, -1, -1, 0);
+        let base = vertices.as_ptr() as *const f64;
+        // SAFETY (all loads): `i` and every fan entry are below `vertices.len()`.
+        let load = |j: usize| unsafe { _mm256_maskload_pd(base.add(3 * j), mask) };
+        let p = load(i);
+        let mut s = _mm256_setzero_pd();
+        let (mut prev_yzx, mut prev_zxy) = (s, s);
+        let (a, b) = (self.offsets[i] as usize, self.offsets[i + 1] as usize);
+        // SAFETY: `offsets` are within `fans`, by construction.
+        for &e in unsafe { self.fans.get_unchecked(a..b) } {
+            let d = _mm256_sub_pd(load((e & !FAN_START) as usize), p);
+            let d_yzx = _mm256_permute4x64_pd::<0b11_00_10_01>(d);
+            let d_zxy = _mm256_permute4x64_pd::<0b11_01_00_10>(d);
+            if e & FAN_START == 0 {
+                // prev × d = prev.yzx · d.zxy − prev.zxy · d.yzx, lane by lane.
+                s = _mm256_add_pd(s, _mm256_sub_pd(_mm256_mul_pd(prev_yzx, d_zxy), _mm256_mul_pd(prev_zxy, d_yzx)));
+            }
+            prev_yzx = d_yzx;
+            prev_zxy = d_zxy;
+        }
+        let mut v = [0.0f64; 4];
+        // SAFETY: four f64 into a four-element array.
+        unsafe { _mm256_storeu_pd(v.as_mut_ptr(), s) };
+        let len = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+        if len > 0.0 { [v[0] / len, v[1] / len, v[2] / len] } else { [0.0; 3] }
+    }
+
     /// Normals of `vertices` (#V) into `out` (#V), in parallel.
     /// A vertex whose faces cancel out gets a zero normal.
     #[track_caller]
@@ -373,6 +414,14 @@ mod tests {
             for (i, (a, b)) in got.iter().zip(&want).enumerate() {
                 for k in 0..3 {
                     assert!((a[k] - b[k]).abs() < 1e-9, "vertex {i}: {a:?} vs {b:?}");
+                }
+            }
+            // The vector gather gives the scalar gather's bits (an isolated vertex included).
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx2") {
+                for (i, a) in got.iter().enumerate() {
+                    // SAFETY: AVX2 checked above; `v` has the operator's vertex count.
+                    assert_eq!(unsafe { op.normal_at_avx2(i, &v) }, *a, "vertex {i}");
                 }
             }
         }

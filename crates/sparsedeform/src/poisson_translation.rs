@@ -506,36 +506,24 @@ impl PoissonTranslation {
         // Three gathers (edges, vertices, bones) instead of scattering every edge's
         // `w_a − w_b` row into per-thread #B × 3 partial sums.
         residual.resize(self.edges.len(), [0.0; 3]);
+        let avx2 = has_avx2();
         residual.par_chunks_mut(EDGE_CHUNK).enumerate().for_each(|(chunk, out)| {
-            let mut targets = [Vector3::zeros(); TARGET_BLOCK];
-            for (block, out) in out.chunks_mut(TARGET_BLOCK).enumerate() {
-                let first = chunk * EDGE_CHUNK + block * TARGET_BLOCK;
-                let targets = &mut targets[..out.len()];
-                target(first, targets);
-                for ((r, ends), d) in out.iter_mut().zip(&self.edge_ends[first..]).zip(targets.iter()) {
-                    let [a, b] = *ends;
-                    let t = rotate_by_sum(&frame[a as usize].q, &frame[b as usize].q, d);
-                    *r = [t.x, t.y, t.z];
-                }
+            #[cfg(target_arch = "x86_64")]
+            if avx2 {
+                // SAFETY: the running CPU supports AVX2 (`has_avx2`).
+                return unsafe { self.residual_chunk_avx2(chunk * EDGE_CHUNK, frame, &target, out) };
             }
+            self.residual_chunk(chunk * EDGE_CHUNK, frame, &target, out)
         });
         let residual = &residual[..];
         g.resize(self.rest.len(), [0.0; 3]);
         g.par_chunks_mut(EDGE_CHUNK).enumerate().for_each(|(chunk, out)| {
-            let first = chunk * EDGE_CHUNK;
-            for (i, gv) in out.iter_mut().enumerate() {
-                let v = first + i;
-                let mut s = [0.0; 3];
-                for &e in &self.incidence[self.incidence_offsets[v]..self.incidence_offsets[v + 1]] {
-                    let r = &residual[(e & !INCOMING) as usize];
-                    if e & INCOMING == 0 {
-                        s = [s[0] + r[0], s[1] + r[1], s[2] + r[2]];
-                    } else {
-                        s = [s[0] - r[0], s[1] - r[1], s[2] - r[2]];
-                    }
-                }
-                *gv = s;
+            #[cfg(target_arch = "x86_64")]
+            if avx2 {
+                // SAFETY: the running CPU supports AVX2 (`has_avx2`).
+                return unsafe { self.vertex_sums_avx2(chunk * EDGE_CHUNK, residual, out) };
             }
+            self.vertex_sums(chunk * EDGE_CHUNK, residual, out)
         });
         for (&k, c) in self.controls.iter().zip(controls_pos) {
             for d in 0..3 {
@@ -574,12 +562,85 @@ impl PoissonTranslation {
         Ok((0..nb).map(|j| Vector3::new(rhs[(j, 0)], rhs[(j, 1)], rhs[(j, 2)])).collect())
     }
 
+    /// # Safety
+    /// The running CPU must support AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn residual_chunk_avx2(&self, first: usize, frame: &[VertexFrame], target: &impl Fn(usize, &mut [Vector3<f64>]), out: &mut [[f64; 3]]) {
+        self.residual_chunk(first, frame, target, out)
+    }
+
+    /// The edge residuals `R̃_e s_e` of the edges `first..first + out.len()`, a block of
+    /// targets at a time. Here and in the other per-frame passes the AVX2 build is the same
+    /// code in wider registers (nothing fused: the same bits).
+    #[inline(always)]
+    fn residual_chunk(&self, first: usize, frame: &[VertexFrame], target: &impl Fn(usize, &mut [Vector3<f64>]), out: &mut [[f64; 3]]) {
+        let mut targets = [Vector3::zeros(); TARGET_BLOCK];
+        for (block, out) in out.chunks_mut(TARGET_BLOCK).enumerate() {
+            let first = first + block * TARGET_BLOCK;
+            let targets = &mut targets[..out.len()];
+            target(first, targets);
+            for ((r, ends), d) in out.iter_mut().zip(&self.edge_ends[first..]).zip(targets.iter()) {
+                let [a, b] = *ends;
+                let t = rotate_by_sum(&frame[a as usize].q, &frame[b as usize].q, d);
+                *r = [t.x, t.y, t.z];
+            }
+        }
+    }
+
+    /// # Safety
+    /// The running CPU must support AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn vertex_sums_avx2(&self, first: usize, residual: &[[f64; 3]], out: &mut [[f64; 3]]) {
+        self.vertex_sums(first, residual, out)
+    }
+
+    /// `g_v` of the vertices `first..first + out.len()`: their signed edge residuals summed.
+    #[inline(always)]
+    fn vertex_sums(&self, first: usize, residual: &[[f64; 3]], out: &mut [[f64; 3]]) {
+        for (i, gv) in out.iter_mut().enumerate() {
+            let v = first + i;
+            let mut s = [0.0; 3];
+            for &e in &self.incidence[self.incidence_offsets[v]..self.incidence_offsets[v + 1]] {
+                let r = &residual[(e & !INCOMING) as usize];
+                if e & INCOMING == 0 {
+                    s = [s[0] + r[0], s[1] + r[1], s[2] + r[2]];
+                } else {
+                    s = [s[0] - r[0], s[1] - r[1], s[2] - r[2]];
+                }
+            }
+            *gv = s;
+        }
+    }
+
     /// Per vertex its blended quaternion.
     fn vertex_frame(&self, rotations: &[Matrix3<f64>], frame: &mut Vec<VertexFrame>) {
         let quats = unit_quaternions(rotations);
         frame.resize(self.rest.len(), VertexFrame::default());
+        let avx2 = has_avx2();
         frame.par_chunks_mut(EDGE_CHUNK).enumerate().for_each(|(chunk, out)| {
-            let first = chunk * EDGE_CHUNK;
+            #[cfg(target_arch = "x86_64")]
+            if avx2 {
+                // SAFETY: the running CPU supports AVX2 (`has_avx2`).
+                return unsafe { self.frame_chunk_avx2(chunk * EDGE_CHUNK, &quats, out) };
+            }
+            self.frame_chunk(chunk * EDGE_CHUNK, &quats, out)
+        });
+    }
+
+    /// # Safety
+    /// The running CPU must support AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn frame_chunk_avx2(&self, first: usize, quats: &[[f64; 4]], out: &mut [VertexFrame]) {
+        self.frame_chunk(first, quats, out)
+    }
+
+    /// The blended quaternions of the vertices `first..first + out.len()`.
+    #[inline(always)]
+    fn frame_chunk(&self, first: usize, quats: &[[f64; 4]], out: &mut [VertexFrame]) {
+        {
             for (i, f) in out.iter_mut().enumerate() {
                 let v = first + i;
                 let (bs, ws) = self.weights.row(v);
@@ -600,7 +661,7 @@ impl PoissonTranslation {
                 }
                 *f = VertexFrame { q };
             }
-        });
+        }
     }
 
     /// The rest edges `(a, b)`, #E, in the order `solve`'s `rest_edges` uses.
@@ -714,6 +775,14 @@ fn rotation_coupling(
         out.offsets.push(out.bone.len());
     }
     out
+}
+
+/// Whether the per-frame passes may take their AVX2 builds.
+fn has_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return std::arch::is_x86_feature_detected!("avx2");
+    #[cfg(not(target_arch = "x86_64"))]
+    false
 }
 
 /// `[w, i, j, k]` of each rotation's unit quaternion.

@@ -358,7 +358,16 @@ impl LbsOperator {
     /// The skinned positions of `rest` (#V) under `transforms` (#B `posed_from_rest`).
     #[track_caller]
     pub fn apply(&self, rest: &[Vec3], transforms: &[RigidTransform]) -> Vec<Vec3> {
+        let mut out = vec![[0.0; 3]; rest.len()];
+        self.apply_into(rest, transforms, &mut out);
+        out
+    }
+
+    /// [`Self::apply`] into `out` (#V, e.g. the caller's array).
+    #[track_caller]
+    pub fn apply_into(&self, rest: &[Vec3], transforms: &[RigidTransform], out: &mut [Vec3]) {
         assert_eq!(rest.len(), self.n_vertices(), "lbs: vertex count of rest and weights");
+        assert_eq!(out.len(), self.n_vertices(), "lbs: output length");
         assert_eq!(transforms.len(), self.n_bones, "lbs: one transform per bone");
         // Row-major [s R | t] of every bone.
         let m: Vec<[f64; 12]> = transforms
@@ -369,9 +378,29 @@ impl LbsOperator {
                 [r[(0, 0)], r[(0, 1)], r[(0, 2)], v.x, r[(1, 0)], r[(1, 1)], r[(1, 2)], v.y, r[(2, 0)], r[(2, 1)], r[(2, 2)], v.z]
             })
             .collect();
-        let mut out = vec![[0.0; 3]; rest.len()];
         out.par_chunks_mut(4096).enumerate().for_each(|(chunk, out)| {
-            let first = chunk * 4096;
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the running CPU supports AVX2, checked just above.
+                return unsafe { self.rows_into_avx2(chunk * 4096, rest, &m, out) };
+            }
+            self.rows_into(chunk * 4096, rest, &m, out)
+        });
+    }
+
+    /// # Safety
+    /// The running CPU must support AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn rows_into_avx2(&self, first: usize, rest: &[Vec3], m: &[[f64; 12]], out: &mut [Vec3]) {
+        self.rows_into(first, rest, m, out)
+    }
+
+    /// Vertices `first..first + out.len()` (the same code for every target: the AVX2 build
+    /// only widens the registers, nothing is fused, the bits are the same).
+    #[inline(always)]
+    fn rows_into(&self, first: usize, rest: &[Vec3], m: &[[f64; 12]], out: &mut [Vec3]) {
+        {
             for (i, o) in out.iter_mut().enumerate() {
                 let v = first + i;
                 let r = self.offsets[v] as usize..self.offsets[v + 1] as usize;
@@ -389,8 +418,7 @@ impl LbsOperator {
                     a[8] * q[0] + a[9] * q[1] + a[10] * q[2] + a[11],
                 ];
             }
-        });
-        out
+        }
     }
 }
 
