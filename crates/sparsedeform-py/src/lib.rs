@@ -7,7 +7,7 @@
 //! field names. Tuples of arrays are the Python return values, hence the allowance below.
 #![allow(clippy::type_complexity)]
 
-use numpy::{IntoPyArray, PyArray1, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3};
+use numpy::{IntoPyArray, PyArray1, PyArrayMethods, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3};
 use pyo3::types::{PyBytes, PyDict};
 use pyo3::prelude::*;
 use sparsedeform::farthest_point::farthest_points;

@@ -134,12 +134,29 @@ impl LoopSubdivision {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     unsafe fn rows_into_avx2(&self, first: usize, coarse: &[Vec3], out: &mut [Vec3]) {
-        self.rows_into(first, coarse, out)
+        use std::arch::x86_64::*;
+        // Each point's xyz in one register (no read past a point: the last ends the buffer);
+        // per lane the same products and sums in the same order as `rows_into`: the same bits.
+        let mask = _mm256_setr_epi64x(-1, -1, -1, 0);
+        let base = coarse.as_ptr() as *const f64;
+        let n = coarse.len();
+        for (i, q) in out.iter_mut().enumerate() {
+            let r = self.offsets[first + i] as usize..self.offsets[first + i + 1] as usize;
+            let mut s = _mm256_setzero_pd();
+            for (&c, &w) in self.columns[r.clone()].iter().zip(&self.weights[r]) {
+                assert!((c as usize) < n, "stencil column out of range");
+                // SAFETY: `c` is a coarse vertex (checked), three f64 from its start.
+                let p = unsafe { _mm256_maskload_pd(base.add(3 * c as usize), mask) };
+                s = _mm256_add_pd(s, _mm256_mul_pd(_mm256_set1_pd(w), p));
+            }
+            let mut v = [0.0f64; 4];
+            // SAFETY: four f64 into a four-element array.
+            unsafe { _mm256_storeu_pd(v.as_mut_ptr(), s) };
+            *q = [v[0], v[1], v[2]];
+        }
     }
 
-    /// Rows `first..first + out.len()` of the product (the same code for every target: the
-    /// AVX2 build only widens the registers, nothing is fused, the bits are the same).
-    #[inline(always)]
+    /// Rows `first..first + out.len()` of the product.
     fn rows_into(&self, first: usize, coarse: &[Vec3], out: &mut [Vec3]) {
         for (i, q) in out.iter_mut().enumerate() {
             let r = self.offsets[first + i] as usize..self.offsets[first + i + 1] as usize;
@@ -229,6 +246,18 @@ mod tests {
     use super::*;
     use crate::mesh::tests::octahedron;
     use crate::mesh::edges;
+
+    #[test]
+    fn the_vector_rows_give_the_bits_of_the_plain_rows() {
+        // Two levels of an octahedron moved far from the origin, the last vertex included.
+        let m = octahedron();
+        let sub = LoopSubdivision::new(m.faces(), m.vertices().len(), 2).unwrap();
+        let coarse: Vec<Vec3> = m.vertices().iter().enumerate().map(|(i, q)| [q[0] * 3.0 + 1e4, q[1] - 2e3 + i as f64 * 0.1, q[2] * 0.7 + 5e2]).collect();
+        let got = sub.apply(&coarse);
+        let mut plain = vec![[0.0; 3]; sub.n_fine()];
+        sub.rows_into(0, &coarse, &mut plain);
+        assert_eq!(got, plain);
+    }
 
     #[test]
     fn counts_follow_euler() {
