@@ -94,7 +94,8 @@ unsafe fn points_array(py: Python<'_>, n: usize) -> Bound<'_, PyArray2<f64>> {
 /// The rows of a C-contiguous (n, 3) float64 array (made by `points_array`).
 fn rows_mut<'a>(a: &'a mut numpy::PyReadwriteArray2<'_, f64>) -> &'a mut [Vec3] {
     let flat = a.as_slice_mut().expect("a fresh array is contiguous");
-    flat.as_chunks_mut::<3>().0
+    // SAFETY: `[f64; 3]` has the size of three f64 and their alignment; the length is the rows'.
+    unsafe { std::slice::from_raw_parts_mut(flat.as_mut_ptr() as *mut Vec3, flat.len() / 3) }
 }
 
 fn triangles_out<'py>(py: Python<'py>, f: &[[usize; 3]]) -> Bound<'py, PyArray2<i64>> {

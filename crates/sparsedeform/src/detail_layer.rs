@@ -44,7 +44,7 @@ const CHUNK: usize = 4096;
 
 /// Row-major (#V × F) quantised displacements in the blocked layout of `DetailLayer::quantised`.
 fn blocked(row_major: &[i16], n: usize) -> Vec<i16> {
-    let nv = if n == 0 { 0 } else { row_major.len() / n };
+    let nv = row_major.len().checked_div(n).unwrap_or(0);
     let mut out = vec![0i16; nv.div_ceil(BLOCK) * BLOCK * n];
     for (i, row) in row_major.chunks_exact(n.max(1)).enumerate().take(nv) {
         let base = (i / BLOCK) * BLOCK * n + i % BLOCK;
@@ -534,7 +534,7 @@ impl DetailLayer {
     fn displace_chunk_with(&self, first: usize, fine: &[Vec3], w: &[f64], gains: Option<&[f32]>, out: &mut [Vec3], normal: impl Fn(usize) -> Vec3) -> bool {
         debug_assert_eq!(first % BLOCK, 0);
         let n = self.n_examples;
-        // Stays 0 unless a coordinate is infinite or NaN (then NaN): no branch per vertex.
+        // Stays 0 unless a coordinate is infinite or NaN (`x · 0` is then NaN): no branch per vertex.
         let mut not_finite = 0.0f64;
         for (b, out) in out.chunks_mut(BLOCK).enumerate() {
             let i0 = first + b * BLOCK;
@@ -553,7 +553,7 @@ impl DetailLayer {
                 let nrm = normal(i);
                 let p = fine[i];
                 *o = [p[0] + d * nrm[0], p[1] + d * nrm[1], p[2] + d * nrm[2]];
-                not_finite += (o[0] - o[0]) + (o[1] - o[1]) + (o[2] - o[2]);
+                not_finite += (o[0] * 0.0) + (o[1] * 0.0) + (o[2] * 0.0);
             }
         }
         not_finite == 0.0

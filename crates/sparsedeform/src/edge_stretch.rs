@@ -182,25 +182,25 @@ impl EdgeStretch {
             let block = e / LANES;
             let q = &self.quantised[block * 3 * n * LANES..(block + 1) * 3 * n * LANES];
             let mut s = [[0.0f32; LANES]; 3];
-            for (sk, rows) in s.iter_mut().zip(q.as_chunks::<LANES>().0.chunks_exact(n)) {
+            for (sk, rows) in s.iter_mut().zip(q.chunks_exact(n * LANES)) {
                 // Partial sums p_i = Σ_{l ≡ i mod LANES} q_l β_l, in example order, then the
                 // fixed tree over i: per lane, the sum of the former per-edge dot product.
                 let mut p = [[0.0f32; LANES]; LANES];
-                let (rc, bc) = (rows.chunks_exact(LANES), beta.chunks_exact(LANES));
+                let (rc, bc) = (rows.chunks_exact(LANES * LANES), beta.chunks_exact(LANES));
                 let (rr, br) = (rc.remainder(), bc.remainder());
                 for (r8, b8) in rc.zip(bc) {
-                    for i in 0..LANES {
+                    for ((pi, r), &b) in p.iter_mut().zip(r8.chunks_exact(LANES)).zip(b8) {
+                        let r: &[i16; LANES] = r.try_into().expect("LANES values");
                         for lane in 0..LANES {
-                            p[i][lane] += r8[i][lane] as f32 * b8[i];
+                            pi[lane] += r[lane] as f32 * b;
                         }
                     }
                 }
-                // `i` a constant after unrolling, so the partial sums stay in registers.
-                for i in 0..LANES {
-                    if let (Some(r), Some(&b)) = (rr.get(i), br.get(i)) {
-                        for lane in 0..LANES {
-                            p[i][lane] += r[lane] as f32 * b;
-                        }
+                // The last examples: the same, fewer than LANES of them.
+                for ((pi, r), &b) in p.iter_mut().zip(rr.chunks_exact(LANES)).zip(br) {
+                    let r: &[i16; LANES] = r.try_into().expect("LANES values");
+                    for lane in 0..LANES {
+                        pi[lane] += r[lane] as f32 * b;
                     }
                 }
                 for lane in 0..LANES {
