@@ -217,7 +217,8 @@ class Registration:
                  largest bounding-box side), ``marker_rms`` (same unit), ``matched`` (fraction
                  of vertices with an accepted closest point), ``iterations``,
                  ``rejected_markers`` (template vertices of markers dropped as wrong),
-                 ``seconds``, ``scan_defects``
+                 ``graph_used`` (whether the fit started from the deformation graph's stage
+                 rather than the linear marker stage), ``seconds``, ``scan_defects``
     details    : the scans as detail meshes for the fine-scale layer: (vertices (V_s, 3),
                  faces (T_s, 3)) each, moved into the template's frame
     transforms : per example ``template_from_scan`` (apply ``.inverse()`` to go back)
@@ -415,7 +416,7 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
     if include_template and retile_vertices is None:
         frames.append(np.array(mv, dtype=np.float64))
         errors.append({"name": tname, "rms_distance": 0.0, "marker_rms": 0.0, "matched": 1.0, "iterations": 0,
-                       "rejected_markers": [], "seconds": 0.0})
+                       "rejected_markers": [], "graph_used": False, "seconds": 0.0})
         details.append((np.array(tv), np.array(tf)))
         transforms.append(RigidTransform(np.eye(3), np.zeros(3), 1.0))
         frame_names.append(tname)
@@ -433,7 +434,7 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
         errors.append({"name": name, "rms_distance": float(r["rms_distance"]), "marker_rms": float(r["marker_rms"]),
                        "matched": float(np.mean(r["matched"])), "iterations": int(r["iterations"]),
                        "rejected_markers": [int(i) for i in r["rejected_markers"]],
-                       "seconds": time.perf_counter() - t0})
+                       "graph_used": bool(r["graph_used"]), "seconds": time.perf_counter() - t0})
         d = defects.get(name) or mesh_defects(sv, sf)
         errors[-1]["scan_defects"] = {"non_manifold_edges": int(len(d["non_manifold_edges"])),
                                       "degenerate_faces": int(len(d["degenerate_faces"])),

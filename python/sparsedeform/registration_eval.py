@@ -213,7 +213,8 @@ def evaluate_set(ex: ExampleSet, *, n_markers: int = 60, keep: float = 0.6, jitt
                          "fit": reg.errors[k + 1]})
         log(f"  frame {f}: RMS {err:.5f} ({100 * err / motion:.1f}% of the motion), floor {floor:.5f}, "
             f"motion {motion:.4f}, roughness {rough:.5f} ({len(scans[k][0])} scan vertices, "
-            f"{reg.errors[k + 1]['seconds']:.1f} s{f', dropped markers {dropped}' if dropped else ''})")
+            f"{reg.errors[k + 1]['seconds']:.1f} s{', graph' if reg.errors[k + 1].get('graph_used') else ''}"
+            f"{f', dropped markers {dropped}' if dropped else ''})")
     rms = [p["rms"] for p in per_pose]
     shares = [p["share"] for p in per_pose]
     # The issue-16 bar: a pose is over it when its error exceeds 15% of its motion or 0.003,
@@ -223,6 +224,7 @@ def evaluate_set(ex: ExampleSet, *, n_markers: int = 60, keep: float = 0.6, jitt
            "marker_vertices": [int(i) for i in idx], "keep": keep, "jitter": jitter, "seed": seed,
            "max_share": float(np.max(shares)), "mean_share": float(np.mean(shares)), "over_bar": over,
            "dropped_markers": int(sum(len(p["rejected_markers"]) for p in per_pose)),
+           "graph_frames": [p["frame"] for p in per_pose if p["fit"].get("graph_used")],
            "register_seconds": seconds, "poses": per_pose, "mean_rms": float(np.mean(rms)),
            "max_rms": float(np.max(rms)), "bbox_side": side, "exact": bool(exact),
            "mean_floor": float(np.mean([p["floor"] for p in per_pose])),

@@ -763,7 +763,7 @@ fn laplacian_smoothing<'py>(py: Python<'py>, vertices: PyReadonlyArray2<f64>, fa
 
 /// Registers one scan to the template from markers (template vertex, point on the scan);
 /// returns a dict: rotation, translation, scale (template_from_scan), aligned_scan, vertices,
-/// distances, matched, rms_distance, marker_rms, iterations, rejected_markers. `options` is a
+/// distances, matched, rms_distance, marker_rms, iterations, rejected_markers, graph_used. `options` is a
 /// dict ([`RegisterArgs`]).
 #[pyfunction]
 #[allow(clippy::too_many_arguments)]
@@ -815,6 +815,7 @@ fn register_scan<'py>(
     d.set_item("marker_rms", r.fit.marker_rms)?;
     d.set_item("iterations", r.fit.iterations)?;
     d.set_item("rejected_markers", r.fit.rejected_markers.clone())?;
+    d.set_item("graph_used", r.fit.graph_used)?;
     Ok(d)
 }
 

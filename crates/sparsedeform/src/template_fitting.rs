@@ -141,7 +141,7 @@ impl Default for FitOptions {
             marker_weight: 30.0,
             marker_rings: 0,
             marker_iterations: 2,
-            graph_nodes: 0,
+            graph_nodes: 200,
             graph_data: vec![0.3, 1.0, 3.0],
             iterations: 8,
             tolerance: 0.01,
@@ -174,6 +174,9 @@ pub struct TemplateFit {
     /// Template vertices of the markers dropped as wrong (see `marker_outlier`), in the
     /// order they were dropped; `marker_rms` is over the kept ones.
     pub rejected_markers: Vec<usize>,
+    /// Whether the fit started from the deformation graph's stage (see
+    /// [`FitOptions::graph_nodes`]); false: from the linear thin-plate marker stage.
+    pub graph_used: bool,
 }
 
 /// Fits `template` (#V) onto `scan` guided by `markers` (≥ 3, distinct vertices); see the
@@ -290,25 +293,24 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
     let to_points = |rhs: &Mat<f64>| -> Vec<Vec3> { (0..n).map(|i| [rhs[(i, 0)], rhs[(i, 1)], rhs[(i, 2)]]).collect() };
     let max_move = |a: &[Vec3], b: &[Vec3]| a.iter().zip(b).map(|(u, v)| (Vector3::from(*u) - Vector3::from(*v)).norm()).fold(0.0, f64::max);
 
-    let mut x: Vec<Vec3> = rest.to_vec();
     let mut iterations = 0;
-    let graph = options.graph_nodes > 0;
-    if graph {
-        iterations += graph_stage(template, scan, markers, options, &mass, mean_mass, mean_edge, &mut x)?;
-    }
-    if options.marker_iterations > 0 {
-        // Stage 0: a thin-plate (L²) interpolation of the marker displacements, well-posed for
-        // point constraints, with the rest Laplacian coordinates δ = Lp turned by the per-vertex
-        // rotations of the previous iterate (none in the first unless the graph stage ran:
-        // then it interpolates the markers exactly about the graph's rotations).
+    // Stage 1: a thin-plate (L²) interpolation of the marker displacements, well-posed for
+    // point constraints, with the rest Laplacian coordinates δ = Lp turned by the per-vertex
+    // rotations of the previous iterate (of `start` in the first, none without one).
+    let thin_plate_llt = if options.marker_iterations > 0 {
         let mut diag = vec![0.0; n];
-        let mw0 = options.marker_weight;
         for &(_, j, w) in &patches {
-            diag[j] += mw0 * w;
+            diag[j] += options.marker_weight * w;
         }
-        let llt = lap2().factor(1.0, &diag)?;
+        Some(lap2().factor(1.0, &diag)?)
+    } else {
+        None
+    };
+    let thin_plate = |start: Option<&[Vec3]>, iterations: &mut usize| -> Result<Vec<Vec3>> {
+        let llt = thin_plate_llt.as_ref().expect("factorised when marker_iterations > 0");
+        let mut x: Vec<Vec3> = start.map_or_else(|| rest.to_vec(), <[Vec3]>::to_vec);
         for it in 0..options.marker_iterations {
-            let rot = (it > 0 || graph).then(|| rotations(rest, &x, &nbr_offsets, &nbr, &weight));
+            let rot = (it > 0 || start.is_some()).then(|| rotations(rest, &x, &nbr_offsets, &nbr, &weight));
             let rd: Vec<Vector3<f64>> = (0..n).map(|i| rot.as_ref().map_or(delta[i], |r| r[i] * delta[i])).collect();
             let mut rhs = Mat::<f64>::zeros(n, 3);
             for i in 0..n {
@@ -320,17 +322,51 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
                     rhs[(i, c)] = b[c];
                 }
             }
-            add_markers(&mut rhs, rot.as_deref(), mw0);
+            add_markers(&mut rhs, rot.as_deref(), options.marker_weight);
             llt.solve_in_place_with_conj(Conj::No, rhs.as_mut());
             let next = to_points(&rhs);
-            iterations += 1;
+            *iterations += 1;
             let moved = max_move(&next, &x);
             x = next;
             if moved < options.tolerance * mean_edge {
                 break;
             }
         }
-    }
+        check_finite(&x)?;
+        Ok(x)
+    };
+    let mut graph_used = false;
+    let x = if options.graph_nodes > 0 {
+        let mut stage = GraphStage::new(template, markers, options)?;
+        iterations += stage.steps;
+        if options.marker_iterations > 0 {
+            // Two starts that both interpolate the markers: the linear thin-plate from the
+            // rest pose, and the thin-plate about the rotations of the graph solved from the
+            // markers. Where the markers are dense both are close and the linear one is
+            // finer (the graph's rotations are node-level); where a segment has no marker
+            // the linear one shears it or leaves it behind, off the scan, while the graph
+            // carries it rigidly. The scan tells them apart: the start whose surface lies
+            // closer to it (RMS closest-point distance over every vertex) is kept.
+            let linear = thin_plate(None, &mut iterations)?;
+            let about_graph = thin_plate(Some(&graph_start(&stage)), &mut iterations)?;
+            if scan_rms(scan, &about_graph) < scan_rms(scan, &linear) {
+                graph_used = true;
+                iterations += stage.fit_to_scan(scan, faces, options, &mass, mean_mass, mean_edge)?;
+                thin_plate(Some(&graph_start(&stage)), &mut iterations)?
+            } else {
+                linear
+            }
+        } else {
+            graph_used = true;
+            iterations += stage.fit_to_scan(scan, faces, options, &mass, mean_mass, mean_edge)?;
+            graph_start(&stage)
+        }
+    } else if options.marker_iterations > 0 {
+        thin_plate(None, &mut iterations)?
+    } else {
+        rest.to_vec()
+    };
+    let mut x = x;
     check_finite(&x)?;
 
     // The ICP stages: ARAP stiffness (2sL), closest points, markers fading with s. With a
@@ -419,40 +455,65 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
     let rms_distance = if count > 0 { (sum / count as f64).sqrt() / side } else { f64::INFINITY };
     let marker_sq: f64 = markers.iter().map(|m| (p(&x, m.vertex) - Vector3::from(m.point)).norm_squared()).sum();
     let marker_rms = (marker_sq / markers.len() as f64).sqrt() / side;
-    Ok(TemplateFit { vertices: x, distances: matches.distances, matched: matches.accepted, rms_distance, marker_rms, iterations, rejected_markers })
+    Ok(TemplateFit { vertices: x, distances: matches.distances, matched: matches.accepted, rms_distance, marker_rms, iterations, rejected_markers, graph_used })
+}
+
+/// RMS distance of `x` (#V) to the scan surface, over every vertex.
+fn scan_rms(scan: &ScanSurface, x: &[Vec3]) -> f64 {
+    let sq: f64 = x.par_iter().with_min_len(256).map(|&q| scan.closest_point(q).distance.powi(2)).sum();
+    (sq / x.len() as f64).sqrt()
+}
+
+fn graph_start(stage: &GraphStage) -> Vec<Vec3> {
+    stage.graph.apply(&stage.pose)
 }
 
 /// The large-rotation stage: an embedded deformation graph solved from the markers (weight
-/// `marker_weight` against one graph edge), then fitted to the scan's closest points with the
-/// markers held (coarse ICP, per vertex a data weight `γ · #N / #V` times its lumped area
-/// over the mean, so the data pull on one node is about `γ`; `γ` rising over 0.3, 1, 3, up to
-/// `iterations` closest-point updates each, three local/global steps per update). Writes the
-/// deformed template into `x`; returns the steps taken.
-#[allow(clippy::too_many_arguments)]
-fn graph_stage(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], options: &FitOptions, mass: &[f64], mean_mass: f64, mean_edge: f64, x: &mut Vec<Vec3>) -> Result<usize> {
-    let n = template.n_vertices();
-    let graph = DeformationGraph::new(template, options.graph_nodes.min(n))?;
-    let mut pose = GraphPose::identity(graph.n_nodes());
-    let marker_targets: Vec<Target> = markers.iter().map(|m| Target { vertex: m.vertex, point: m.point, weight: options.marker_weight }).collect();
-    let mut steps = graph.solve(&mut pose, &marker_targets, 300, 1e-4)?;
-    *x = graph.apply(&pose);
-    let cos_max = options.max_normal_angle.to_radians().cos();
-    let per_node = graph.n_nodes() as f64 / n as f64;
-    for &gamma in &options.graph_data {
-        for _ in 0..options.iterations {
-            let matches = closest(scan, x, template.faces(), options, cos_max, mean_edge);
-            let mut targets = marker_targets.clone();
-            targets.extend((0..n).filter(|&i| matches.accepted[i]).map(|i| Target { vertex: i, point: matches.points[i], weight: gamma * per_node * mass[i] / mean_mass }));
-            steps += graph.solve(&mut pose, &targets, 3, 0.0)?;
-            let next = graph.apply(&pose);
-            let moved = next.iter().zip(x.iter()).map(|(u, v)| (Vector3::from(*u) - Vector3::from(*v)).norm()).fold(0.0, f64::max);
-            *x = next;
-            if moved < options.tolerance * mean_edge {
-                break;
+/// `marker_weight` against one graph edge, [`GraphStage::new`]), then fitted to the scan's
+/// closest points with the markers held ([`GraphStage::fit_to_scan`]).
+struct GraphStage {
+    graph: DeformationGraph,
+    pose: GraphPose,
+    marker_targets: Vec<Target>,
+    /// Local/global steps of the marker solve.
+    steps: usize,
+}
+
+impl GraphStage {
+    fn new(template: &TriMesh, markers: &[Marker], options: &FitOptions) -> Result<Self> {
+        let graph = DeformationGraph::new(template, options.graph_nodes.min(template.n_vertices()))?;
+        let mut pose = GraphPose::identity(graph.n_nodes());
+        let marker_targets: Vec<Target> = markers.iter().map(|m| Target { vertex: m.vertex, point: m.point, weight: options.marker_weight }).collect();
+        let steps = graph.solve(&mut pose, &marker_targets, 300, 1e-4)?;
+        Ok(Self { graph, pose, marker_targets, steps })
+    }
+
+    /// The coarse ICP: per vertex a data weight `γ · #N / #V` times its lumped area over the
+    /// mean, so the data pull on one node is about `γ`; `γ` rising over `graph_data`, up to
+    /// `iterations` closest-point updates each, three local/global steps per update, the
+    /// matches rejected as in the per-vertex ICP. Returns the steps taken.
+    fn fit_to_scan(&mut self, scan: &ScanSurface, faces: &[[usize; 3]], options: &FitOptions, mass: &[f64], mean_mass: f64, mean_edge: f64) -> Result<usize> {
+        let n = mass.len();
+        let mut x = self.graph.apply(&self.pose);
+        let cos_max = options.max_normal_angle.to_radians().cos();
+        let per_node = self.graph.n_nodes() as f64 / n as f64;
+        let mut steps = 0;
+        for &gamma in &options.graph_data {
+            for _ in 0..options.iterations {
+                let matches = closest(scan, &x, faces, options, cos_max, mean_edge);
+                let mut targets = self.marker_targets.clone();
+                targets.extend((0..n).filter(|&i| matches.accepted[i]).map(|i| Target { vertex: i, point: matches.points[i], weight: gamma * per_node * mass[i] / mean_mass }));
+                steps += self.graph.solve(&mut self.pose, &targets, 3, 0.0)?;
+                let next = self.graph.apply(&self.pose);
+                let moved = next.iter().zip(x.iter()).map(|(u, v)| (Vector3::from(*u) - Vector3::from(*v)).norm()).fold(0.0, f64::max);
+                x = next;
+                if moved < options.tolerance * mean_edge {
+                    break;
+                }
             }
         }
+        Ok(steps)
     }
-    Ok(steps)
 }
 
 /// A sparse symmetric operator with its symbolic Cholesky and the positions of its
