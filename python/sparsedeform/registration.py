@@ -338,10 +338,11 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
     fit_options
         Overrides of :data:`FIT_DEFAULTS` (``stiffness``, ``marker_weight``,
         ``marker_rings``, ``marker_iterations``, ``graph_nodes`` (nodes of the embedded
-        deformation graph of the large-rotation stage, default 0 (off: the linear thin-plate
-        marker stage from the rest pose); 200 is the setting for markers that do not cover
-        every limb segment, see docs/registration-results.md), ``graph_data`` (the graph's coarse-ICP data weights per level,
-        default [0.3, 1, 3]; empty: markers only), ``iterations``, ``tolerance``, ``max_normal_angle`` in degrees,
+        deformation graph of the large-rotation stage, default 200; per scan the fit starts
+        from the graph when its marker-only start lies closer to the scan than the linear
+        thin-plate start, see docs/registration-results.md; 0: always the linear start),
+        ``graph_data`` (the graph's coarse-ICP data weights per level, default [0.3, 1, 3];
+        empty: markers only)), ``iterations``, ``tolerance``, ``max_normal_angle`` in degrees,
         ``distance_rejection``, ``reject_boundary``, ``point_to_plane``, ``marker_outlier``,
         ``marker_stretch``: a marker farther from more than half of its 6 geodesically nearest
         markers than this many times their geodesic distance on the template plus 5% of its

@@ -342,8 +342,8 @@ impl DeformationGraph {
             let old_rot = std::mem::take(&mut pose.rotations);
             pose.rotations = cov.par_iter().zip(old_rot.par_iter()).map(|(s, old)| polar_rotation(s).unwrap_or(*old)).collect();
             // The rotations also move the vertices: count their change at the node's reach.
-            for j in 0..n {
-                moved = moved.max((pose.rotations[j] - old_rot[j]).norm() * self.radius);
+            for (new, old) in pose.rotations.iter().zip(&old_rot) {
+                moved = moved.max((new - old).norm() * self.radius);
             }
             steps += 1;
             if moved <= tolerance * self.radius {

@@ -6,12 +6,18 @@
 //! its Laplacian with cotangent weights `w_ij` (clamped positive, normalised to a mean vertex
 //! sum of 1), `z_k` the marker points of the template vertices `v_k`.
 //!
-//! 0. **Large rotations, coarse** (`graph_nodes`, off by default): an embedded deformation
+//! 0. **Large rotations, coarse** (`graph_nodes`, 200 by default): an embedded deformation
 //!    graph ([`crate::deformation_graph`], per-node rotations) solved from the markers, then
 //!    fitted to the scan's closest points with the markers held (coarse ICP, rejection as
 //!    below). A limb that turns by 90° turns as a chain of rigid nodes: the linear thin-plate
 //!    stage alone shears it, and a limb without a marker is carried along rigidly instead of
 //!    being left behind (40 random markers on the horse poses: the worst pose 0.077 → 0.015).
+//!    Where the markers are dense the graph's node-level rotations are coarser than the
+//!    linear stage's own (60 k-means markers on the horse poses: 8% worse), so it is kept
+//!    per scan only when it is the better start: both the linear thin-plate start and the
+//!    thin-plate about the markers' graph interpolate the markers, and the one whose surface
+//!    lies closer to the scan (RMS closest-point distance over all vertices) wins; a sheared
+//!    or left-behind limb lies off the scan.
 //! 1. **Markers** (`marker_iterations` solves of one factorisation): the thin-plate energy
 //!    `|Lx − Rδ|² + m Σ_k |x_{v_k} − z_k|²`, `δ = Lp` the rest Laplacian coordinates turned by
 //!    the per-vertex rotations `R_i` of the previous solve (of the graph stage's result in the
@@ -94,11 +100,11 @@ pub struct FitOptions {
     /// when `graph_nodes` is 0. Default 2.
     pub marker_iterations: usize,
     /// Nodes of the embedded deformation graph ([`crate::deformation_graph`]) of the
-    /// large-rotation stage: the graph is solved from the markers, then fitted to the scan's
-    /// closest points (coarse ICP), before the per-vertex ICP; 0 replaces the stage by the
-    /// linear thin-plate marker stage (the method before issue 16). Capped at #V. Default 0
-    /// (off): 200 halves the error of 40 randomly placed markers on the horse poses and gallop
-    /// (worst pose 0.077 → 0.015), but costs 60 k-means markers on horse-poses 8%
+    /// large-rotation stage: the graph is solved from the markers; when the thin-plate start
+    /// about it lies closer to the scan than the linear thin-plate start (module docs), it is
+    /// fitted to the scan's closest points (coarse ICP) and the fit goes on from there,
+    /// otherwise from the linear start ([`TemplateFit::graph_used`] says which). 0: always
+    /// the linear start (the method before issue 16). Capped at #V. Default 200
     /// (docs/registration-results.md).
     pub graph_nodes: usize,
     /// The coarse ICP's data weights `γ` (per node, relative to one graph edge), one level
@@ -349,7 +355,8 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
             // closer to it (RMS closest-point distance over every vertex) is kept.
             let linear = thin_plate(None, &mut iterations)?;
             let about_graph = thin_plate(Some(&graph_start(&stage)), &mut iterations)?;
-            if scan_rms(scan, &about_graph) < scan_rms(scan, &linear) {
+            // A tie (both on the scan to rounding) keeps the linear start.
+            if scan_rms(scan, &about_graph) < scan_rms(scan, &linear) - 1e-9 * side {
                 graph_used = true;
                 iterations += stage.fit_to_scan(scan, faces, options, &mass, mean_mass, mean_edge)?;
                 thin_plate(Some(&graph_start(&stage)), &mut iterations)?
@@ -779,7 +786,47 @@ pub(crate) mod tests {
         assert!(rms(&fit.vertices, m.vertices()) < 1e-9, "{}", rms(&fit.vertices, m.vertices()));
         assert!(fit.matched.iter().all(|&b| b));
         assert!(fit.rms_distance < 1e-9 && fit.marker_rms < 1e-9);
+        // The linear start lies on the scan exactly: the graph's is not taken.
+        assert!(!fit.graph_used);
     }
+
+    /// The capsule's part beyond `x = joint` turned rigidly by `angle` about z through the joint.
+    fn jointed(q: Vec3, joint: f64, angle: f64) -> Vec3 {
+        if q[0] <= joint {
+            return q;
+        }
+        let (c, s) = (angle.cos(), angle.sin());
+        let (dx, dy) = (q[0] - joint, q[1]);
+        [joint + c * dx - s * dy, s * dx + c * dy, q[2]]
+    }
+
+    /// Vertices of the capsule's rings whose x lies in `range`, every `step`-th ring, 4 per ring.
+    fn ring_markers(nu: usize, nv: usize, len: f64, range: std::ops::Range<f64>, step: usize) -> Vec<usize> {
+        (0..nu).filter(|i| range.contains(&(len * *i as f64 / (nu - 1) as f64))).step_by(step).flat_map(|i| (0..4).map(move |j| i * nv + j * nv / 4)).collect()
+    }
+
+    #[test]
+    fn a_turned_segment_with_markers_only_near_its_joint_starts_from_the_graph() {
+        // A tube turned by 90° at x = 4, markers on the first half and on a short stretch just
+        // beyond the joint: the linear thin-plate start extrapolates that stretch's motion
+        // and shears the rest of the turned half off the scan; the graph carries it rigidly,
+        // so its start lies closer to the scan, is taken, and the fit ends closer to the truth.
+        let (nu, nv, len, joint, angle) = (41, 12, 8.0, 4.0, std::f64::consts::FRAC_PI_2);
+        let template = capsule(nu, nv, len, 0.4);
+        let fine = capsule(61, 18, len, 0.4);
+        let truth: Vec<Vec3> = template.vertices().iter().map(|&q| jointed(q, joint, angle)).collect();
+        let scan = ScanSurface::new(&fine.with_vertices(fine.vertices().iter().map(|&q| jointed(q, joint, angle)).collect()).unwrap()).unwrap();
+        let mut idx = ring_markers(nu, nv, len, 0.0..3.5, 5);
+        idx.extend(ring_markers(nu, nv, len, 4.4..5.0, 2));
+        let markers = markers_of(&truth, &idx);
+        let graph = fit_template(&template, &scan, &markers, &FitOptions::default()).unwrap();
+        let linear = fit_template(&template, &scan, &markers, &FitOptions { graph_nodes: 0, ..FitOptions::default() }).unwrap();
+        assert!(graph.graph_used && !linear.graph_used);
+        let side = template.largest_side();
+        let (eg, el) = (rms(&graph.vertices, &truth) / side, rms(&linear.vertices, &truth) / side);
+        assert!(eg < 0.7 * el, "graph {eg}, linear {el}");
+    }
+
 
     #[test]
     fn recovers_a_smooth_bend_on_another_tessellation() {
