@@ -434,3 +434,25 @@ def test_a_limb_turned_by_ninety_degrees_keeps_every_correct_marker_and_register
     pts[9] = truth.min(0) + truth.max(0) - pts[9]
     reg = sd.register((v, f), [(fine_truth, fine_f)], [(idx, pts)], include_template=False)
     assert reg.errors[0]["rejected_markers"] == [int(idx[9])]
+
+
+def test_the_graph_start_is_taken_when_it_lies_closer_to_the_scan():
+    # Markers on the first half and on a short stretch just past a 90° joint: the linear
+    # start shears the rest of the turned half off the scan, the graph carries it, so the
+    # graph's start is taken and the fit ends closer to the truth than with graph_nodes=0.
+    # On the unmoved tube the linear start is exact and is kept.
+    v, f = tube(41, 12, length=8.0, radius=0.4)
+    fine_v, fine_f = tube(61, 18, length=8.0, radius=0.4)
+    truth, fine_truth = jointed(v, 4.0, np.pi / 2), jointed(fine_v, 4.0, np.pi / 2)
+    side = float(np.ptp(v, axis=0).max())
+    ring_x = np.linspace(0.0, 8.0, 41)
+    rings = [i for i in range(41) if ring_x[i] < 3.5][::5] + [i for i in range(41) if 4.4 <= ring_x[i] < 5.0][::2]
+    idx = np.asarray([i * 12 + j * 3 for i in rings for j in range(4)], dtype=np.int64)
+    got = {}
+    for nodes in (200, 0):
+        reg = sd.register((v, f), [(fine_truth, fine_f)], [(idx, truth[idx])], include_template=False, graph_nodes=nodes)
+        got[nodes] = (rms(reg.transforms[0].inverse().apply(reg.examples.vertices[0]), truth, side), reg.errors[0]["graph_used"])
+    assert got[200][1] and not got[0][1]
+    assert got[200][0] < 0.7 * got[0][0], got
+    reg = sd.register((v, f), [(fine_v, fine_f)], [(idx, v[idx])], include_template=False)
+    assert reg.errors[0]["graph_used"] is False

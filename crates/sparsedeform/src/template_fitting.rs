@@ -96,8 +96,8 @@ pub struct FitOptions {
     /// A marker holds the vertices within this many edges of its vertex as a rigid patch
     /// (0: the vertex alone). Default 0.
     pub marker_rings: usize,
-    /// Iterations of the marker-only thin-plate stage (the first without rotations), used
-    /// when `graph_nodes` is 0. Default 2.
+    /// Iterations of the marker-only thin-plate stage (from the rest pose the first without
+    /// rotations; about the graph's start, with its rotations). Default 2.
     pub marker_iterations: usize,
     /// Nodes of the embedded deformation graph ([`crate::deformation_graph`]) of the
     /// large-rotation stage: the graph is solved from the markers; when the thin-plate start
