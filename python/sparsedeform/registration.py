@@ -217,7 +217,8 @@ class Registration:
                  largest bounding-box side), ``marker_rms`` (same unit), ``matched`` (fraction
                  of vertices with an accepted closest point), ``iterations``,
                  ``rejected_markers`` (template vertices of markers dropped as wrong),
-                 ``seconds``, ``scan_defects``
+                 ``graph_used`` (whether the fit started from the deformation graph's stage
+                 rather than the linear marker stage), ``seconds``, ``scan_defects``
     details    : the scans as detail meshes for the fine-scale layer: (vertices (V_s, 3),
                  faces (T_s, 3)) each, moved into the template's frame
     transforms : per example ``template_from_scan`` (apply ``.inverse()`` to go back)
@@ -337,10 +338,11 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
     fit_options
         Overrides of :data:`FIT_DEFAULTS` (``stiffness``, ``marker_weight``,
         ``marker_rings``, ``marker_iterations``, ``graph_nodes`` (nodes of the embedded
-        deformation graph of the large-rotation stage, default 0 (off: the linear thin-plate
-        marker stage from the rest pose); 200 is the setting for markers that do not cover
-        every limb segment, see docs/registration-results.md), ``graph_data`` (the graph's coarse-ICP data weights per level,
-        default [0.3, 1, 3]; empty: markers only), ``iterations``, ``tolerance``, ``max_normal_angle`` in degrees,
+        deformation graph of the large-rotation stage, default 200; per scan the fit starts
+        from the graph when its marker-only start lies closer to the scan than the linear
+        thin-plate start, see docs/registration-results.md; 0: always the linear start),
+        ``graph_data`` (the graph's coarse-ICP data weights per level, default [0.3, 1, 3];
+        empty: markers only)), ``iterations``, ``tolerance``, ``max_normal_angle`` in degrees,
         ``distance_rejection``, ``reject_boundary``, ``point_to_plane``, ``marker_outlier``,
         ``marker_stretch``: a marker farther from more than half of its 6 geodesically nearest
         markers than this many times their geodesic distance on the template plus 5% of its
@@ -415,7 +417,7 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
     if include_template and retile_vertices is None:
         frames.append(np.array(mv, dtype=np.float64))
         errors.append({"name": tname, "rms_distance": 0.0, "marker_rms": 0.0, "matched": 1.0, "iterations": 0,
-                       "rejected_markers": [], "seconds": 0.0})
+                       "rejected_markers": [], "graph_used": False, "seconds": 0.0})
         details.append((np.array(tv), np.array(tf)))
         transforms.append(RigidTransform(np.eye(3), np.zeros(3), 1.0))
         frame_names.append(tname)
@@ -433,7 +435,7 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
         errors.append({"name": name, "rms_distance": float(r["rms_distance"]), "marker_rms": float(r["marker_rms"]),
                        "matched": float(np.mean(r["matched"])), "iterations": int(r["iterations"]),
                        "rejected_markers": [int(i) for i in r["rejected_markers"]],
-                       "seconds": time.perf_counter() - t0})
+                       "graph_used": bool(r["graph_used"]), "seconds": time.perf_counter() - t0})
         d = defects.get(name) or mesh_defects(sv, sf)
         errors[-1]["scan_defects"] = {"non_manifold_edges": int(len(d["non_manifold_edges"])),
                                       "degenerate_faces": int(len(d["degenerate_faces"])),

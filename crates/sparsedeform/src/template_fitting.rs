@@ -6,12 +6,18 @@
 //! its Laplacian with cotangent weights `w_ij` (clamped positive, normalised to a mean vertex
 //! sum of 1), `z_k` the marker points of the template vertices `v_k`.
 //!
-//! 0. **Large rotations, coarse** (`graph_nodes`, off by default): an embedded deformation
+//! 0. **Large rotations, coarse** (`graph_nodes`, 200 by default): an embedded deformation
 //!    graph ([`crate::deformation_graph`], per-node rotations) solved from the markers, then
 //!    fitted to the scan's closest points with the markers held (coarse ICP, rejection as
 //!    below). A limb that turns by 90° turns as a chain of rigid nodes: the linear thin-plate
 //!    stage alone shears it, and a limb without a marker is carried along rigidly instead of
 //!    being left behind (40 random markers on the horse poses: the worst pose 0.077 → 0.015).
+//!    Where the markers are dense the graph's node-level rotations are coarser than the
+//!    linear stage's own (60 k-means markers on the horse poses: 8% worse), so it is kept
+//!    per scan only when it is the better start: both the linear thin-plate start and the
+//!    thin-plate about the markers' graph interpolate the markers, and the one whose surface
+//!    lies closer to the scan (RMS closest-point distance over all vertices) wins; a sheared
+//!    or left-behind limb lies off the scan.
 //! 1. **Markers** (`marker_iterations` solves of one factorisation): the thin-plate energy
 //!    `|Lx − Rδ|² + m Σ_k |x_{v_k} − z_k|²`, `δ = Lp` the rest Laplacian coordinates turned by
 //!    the per-vertex rotations `R_i` of the previous solve (of the graph stage's result in the
@@ -90,15 +96,15 @@ pub struct FitOptions {
     /// A marker holds the vertices within this many edges of its vertex as a rigid patch
     /// (0: the vertex alone). Default 0.
     pub marker_rings: usize,
-    /// Iterations of the marker-only thin-plate stage (the first without rotations), used
-    /// when `graph_nodes` is 0. Default 2.
+    /// Iterations of the marker-only thin-plate stage (from the rest pose the first without
+    /// rotations; about the graph's start, with its rotations). Default 2.
     pub marker_iterations: usize,
     /// Nodes of the embedded deformation graph ([`crate::deformation_graph`]) of the
-    /// large-rotation stage: the graph is solved from the markers, then fitted to the scan's
-    /// closest points (coarse ICP), before the per-vertex ICP; 0 replaces the stage by the
-    /// linear thin-plate marker stage (the method before issue 16). Capped at #V. Default 0
-    /// (off): 200 halves the error of 40 randomly placed markers on the horse poses and gallop
-    /// (worst pose 0.077 → 0.015), but costs 60 k-means markers on horse-poses 8%
+    /// large-rotation stage: the graph is solved from the markers; when the thin-plate start
+    /// about it lies closer to the scan than the linear thin-plate start (module docs), it is
+    /// fitted to the scan's closest points (coarse ICP) and the fit goes on from there,
+    /// otherwise from the linear start ([`TemplateFit::graph_used`] says which). 0: always
+    /// the linear start (the method before issue 16). Capped at #V. Default 200
     /// (docs/registration-results.md).
     pub graph_nodes: usize,
     /// The coarse ICP's data weights `γ` (per node, relative to one graph edge), one level
@@ -141,7 +147,7 @@ impl Default for FitOptions {
             marker_weight: 30.0,
             marker_rings: 0,
             marker_iterations: 2,
-            graph_nodes: 0,
+            graph_nodes: 200,
             graph_data: vec![0.3, 1.0, 3.0],
             iterations: 8,
             tolerance: 0.01,
@@ -174,6 +180,9 @@ pub struct TemplateFit {
     /// Template vertices of the markers dropped as wrong (see `marker_outlier`), in the
     /// order they were dropped; `marker_rms` is over the kept ones.
     pub rejected_markers: Vec<usize>,
+    /// Whether the fit started from the deformation graph's stage (see
+    /// [`FitOptions::graph_nodes`]); false: from the linear thin-plate marker stage.
+    pub graph_used: bool,
 }
 
 /// Fits `template` (#V) onto `scan` guided by `markers` (≥ 3, distinct vertices); see the
@@ -290,25 +299,24 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
     let to_points = |rhs: &Mat<f64>| -> Vec<Vec3> { (0..n).map(|i| [rhs[(i, 0)], rhs[(i, 1)], rhs[(i, 2)]]).collect() };
     let max_move = |a: &[Vec3], b: &[Vec3]| a.iter().zip(b).map(|(u, v)| (Vector3::from(*u) - Vector3::from(*v)).norm()).fold(0.0, f64::max);
 
-    let mut x: Vec<Vec3> = rest.to_vec();
     let mut iterations = 0;
-    let graph = options.graph_nodes > 0;
-    if graph {
-        iterations += graph_stage(template, scan, markers, options, &mass, mean_mass, mean_edge, &mut x)?;
-    }
-    if options.marker_iterations > 0 {
-        // Stage 0: a thin-plate (L²) interpolation of the marker displacements, well-posed for
-        // point constraints, with the rest Laplacian coordinates δ = Lp turned by the per-vertex
-        // rotations of the previous iterate (none in the first unless the graph stage ran:
-        // then it interpolates the markers exactly about the graph's rotations).
+    // Stage 1: a thin-plate (L²) interpolation of the marker displacements, well-posed for
+    // point constraints, with the rest Laplacian coordinates δ = Lp turned by the per-vertex
+    // rotations of the previous iterate (of `start` in the first, none without one).
+    let thin_plate_llt = if options.marker_iterations > 0 {
         let mut diag = vec![0.0; n];
-        let mw0 = options.marker_weight;
         for &(_, j, w) in &patches {
-            diag[j] += mw0 * w;
+            diag[j] += options.marker_weight * w;
         }
-        let llt = lap2().factor(1.0, &diag)?;
+        Some(lap2().factor(1.0, &diag)?)
+    } else {
+        None
+    };
+    let thin_plate = |start: Option<&[Vec3]>, iterations: &mut usize| -> Result<Vec<Vec3>> {
+        let llt = thin_plate_llt.as_ref().expect("factorised when marker_iterations > 0");
+        let mut x: Vec<Vec3> = start.map_or_else(|| rest.to_vec(), <[Vec3]>::to_vec);
         for it in 0..options.marker_iterations {
-            let rot = (it > 0 || graph).then(|| rotations(rest, &x, &nbr_offsets, &nbr, &weight));
+            let rot = (it > 0 || start.is_some()).then(|| rotations(rest, &x, &nbr_offsets, &nbr, &weight));
             let rd: Vec<Vector3<f64>> = (0..n).map(|i| rot.as_ref().map_or(delta[i], |r| r[i] * delta[i])).collect();
             let mut rhs = Mat::<f64>::zeros(n, 3);
             for i in 0..n {
@@ -320,17 +328,52 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
                     rhs[(i, c)] = b[c];
                 }
             }
-            add_markers(&mut rhs, rot.as_deref(), mw0);
+            add_markers(&mut rhs, rot.as_deref(), options.marker_weight);
             llt.solve_in_place_with_conj(Conj::No, rhs.as_mut());
             let next = to_points(&rhs);
-            iterations += 1;
+            *iterations += 1;
             let moved = max_move(&next, &x);
             x = next;
             if moved < options.tolerance * mean_edge {
                 break;
             }
         }
-    }
+        check_finite(&x)?;
+        Ok(x)
+    };
+    let mut graph_used = false;
+    let x = if options.graph_nodes > 0 {
+        let mut stage = GraphStage::new(template, markers, options)?;
+        iterations += stage.steps;
+        if options.marker_iterations > 0 {
+            // Two starts that both interpolate the markers: the linear thin-plate from the
+            // rest pose, and the thin-plate about the rotations of the graph solved from the
+            // markers. Where the markers are dense both are close and the linear one is
+            // finer (the graph's rotations are node-level); where a segment has no marker
+            // the linear one shears it or leaves it behind, off the scan, while the graph
+            // carries it rigidly. The scan tells them apart: the start whose surface lies
+            // closer to it (RMS closest-point distance over every vertex) is kept.
+            let linear = thin_plate(None, &mut iterations)?;
+            let about_graph = thin_plate(Some(&graph_start(&stage)), &mut iterations)?;
+            // A tie (both on the scan to rounding) keeps the linear start.
+            if scan_rms(scan, &about_graph) < scan_rms(scan, &linear) - 1e-9 * side {
+                graph_used = true;
+                iterations += stage.fit_to_scan(scan, faces, options, &mass, mean_mass, mean_edge)?;
+                thin_plate(Some(&graph_start(&stage)), &mut iterations)?
+            } else {
+                linear
+            }
+        } else {
+            graph_used = true;
+            iterations += stage.fit_to_scan(scan, faces, options, &mass, mean_mass, mean_edge)?;
+            graph_start(&stage)
+        }
+    } else if options.marker_iterations > 0 {
+        thin_plate(None, &mut iterations)?
+    } else {
+        rest.to_vec()
+    };
+    let mut x = x;
     check_finite(&x)?;
 
     // The ICP stages: ARAP stiffness (2sL), closest points, markers fading with s. With a
@@ -419,40 +462,65 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
     let rms_distance = if count > 0 { (sum / count as f64).sqrt() / side } else { f64::INFINITY };
     let marker_sq: f64 = markers.iter().map(|m| (p(&x, m.vertex) - Vector3::from(m.point)).norm_squared()).sum();
     let marker_rms = (marker_sq / markers.len() as f64).sqrt() / side;
-    Ok(TemplateFit { vertices: x, distances: matches.distances, matched: matches.accepted, rms_distance, marker_rms, iterations, rejected_markers })
+    Ok(TemplateFit { vertices: x, distances: matches.distances, matched: matches.accepted, rms_distance, marker_rms, iterations, rejected_markers, graph_used })
+}
+
+/// RMS distance of `x` (#V) to the scan surface, over every vertex.
+fn scan_rms(scan: &ScanSurface, x: &[Vec3]) -> f64 {
+    let sq: f64 = x.par_iter().with_min_len(256).map(|&q| scan.closest_point(q).distance.powi(2)).sum();
+    (sq / x.len() as f64).sqrt()
+}
+
+fn graph_start(stage: &GraphStage) -> Vec<Vec3> {
+    stage.graph.apply(&stage.pose)
 }
 
 /// The large-rotation stage: an embedded deformation graph solved from the markers (weight
-/// `marker_weight` against one graph edge), then fitted to the scan's closest points with the
-/// markers held (coarse ICP, per vertex a data weight `γ · #N / #V` times its lumped area
-/// over the mean, so the data pull on one node is about `γ`; `γ` rising over 0.3, 1, 3, up to
-/// `iterations` closest-point updates each, three local/global steps per update). Writes the
-/// deformed template into `x`; returns the steps taken.
-#[allow(clippy::too_many_arguments)]
-fn graph_stage(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], options: &FitOptions, mass: &[f64], mean_mass: f64, mean_edge: f64, x: &mut Vec<Vec3>) -> Result<usize> {
-    let n = template.n_vertices();
-    let graph = DeformationGraph::new(template, options.graph_nodes.min(n))?;
-    let mut pose = GraphPose::identity(graph.n_nodes());
-    let marker_targets: Vec<Target> = markers.iter().map(|m| Target { vertex: m.vertex, point: m.point, weight: options.marker_weight }).collect();
-    let mut steps = graph.solve(&mut pose, &marker_targets, 300, 1e-4)?;
-    *x = graph.apply(&pose);
-    let cos_max = options.max_normal_angle.to_radians().cos();
-    let per_node = graph.n_nodes() as f64 / n as f64;
-    for &gamma in &options.graph_data {
-        for _ in 0..options.iterations {
-            let matches = closest(scan, x, template.faces(), options, cos_max, mean_edge);
-            let mut targets = marker_targets.clone();
-            targets.extend((0..n).filter(|&i| matches.accepted[i]).map(|i| Target { vertex: i, point: matches.points[i], weight: gamma * per_node * mass[i] / mean_mass }));
-            steps += graph.solve(&mut pose, &targets, 3, 0.0)?;
-            let next = graph.apply(&pose);
-            let moved = next.iter().zip(x.iter()).map(|(u, v)| (Vector3::from(*u) - Vector3::from(*v)).norm()).fold(0.0, f64::max);
-            *x = next;
-            if moved < options.tolerance * mean_edge {
-                break;
+/// `marker_weight` against one graph edge, [`GraphStage::new`]), then fitted to the scan's
+/// closest points with the markers held ([`GraphStage::fit_to_scan`]).
+struct GraphStage {
+    graph: DeformationGraph,
+    pose: GraphPose,
+    marker_targets: Vec<Target>,
+    /// Local/global steps of the marker solve.
+    steps: usize,
+}
+
+impl GraphStage {
+    fn new(template: &TriMesh, markers: &[Marker], options: &FitOptions) -> Result<Self> {
+        let graph = DeformationGraph::new(template, options.graph_nodes.min(template.n_vertices()))?;
+        let mut pose = GraphPose::identity(graph.n_nodes());
+        let marker_targets: Vec<Target> = markers.iter().map(|m| Target { vertex: m.vertex, point: m.point, weight: options.marker_weight }).collect();
+        let steps = graph.solve(&mut pose, &marker_targets, 300, 1e-4)?;
+        Ok(Self { graph, pose, marker_targets, steps })
+    }
+
+    /// The coarse ICP: per vertex a data weight `γ · #N / #V` times its lumped area over the
+    /// mean, so the data pull on one node is about `γ`; `γ` rising over `graph_data`, up to
+    /// `iterations` closest-point updates each, three local/global steps per update, the
+    /// matches rejected as in the per-vertex ICP. Returns the steps taken.
+    fn fit_to_scan(&mut self, scan: &ScanSurface, faces: &[[usize; 3]], options: &FitOptions, mass: &[f64], mean_mass: f64, mean_edge: f64) -> Result<usize> {
+        let n = mass.len();
+        let mut x = self.graph.apply(&self.pose);
+        let cos_max = options.max_normal_angle.to_radians().cos();
+        let per_node = self.graph.n_nodes() as f64 / n as f64;
+        let mut steps = 0;
+        for &gamma in &options.graph_data {
+            for _ in 0..options.iterations {
+                let matches = closest(scan, &x, faces, options, cos_max, mean_edge);
+                let mut targets = self.marker_targets.clone();
+                targets.extend((0..n).filter(|&i| matches.accepted[i]).map(|i| Target { vertex: i, point: matches.points[i], weight: gamma * per_node * mass[i] / mean_mass }));
+                steps += self.graph.solve(&mut self.pose, &targets, 3, 0.0)?;
+                let next = self.graph.apply(&self.pose);
+                let moved = next.iter().zip(x.iter()).map(|(u, v)| (Vector3::from(*u) - Vector3::from(*v)).norm()).fold(0.0, f64::max);
+                x = next;
+                if moved < options.tolerance * mean_edge {
+                    break;
+                }
             }
         }
+        Ok(steps)
     }
-    Ok(steps)
 }
 
 /// A sparse symmetric operator with its symbolic Cholesky and the positions of its
@@ -718,7 +786,47 @@ pub(crate) mod tests {
         assert!(rms(&fit.vertices, m.vertices()) < 1e-9, "{}", rms(&fit.vertices, m.vertices()));
         assert!(fit.matched.iter().all(|&b| b));
         assert!(fit.rms_distance < 1e-9 && fit.marker_rms < 1e-9);
+        // The linear start lies on the scan exactly: the graph's is not taken.
+        assert!(!fit.graph_used);
     }
+
+    /// The capsule's part beyond `x = joint` turned rigidly by `angle` about z through the joint.
+    fn jointed(q: Vec3, joint: f64, angle: f64) -> Vec3 {
+        if q[0] <= joint {
+            return q;
+        }
+        let (c, s) = (angle.cos(), angle.sin());
+        let (dx, dy) = (q[0] - joint, q[1]);
+        [joint + c * dx - s * dy, s * dx + c * dy, q[2]]
+    }
+
+    /// Vertices of the capsule's rings whose x lies in `range`, every `step`-th ring, 4 per ring.
+    fn ring_markers(nu: usize, nv: usize, len: f64, range: std::ops::Range<f64>, step: usize) -> Vec<usize> {
+        (0..nu).filter(|i| range.contains(&(len * *i as f64 / (nu - 1) as f64))).step_by(step).flat_map(|i| (0..4).map(move |j| i * nv + j * nv / 4)).collect()
+    }
+
+    #[test]
+    fn a_turned_segment_with_markers_only_near_its_joint_starts_from_the_graph() {
+        // A tube turned by 90° at x = 4, markers on the first half and on a short stretch just
+        // beyond the joint: the linear thin-plate start extrapolates that stretch's motion
+        // and shears the rest of the turned half off the scan; the graph carries it rigidly,
+        // so its start lies closer to the scan, is taken, and the fit ends closer to the truth.
+        let (nu, nv, len, joint, angle) = (41, 12, 8.0, 4.0, std::f64::consts::FRAC_PI_2);
+        let template = capsule(nu, nv, len, 0.4);
+        let fine = capsule(61, 18, len, 0.4);
+        let truth: Vec<Vec3> = template.vertices().iter().map(|&q| jointed(q, joint, angle)).collect();
+        let scan = ScanSurface::new(&fine.with_vertices(fine.vertices().iter().map(|&q| jointed(q, joint, angle)).collect()).unwrap()).unwrap();
+        let mut idx = ring_markers(nu, nv, len, 0.0..3.5, 5);
+        idx.extend(ring_markers(nu, nv, len, 4.4..5.0, 2));
+        let markers = markers_of(&truth, &idx);
+        let graph = fit_template(&template, &scan, &markers, &FitOptions::default()).unwrap();
+        let linear = fit_template(&template, &scan, &markers, &FitOptions { graph_nodes: 0, ..FitOptions::default() }).unwrap();
+        assert!(graph.graph_used && !linear.graph_used);
+        let side = template.largest_side();
+        let (eg, el) = (rms(&graph.vertices, &truth) / side, rms(&linear.vertices, &truth) / side);
+        assert!(eg < 0.7 * el, "graph {eg}, linear {el}");
+    }
+
 
     #[test]
     fn recovers_a_smooth_bend_on_another_tessellation() {
