@@ -81,14 +81,11 @@ fn points_out<'py>(py: Python<'py>, v: &[Vec3]) -> Bound<'py, PyArray2<f64>> {
     numpy::ndarray::Array2::from_shape_vec((v.len(), 3), flat).expect("N×3").into_pyarray(py)
 }
 
-/// A new (n, 3) float64 array for the core to fill, and its rows: no copy of a result.
-///
-/// # Safety
-/// The array is uninitialised: the caller writes every row before Python can see it (the
-/// core's `*_into` syntheses do when they return `Ok`; on an error the array is dropped).
-unsafe fn points_array(py: Python<'_>, n: usize) -> Bound<'_, PyArray2<f64>> {
-    // SAFETY: see the function's contract.
-    unsafe { PyArray2::<f64>::new(py, [n, 3], false) }
+/// A new (n, 3) float64 array for the core to fill: no copy of a result. Zeroed, not
+/// uninitialised (numpy's zeros are calloc'ed pages, which cost nothing until written, so
+/// no Rust reference ever points at uninitialised memory).
+fn points_array(py: Python<'_>, n: usize) -> Bound<'_, PyArray2<f64>> {
+    PyArray2::<f64>::zeros(py, [n, 3], false)
 }
 
 /// The rows of a C-contiguous (n, 3) float64 array (made by `points_array`).
@@ -271,12 +268,11 @@ struct Model {
 }
 
 impl Model {
-    /// Uninitialised (V, 3) and (V', 3) arrays for one detailed frame (V' = 0 without a
+    /// Zeroed (V, 3) and (V', 3) arrays for one detailed frame (V' = 0 without a
     /// detail layer; the core then refuses the synthesis).
     fn detailed_arrays<'py>(&self, py: Python<'py>) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>)> {
         let nf = self.inner.details().map_or(0, |d| d.n_detailed());
-        // SAFETY: `synthesize_detailed_into` writes every row of both when it returns Ok.
-        Ok(unsafe { (points_array(py, self.inner.rest().len()), points_array(py, nf)) })
+        Ok((points_array(py, self.inner.rest().len()), points_array(py, nf)))
     }
 }
 
@@ -296,8 +292,7 @@ impl Model {
     /// One frame: controls (K, 3) -> vertices (V, 3).
     fn synthesize<'py>(&self, py: Python<'py>, controls: PyReadonlyArray2<f64>) -> PyResult<Bound<'py, PyArray2<f64>>> {
         let c = points(&controls, "controls")?;
-        // SAFETY: `synthesize_into` writes every row when it returns Ok.
-        let v = unsafe { points_array(py, self.inner.rest().len()) };
+        let v = points_array(py, self.inner.rest().len());
         let mut w = v.readwrite();
         let out = rows_mut(&mut w);
         py.allow_threads(|| self.inner.synthesize_into(&c, out)).map_err(to_py)?;
@@ -317,8 +312,7 @@ impl Model {
     /// One frame with per-stage times in seconds: (vertices, {"rotations", "translations", "skinning"}).
     fn synthesize_timed<'py>(&self, py: Python<'py>, controls: PyReadonlyArray2<f64>) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyDict>)> {
         let c = points(&controls, "controls")?;
-        // SAFETY: `synthesize_into` writes every row when it returns Ok.
-        let v = unsafe { points_array(py, self.inner.rest().len()) };
+        let v = points_array(py, self.inner.rest().len());
         let mut w = v.readwrite();
         let out = rows_mut(&mut w);
         let t = py.allow_threads(|| self.inner.synthesize_into(&c, out)).map_err(to_py)?;
