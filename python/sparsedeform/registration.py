@@ -342,7 +342,7 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
         from the graph when its marker-only start lies closer to the scan than the linear
         thin-plate start, see docs/registration-results.md; 0: always the linear start),
         ``graph_data`` (the graph's coarse-ICP data weights per level, default [0.3, 1, 3];
-        empty: markers only)), ``iterations``, ``tolerance``, ``max_normal_angle`` in degrees,
+        empty: markers only), ``iterations``, ``tolerance``, ``max_normal_angle`` in degrees,
         ``distance_rejection``, ``reject_boundary``, ``point_to_plane``, ``marker_outlier``,
         ``marker_stretch``: a marker farther from more than half of its 6 geodesically nearest
         markers than this many times their geodesic distance on the template plus 5% of its

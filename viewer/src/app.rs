@@ -646,7 +646,7 @@ impl ViewerApp {
         let text = format!(
             "{} vertices{} · synth {:.1} ms · draw {:.1} ms · frame {:.1} ms ({fps:.0} fps){}",
             self.scene.n_vertices(),
-            if self.gpu.is_some() { " (GPU)" } else { "" },
+            if self.gpu.is_some() { " (GPU)" } else { " (CPU)" },
             t.synth_ms,
             t.draw_ms,
             t.frame_ms,

@@ -109,11 +109,33 @@ impl GpuDeformer {
         if let Some(why) = unsupported(device) {
             return Err(why);
         }
+        // Whatever wgpu refuses (a shader the driver cannot compile, a buffer it cannot make)
+        // turns the GPU path off with a reason instead of the default handler's panic.
+        device.push_error_scope(wgpu::ErrorFilter::Validation);
+        device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let made = Self::make(device, queue, model);
+        let out_of_memory = pollster::block_on(device.pop_error_scope());
+        let invalid = pollster::block_on(device.pop_error_scope());
+        match (made, invalid.or(out_of_memory)) {
+            (Ok(g), None) => Ok(g),
+            (Err(e), _) => Err(e),
+            (Ok(_), Some(e)) => Err(format!("the graphics device refused the GPU path ({e})")),
+        }
+    }
+
+    fn make(device: &wgpu::Device, queue: &wgpu::Queue, model: &Model) -> Result<GpuDeformer, String> {
         let lbs = model.lbs_operator().ok_or_else(|| format!("the {} method has no bones to skin on the GPU", model.method().name()))?;
         let rest = model.rest();
         let (lo, hi) = crate::render::bounds(rest);
         let origin = [0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), 0.5 * (lo[2] + hi[2])];
-        let max_binding = device.limits().max_storage_buffer_binding_size as usize;
+        let limits = device.limits();
+        let max_binding = (limits.max_storage_buffer_binding_size as u64).min(limits.max_buffer_size) as usize;
+        // The per-vertex buffers the passes write (16 bytes a vertex) and the render's vertex
+        // buffer the shade pass writes whole (24 bytes a vertex) must be bindable too.
+        let largest = rest.len().max(model.details().map_or(0, |d| d.n_detailed()));
+        if 24 * largest > max_binding {
+            return Err(format!("{largest} vertices exceed the {} MB the graphics device binds", max_binding >> 20));
+        }
         let storage = |label: &str, bytes: &[u8]| -> Result<wgpu::Buffer, String> {
             if bytes.len() > max_binding {
                 return Err(format!("the model's {label} ({} MB) exceed the {} MB the graphics device binds", bytes.len() >> 20, max_binding >> 20));
@@ -336,15 +358,15 @@ impl GpuDeformer {
         slice.map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
         });
-        device.poll(wgpu::PollType::Wait).ok()?;
-        rx.recv().ok()?.ok()?;
-        let ticks: [u64; 2] = {
+        let mapped = device.poll(wgpu::PollType::Wait).is_ok() && matches!(rx.recv(), Ok(Ok(())));
+        let ticks: Option<[u64; 2]> = mapped.then(|| {
             let data = slice.get_mapped_range();
             let v: &[u64] = bytemuck::cast_slice(&data);
             [v[0], v[1]]
-        };
+        });
+        // Always: a buffer left mapped (or pending) would fail the next frame's copy.
         t.readback.unmap();
-        Some(ticks[1].saturating_sub(ticks[0]) as f64 * t.period_ns as f64 * 1e-6)
+        ticks.map(|[a, b]| b.saturating_sub(a) as f64 * t.period_ns as f64 * 1e-6)
     }
 }
 

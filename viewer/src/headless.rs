@@ -71,6 +71,8 @@ pub struct BenchReport {
     /// Where the mesh is synthesised: "gpu" (the CPU predicts the rig frame, compute shaders
     /// apply it) or "cpu" (the core's whole synthesis).
     pub path: String,
+    /// Why the GPU path is off, when `path` is "cpu".
+    pub gpu_off_reason: Option<String>,
     /// CPU time of the synthesis per frame: the whole synthesis on the CPU path; the rig
     /// frame's prediction, upload and the compute passes' encoding on the GPU path.
     pub synth_ms_median: f64,
@@ -134,6 +136,7 @@ pub fn bench(app: &mut ViewerApp, adapter: String, size: [u32; 2], frames: usize
         height: size[1],
         frames,
         path: if app.gpu_active() { "gpu" } else { "cpu" }.to_string(),
+        gpu_off_reason: app.gpu_off_reason.clone(),
         synth_ms_median: s,
         upload_bytes_per_frame: upload,
         gpu_deform_ms_median: (!gpu.is_empty()).then(|| median(gpu)),

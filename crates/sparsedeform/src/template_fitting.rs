@@ -103,7 +103,9 @@ pub struct FitOptions {
     /// large-rotation stage: the graph is solved from the markers; when the thin-plate start
     /// about it lies closer to the scan than the linear thin-plate start (module docs), it is
     /// fitted to the scan's closest points (coarse ICP) and the fit goes on from there,
-    /// otherwise from the linear start ([`TemplateFit::graph_used`] says which). 0: always
+    /// otherwise from the linear start ([`TemplateFit::graph_used`] says which; a graph
+    /// stage that fails loses the comparison). With `marker_iterations` 0 there is no
+    /// linear start and the graph is always used. 0: always
     /// the linear start (the method before issue 16). Capped at #V. Default 200
     /// (docs/registration-results.md).
     pub graph_nodes: usize,
@@ -175,7 +177,8 @@ pub struct TemplateFit {
     pub rms_distance: f64,
     /// RMS distance of the marker vertices from their marker points, same unit.
     pub marker_rms: f64,
-    /// Total solver iterations (marker stage included).
+    /// Total solver iterations (the kept start's marker stage included; the start that lost
+    /// the comparison of [`FitOptions::graph_nodes`] is not counted).
     pub iterations: usize,
     /// Template vertices of the markers dropped as wrong (see `marker_outlier`), in the
     /// order they were dropped; `marker_rms` is over the kept ones.
@@ -342,32 +345,45 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
         Ok(x)
     };
     let mut graph_used = false;
-    let x = if options.graph_nodes > 0 {
-        let mut stage = GraphStage::new(template, markers, options)?;
-        iterations += stage.steps;
-        if options.marker_iterations > 0 {
+    let x = if options.graph_nodes > 0 && options.marker_iterations > 0 {
+        // The linear start first: a graph stage that fails (a diverging solve, a singular
+        // system) loses the comparison instead of failing a fit that does not need it.
+        // `iterations` counts the kept start's steps only.
+        let mut linear_steps = 0;
+        let linear = thin_plate(None, &mut linear_steps)?;
+        let graph = GraphStage::new(template, markers, options).and_then(|stage| {
+            let start = graph_start(&stage);
+            let mut steps = 0;
+            let about_graph = thin_plate(Some(&start), &mut steps)?;
+            Ok((stage, about_graph, steps))
+        });
+        match graph {
             // Two starts that both interpolate the markers: the linear thin-plate from the
             // rest pose, and the thin-plate about the rotations of the graph solved from the
             // markers. Where the markers are dense both are close and the linear one is
             // finer (the graph's rotations are node-level); where a segment has no marker
             // the linear one shears it or leaves it behind, off the scan, while the graph
             // carries it rigidly. The scan tells them apart: the start whose surface lies
-            // closer to it (RMS closest-point distance over every vertex) is kept.
-            let linear = thin_plate(None, &mut iterations)?;
-            let about_graph = thin_plate(Some(&graph_start(&stage)), &mut iterations)?;
-            // A tie (both on the scan to rounding) keeps the linear start.
-            if scan_rms(scan, &about_graph) < scan_rms(scan, &linear) - 1e-9 * side {
+            // closer to it (RMS closest-point distance over every vertex) is kept; a tie
+            // (both on the scan to rounding) keeps the linear one.
+            Ok((mut stage, about_graph, steps)) if scan_rms(scan, &about_graph) < scan_rms(scan, &linear) - 1e-9 * side => {
                 graph_used = true;
+                iterations += stage.steps + steps;
                 iterations += stage.fit_to_scan(scan, faces, options, &mass, mean_mass, mean_edge)?;
                 thin_plate(Some(&graph_start(&stage)), &mut iterations)?
-            } else {
+            }
+            _ => {
+                iterations += linear_steps;
                 linear
             }
-        } else {
-            graph_used = true;
-            iterations += stage.fit_to_scan(scan, faces, options, &mass, mean_mass, mean_edge)?;
-            graph_start(&stage)
         }
+    } else if options.graph_nodes > 0 {
+        // no marker stage: the graph alone
+        let mut stage = GraphStage::new(template, markers, options)?;
+        graph_used = true;
+        iterations += stage.steps;
+        iterations += stage.fit_to_scan(scan, faces, options, &mass, mean_mass, mean_edge)?;
+        graph_start(&stage)
     } else if options.marker_iterations > 0 {
         thin_plate(None, &mut iterations)?
     } else {
