@@ -9,6 +9,9 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use egui::{Color32, Pos2, Rect, Sense, Stroke, Vec2};
+use sparsedeform::detail_layer::DetailMode;
+use sparsedeform::rig_frame::{DetailWeights, RigFrame};
+use sparsedeform::rigid_alignment::RigidTransform;
 use sparsedeform::Vec3;
 
 use crate::camera::Camera;
@@ -110,6 +113,8 @@ pub struct ViewerApp {
     pub vertices: Vec<Vec3>,
     /// The GPU path (`gpu_deform.rs`): None synthesises on the CPU.
     gpu: Option<GpuDeformer>,
+    /// Whether the GPU path has written a frame into the current vertex buffer.
+    gpu_drawn: bool,
     /// Why the GPU path is off, when it is.
     pub gpu_off_reason: Option<String>,
     needs_synth: bool,
@@ -164,6 +169,7 @@ impl ViewerApp {
             pose: Vec::new(),
             vertices: Vec::new(),
             gpu,
+            gpu_drawn: false,
             gpu_off_reason,
             needs_synth: true,
             colors_dirty: false,
@@ -206,6 +212,7 @@ impl ViewerApp {
         }
         if on {
             self.gpu = Some(GpuDeformer::new(&self.gfx.device, &self.gfx.queue, &self.doc.model)?);
+            self.gpu_drawn = false;
             self.gpu_off_reason = None;
             self.vertices.clear();
         } else {
@@ -248,6 +255,16 @@ impl ViewerApp {
         self.scene.read_vertices(&self.gfx.device, &self.gfx.queue)
     }
 
+    /// The rest pose as a rig frame: every bone at rest and, `detailed`, the mean detail.
+    pub(crate) fn rest_rig_frame(&self, detailed: bool) -> RigFrame {
+        let bones = self.doc.model.lbs_operator().map_or(0, |l| l.n_bones());
+        let examples = self.doc.model.details().map_or(0, |d| d.n_examples());
+        RigFrame {
+            pose_from_rest: vec![RigidTransform::identity(); bones],
+            detail: detailed.then(|| DetailWeights { mode: DetailMode::Predicted, weights: vec![0.0; examples] }),
+        }
+    }
+
     /// Uploads the topology of the detailed (or base) mesh when the shown one changes; the
     /// grid goes under `points` (None: the rest pose).
     fn show_topology(&mut self, detailed: bool, n: usize, points: Option<&[Vec3]>) {
@@ -258,6 +275,7 @@ impl ViewerApp {
             };
             let points = points.unwrap_or(self.doc.model.rest());
             self.scene.set_mesh(&self.gfx.device, n, points, faces, &vec![SKIN; n]);
+            self.gpu_drawn = false;
             self.shown_detailed = detailed;
             self.colors_dirty = true;
         }
@@ -276,16 +294,24 @@ impl ViewerApp {
             // The CPU predicts the rig frame; the GPU skins, subdivides, displaces and shades.
             let detailed = want_details && gpu.has_details();
             let n = gpu.n_vertices(detailed);
-            match self.doc.rig_frame(&self.pose, detailed) {
-                Ok(frame) => {
-                    self.show_topology(detailed, n, None);
-                    let (gpu, scene) = (self.gpu.as_mut().expect("checked"), &self.scene);
-                    let buffer = scene.vertex_buffer().expect("a mesh is always uploaded");
-                    if let Err(e) = gpu.run(&self.gfx.device, &self.gfx.queue, &frame, detailed, buffer) {
-                        self.status = format!("GPU synthesis failed: {e}");
-                    }
+            let fresh = detailed != self.shown_detailed || n != self.scene.n_vertices() || !self.gpu_drawn;
+            let frame = match self.doc.rig_frame(&self.pose, detailed) {
+                Ok(frame) => Some(frame),
+                Err(e) => {
+                    self.status = e;
+                    // As the CPU path: keep the mesh shown, or show the rest pose (every bone
+                    // at rest, the mean detail) where there is none yet.
+                    fresh.then(|| self.rest_rig_frame(detailed))
                 }
-                Err(e) => self.status = e,
+            };
+            if let Some(frame) = frame {
+                self.show_topology(detailed, n, None);
+                let (gpu, scene) = (self.gpu.as_mut().expect("checked"), &self.scene);
+                let buffer = scene.vertex_buffer().expect("a mesh is always uploaded");
+                match gpu.run(&self.gfx.device, &self.gfx.queue, &frame, detailed, buffer) {
+                    Ok(()) => self.gpu_drawn = true,
+                    Err(e) => self.status = format!("GPU synthesis failed: {e}"),
+                }
             }
         } else {
             match self.doc.synthesize(&self.pose, want_details) {

@@ -474,6 +474,29 @@ mod tests {
     }
 
     #[test]
+    fn the_rest_frame_shown_after_an_error_is_the_cores_rest_frame() {
+        let app = app(true);
+        let (gfx, _) = crate::headless::device().unwrap();
+        let mut gpu = super::GpuDeformer::new(&gfx.device, &gfx.queue, &app.doc.model).unwrap();
+        for detailed in [false, true] {
+            let frame = app.rest_rig_frame(detailed);
+            let n = gpu.n_vertices(detailed);
+            let usage = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC;
+            let buffer = gfx.device.create_buffer(&wgpu::BufferDescriptor { label: None, size: 24 * n as u64, usage, mapped_at_creation: false });
+            gpu.run(&gfx.device, &gfx.queue, &frame, detailed, &buffer).unwrap();
+            let bytes = crate::render::read_buffer(&gfx.device, &gfx.queue, &buffer, 24 * n as u64).unwrap();
+            let rows: &[[f32; 6]] = bytemuck::cast_slice(&bytes);
+            let cpu = if detailed { app.doc.model.apply_rig_frame_detailed(&frame).unwrap().1 } else { app.doc.model.skin(&frame).unwrap() };
+            let faces = if detailed { app.doc.model.detailed_faces().unwrap() } else { app.doc.model.faces() };
+            let (dp, angle) = compare(rows, &cpu, faces);
+            assert!(dp <= 1e-5 && angle < 1e-3, "detailed {detailed}: {dp:.2e} of the bbox, {angle:.2e} rad");
+        }
+        let skinned = app.doc.model.skin(&app.rest_rig_frame(false)).unwrap();
+        let off = skinned.iter().zip(app.doc.model.rest()).map(|(a, b)| (0..3).map(|d| (a[d] - b[d]).abs()).fold(0.0, f64::max)).fold(0.0, f64::max);
+        assert!(off < 1e-12, "bones at rest skin to the rest pose (off by {off:.1e})");
+    }
+
+    #[test]
     fn a_rig_frame_of_the_wrong_size_is_refused() {
         let mut app = app(true);
         app.update_mesh();
