@@ -111,6 +111,9 @@ pub struct ViewerApp {
     /// The mesh shown, #V, on the CPU path (empty on the GPU path: see
     /// [`Self::shown_vertices`]).
     pub vertices: Vec<Vec3>,
+    /// The CPU path's next output and its base scratch, reused between frames.
+    spare: Vec<Vec3>,
+    base_scratch: Vec<Vec3>,
     /// The GPU path (`gpu_deform.rs`): None synthesises on the CPU.
     gpu: Option<GpuDeformer>,
     /// Whether the GPU path has written a frame into the current vertex buffer.
@@ -168,6 +171,8 @@ impl ViewerApp {
             ik,
             pose: Vec::new(),
             vertices: Vec::new(),
+            spare: Vec::new(),
+            base_scratch: Vec::new(),
             gpu,
             gpu_drawn: false,
             gpu_off_reason,
@@ -314,14 +319,20 @@ impl ViewerApp {
                 }
             }
         } else {
-            match self.doc.synthesize(&self.pose, want_details) {
-                Ok(v) => {
+            // Into the spare buffer, swapped in on success: no allocation per frame, and the
+            // mesh shown stays whole when a synthesis fails.
+            let (mut v, mut base) = (std::mem::take(&mut self.spare), std::mem::take(&mut self.base_scratch));
+            let result = self.doc.synthesize_into(&self.pose, want_details, &mut v, &mut base);
+            self.base_scratch = base;
+            match result {
+                Ok(()) => {
                     // Details on or off switch the topology: upload the other mesh.
                     let detailed = v.len() != self.doc.model.rest().len();
                     self.show_topology(detailed, v.len(), Some(&v));
-                    self.vertices = v;
+                    self.spare = std::mem::replace(&mut self.vertices, v);
                 }
                 Err(e) => {
+                    self.spare = v;
                     self.status = e;
                     if self.vertices.is_empty() {
                         self.vertices = self.doc.model.rest().to_vec();
@@ -709,6 +720,24 @@ mod tests {
         let (gfx, _) = headless::device().expect("a graphics adapter (lavapipe in CI)");
         let doc = Document::new(fixture::model(), "bar.model".into(), Some(fixture::track(frames)), None, None).unwrap();
         ViewerApp::new(doc, gfx, None)
+    }
+
+    #[test]
+    fn the_cpu_path_reusing_its_buffers_gives_the_cores_meshes() {
+        let (gfx, _) = headless::device().expect("a graphics adapter (lavapipe in CI)");
+        let doc = Document::new(fixture::detailed_model(), "bar.model".into(), Some(fixture::detailed_track(5)), None, None).unwrap();
+        let mut app = ViewerApp::new(doc, gfx, None);
+        app.set_gpu(false).unwrap();
+        // frames, details off and on again: each mesh written over the previous buffers
+        for (frame, details) in [(1, true), (4, true), (2, false), (3, true), (0, true)] {
+            app.details = details;
+            app.set_frame(frame);
+            app.needs_synth = true;
+            app.update_mesh();
+            let expected = if details { app.doc.model.synthesize_detailed(&app.pose, DetailMode::Predicted).unwrap().1 } else { app.doc.model.synthesize(&app.pose).unwrap() };
+            assert_eq!(app.vertices, expected, "frame {frame}, details {details}");
+            assert_eq!(app.n_vertices(), expected.len());
+        }
     }
 
     /// One egui frame of the whole app, 900 × 700 points, with these input events.

@@ -95,10 +95,26 @@ impl Document {
     /// The mesh for control positions `pose`: the base (#V), or with `details` on a model that
     /// has a detail layer the detailed mesh (#V', faces `model.detailed_faces()`, Eq. 4).
     pub fn synthesize(&self, pose: &[Vec3], details: bool) -> Result<Vec<Vec3>, String> {
-        if details && self.has_details() {
-            return self.model.synthesize_detailed(pose, DetailMode::Predicted).map(|(_, d)| d).map_err(|e| format!("detailed synthesis failed: {e}"));
+        let (mut out, mut base) = (Vec::new(), Vec::new());
+        self.synthesize_into(pose, details, &mut out, &mut base)?;
+        Ok(out)
+    }
+
+    /// [`Self::synthesize`] into `out` (resized; its old allocation reused), with `base` the
+    /// detailed synthesis's scratch for the base mesh; on an error `out` holds no mesh.
+    pub fn synthesize_into(&self, pose: &[Vec3], details: bool, out: &mut Vec<Vec3>, base: &mut Vec<Vec3>) -> Result<(), String> {
+        let n = self.model.rest().len();
+        match self.model.details() {
+            Some(layer) if details => {
+                out.resize(layer.n_detailed(), [0.0; 3]);
+                base.resize(n, [0.0; 3]);
+                self.model.synthesize_detailed_into(pose, DetailMode::Predicted, base, out).map(|_| ()).map_err(|e| format!("detailed synthesis failed: {e}"))
+            }
+            _ => {
+                out.resize(n, [0.0; 3]);
+                self.model.synthesize_into(pose, out).map(|_| ()).map_err(|e| format!("synthesis failed: {e}"))
+            }
         }
-        self.model.synthesize(pose).map_err(|e| format!("synthesis failed: {e}"))
     }
 
     /// The rig frame for control positions `pose` (the GPU path's input): the bones'
