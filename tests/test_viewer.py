@@ -62,6 +62,11 @@ def test_view_passes_the_files_and_the_exit_code_through(model_file, tmp_path):
     p = run("view", model_file, track, "--ik", "skeleton.json", env=environment(SPARSEDEFORM_VIEWER=str(fake)))
     assert p.returncode == 3
     assert log.read_text().split("\n")[:4] == [str(model_file), str(track), "--ik", "skeleton.json"]
+    p = run("view", model_file, "--synthesis", "cpu", env=environment(SPARSEDEFORM_VIEWER=str(fake)))
+    assert p.returncode == 3
+    assert log.read_text().split("\n")[:3] == [str(model_file), "--synthesis", "cpu"]
+    p = run("view", model_file, "--synthesis", "tpu", env=environment(SPARSEDEFORM_VIEWER=str(fake)))
+    assert p.returncode == 2
 
 
 def test_render_preview_never_raises(model_file, tmp_path, monkeypatch):

@@ -377,6 +377,9 @@ def _parser() -> argparse.ArgumentParser:
     view.add_argument("model")
     view.add_argument("track", nargs="?", help="control-point track (.npz or .csv)")
     view.add_argument("--ik", metavar="SKELETON", help="skeleton.json: start in IK end-effector mode")
+    view.add_argument("--synthesis", choices=["auto", "gpu", "cpu"],
+                      help="where the viewer synthesises the mesh: on a GPU's compute shaders, uploading only the "
+                           "frame's rig state, or the CPU (default auto: the GPU on a real GPU, else the CPU)")
     view.set_defaults(run=_view)
     rg = sub.add_parser("register", help="register raw scans of any topology to a template (§5)",
                         description="Rigidly align every scan to the template from its markers, fit the template "
@@ -897,7 +900,8 @@ def _export(args: argparse.Namespace) -> None:
 def _view(args: argparse.Namespace) -> None:
     from .viewer import launch_viewer
 
-    code = launch_viewer(args.model, args.track, ["--ik", args.ik] if args.ik else [])
+    extra = (["--ik", args.ik] if args.ik else []) + (["--synthesis", args.synthesis] if args.synthesis else [])
+    code = launch_viewer(args.model, args.track, extra)
     if code != 0:
         raise SystemExit(code)
 def _register(args: argparse.Namespace) -> None:
