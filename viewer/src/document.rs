@@ -94,14 +94,8 @@ impl Document {
 
     /// The mesh for control positions `pose`: the base (#V), or with `details` on a model that
     /// has a detail layer the detailed mesh (#V', faces `model.detailed_faces()`, Eq. 4).
-    pub fn synthesize(&self, pose: &[Vec3], details: bool) -> Result<Vec<Vec3>, String> {
-        let (mut out, mut base) = (Vec::new(), Vec::new());
-        self.synthesize_into(pose, details, &mut out, &mut base)?;
-        Ok(out)
-    }
-
-    /// [`Self::synthesize`] into `out` (resized; its old allocation reused), with `base` the
-    /// detailed synthesis's scratch for the base mesh; on an error `out` holds no mesh.
+    /// Written into `out` (resized; its old allocation reused), with `base` the detailed
+    /// synthesis's scratch for the base mesh; on an error `out` holds no mesh.
     pub fn synthesize_into(&self, pose: &[Vec3], details: bool, out: &mut Vec<Vec3>, base: &mut Vec<Vec3>) -> Result<(), String> {
         let n = self.model.rest().len();
         match self.model.details() {

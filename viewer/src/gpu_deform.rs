@@ -353,14 +353,8 @@ impl GpuDeformer {
     /// where the device has none). Blocks until that frame is done.
     pub fn last_gpu_ms(&self, device: &wgpu::Device) -> Option<f64> {
         let t = self.timer.as_ref()?;
-        let slice = t.readback.slice(..);
-        let (tx, rx) = std::sync::mpsc::channel();
-        slice.map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        let mapped = device.poll(wgpu::PollType::Wait).is_ok() && matches!(rx.recv(), Ok(Ok(())));
-        let ticks: Option<[u64; 2]> = mapped.then(|| {
-            let data = slice.get_mapped_range();
+        let ticks: Option<[u64; 2]> = crate::render::map_read(device, &t.readback).then(|| {
+            let data = t.readback.slice(..).get_mapped_range();
             let v: &[u64] = bytemuck::cast_slice(&data);
             [v[0], v[1]]
         });

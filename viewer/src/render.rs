@@ -394,14 +394,10 @@ impl SceneRenderer {
             wgpu::Extent3d { width: w, height: h, depth_or_array_layers: 1 },
         );
         queue.submit([encoder.finish()]);
-        let slice = buffer.slice(..);
-        let (tx, rx) = std::sync::mpsc::channel();
-        slice.map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        device.poll(wgpu::PollType::Wait).ok()?;
-        rx.recv().ok()?.ok()?;
-        let data = slice.get_mapped_range();
+        if !map_read(device, &buffer) {
+            return None;
+        }
+        let data = buffer.slice(..).get_mapped_range();
         let mut out = Vec::with_capacity((w * h * 4) as usize);
         for y in 0..h as usize {
             out.extend_from_slice(&data[y * row as usize..][..(w * 4) as usize]);
@@ -460,14 +456,21 @@ pub fn read_buffer(device: &wgpu::Device, queue: &wgpu::Queue, buffer: &wgpu::Bu
     let mut encoder = device.create_command_encoder(&Default::default());
     encoder.copy_buffer_to_buffer(buffer, 0, &staging, 0, size);
     queue.submit([encoder.finish()]);
-    let slice = staging.slice(..);
-    let (tx, rx) = std::sync::mpsc::channel();
-    slice.map_async(wgpu::MapMode::Read, move |r| {
-        let _ = tx.send(r);
-    });
-    device.poll(wgpu::PollType::Wait).ok()?;
-    rx.recv().ok()?.ok()?;
-    let out = slice.get_mapped_range().to_vec();
+    if !map_read(device, &staging) {
+        return None;
+    }
+    let out = staging.slice(..).get_mapped_range().to_vec();
     staging.unmap();
     Some(out)
+}
+
+/// Maps all of `buffer` (which has `MAP_READ`) for reading and waits for it; whether it is
+/// mapped. On false the caller must still `unmap` a buffer it keeps (a pending map would
+/// fail its next use).
+pub fn map_read(device: &wgpu::Device, buffer: &wgpu::Buffer) -> bool {
+    let (tx, rx) = std::sync::mpsc::channel();
+    buffer.slice(..).map_async(wgpu::MapMode::Read, move |r| {
+        let _ = tx.send(r);
+    });
+    device.poll(wgpu::PollType::Wait).is_ok() && matches!(rx.recv(), Ok(Ok(())))
 }
