@@ -39,8 +39,9 @@ use std::time::Instant;
 /// exactly as the per-vertex sum of [`DetailLayer::displacements`]).
 const BLOCK: usize = 8;
 
-/// Detailed vertices per parallel work item of the synthesis (a multiple of [`BLOCK`]).
-const CHUNK: usize = 4096;
+/// Detailed vertices per parallel work item of the synthesis (a multiple of [`BLOCK`]): the
+/// normals operator's span.
+const CHUNK: usize = crate::normals::SPAN;
 
 /// Row-major (#V × F) quantised displacements in the blocked layout of `DetailLayer::quantised`.
 fn blocked(row_major: &[i16], n: usize) -> Vec<i16> {
@@ -503,40 +504,33 @@ impl DetailLayer {
         Ok((times, finite))
     }
 
-    /// The detailed vertices `first..first + out.len()` (`first` a multiple of [`BLOCK`]):
-    /// each one's fan normal in `fine` and displacement along it; whether all are finite.
-    /// On x86-64 CPUs with AVX2 the same code is compiled for 256-bit registers (nothing is
-    /// fused, so both give the same bits).
+    /// The detailed vertices `first..first + out.len()` (`first` a multiple of [`CHUNK`]):
+    /// their displacements, then each one's fan normal in `fine` and the displacement along
+    /// it ([`VertexNormalsOperator::displace_span`]); whether all are finite.
     fn displace_chunk(&self, first: usize, fine: &[Vec3], w: &[f64], gains: Option<&[f32]>, out: &mut [Vec3]) -> bool {
+        let mut h = [0.0f64; CHUNK];
+        let h = &mut h[..out.len()];
+        self.chunk_displacements(first, w, gains, h);
+        self.normals.displace_span(first / CHUNK, fine, h, out)
+    }
+
+    /// The displacements of the detailed vertices `first..first + h.len()` (`first` a multiple
+    /// of [`BLOCK`]), a block of [`BLOCK`] at a time. On x86-64 CPUs with AVX2 and FMA in
+    /// 256-bit registers with fused multiply-adds (a rounding difference from the plain build,
+    /// which gives the bits of [`Self::displacement`]).
+    fn chunk_displacements(&self, first: usize, w: &[f64], gains: Option<&[f32]>, h: &mut [f64]) {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the running CPU supports AVX2, checked just above.
-            return unsafe { self.displace_chunk_avx2(first, fine, w, gains, out) };
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the running CPU supports AVX2 and FMA, checked just above.
+            return unsafe { self.chunk_displacements_avx2(first, w, gains, h) };
         }
-        self.displace_chunk_portable(first, fine, w, gains, out)
+        self.chunk_displacements_portable(first, w, gains, h)
     }
 
-    /// # Safety
-    /// The running CPU must support AVX2.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn displace_chunk_avx2(&self, first: usize, fine: &[Vec3], w: &[f64], gains: Option<&[f32]>, out: &mut [Vec3]) -> bool {
-        assert_eq!(fine.len(), self.normals.n_vertices(), "detailed vertex count");
-        // SAFETY: AVX2 is there (the caller's contract) and `fine` has the operator's size.
-        self.displace_chunk_with(first, fine, w, gains, out, |i| unsafe { self.normals.normal_at_avx2(i, fine) })
-    }
-
-    fn displace_chunk_portable(&self, first: usize, fine: &[Vec3], w: &[f64], gains: Option<&[f32]>, out: &mut [Vec3]) -> bool {
-        self.displace_chunk_with(first, fine, w, gains, out, |i| self.normals.normal_at(i, fine))
-    }
-
-    #[inline(always)]
-    fn displace_chunk_with(&self, first: usize, fine: &[Vec3], w: &[f64], gains: Option<&[f32]>, out: &mut [Vec3], normal: impl Fn(usize) -> Vec3) -> bool {
+    fn chunk_displacements_portable(&self, first: usize, w: &[f64], gains: Option<&[f32]>, h: &mut [f64]) {
         debug_assert_eq!(first % BLOCK, 0);
         let n = self.n_examples;
-        // Stays 0 unless a coordinate is infinite or NaN (`x · 0` is then NaN): no branch per vertex.
-        let mut not_finite = 0.0f64;
-        for (b, out) in out.chunks_mut(BLOCK).enumerate() {
+        for (b, h) in h.chunks_mut(BLOCK).enumerate() {
             let i0 = first + b * BLOCK;
             // The block's 8 sums, lane by lane in example order (as `displacement`).
             let mut s = [0.0f64; BLOCK];
@@ -546,20 +540,69 @@ impl DetailLayer {
                     s[k] += q[k] as f64 * wf;
                 }
             }
-            for (k, o) in out.iter_mut().enumerate() {
+            for (k, d) in h.iter_mut().enumerate() {
                 let i = i0 + k;
                 let g = gains.map_or(1.0, |g| g[i] as f64);
-                let d = self.mean[i] as f64 + g * self.step[i] as f64 * s[k];
-                let nrm = normal(i);
-                let p = fine[i];
-                *o = [p[0] + d * nrm[0], p[1] + d * nrm[1], p[2] + d * nrm[2]];
-                not_finite += (o[0] * 0.0) + (o[1] * 0.0) + (o[2] * 0.0);
+                *d = self.mean[i] as f64 + g * self.step[i] as f64 * s[k];
             }
         }
-        not_finite == 0.0
     }
 
-    /// Appends the layer to a model file payload.
+    /// # Safety
+    /// The running CPU must support AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn chunk_displacements_avx2(&self, first: usize, w: &[f64], gains: Option<&[f32]>, h: &mut [f64]) {
+        use std::arch::x86_64::*;
+        debug_assert_eq!(first % BLOCK, 0);
+        let n = self.n_examples;
+        let nf = self.n_detailed();
+        assert!(w.len() >= n && (first + h.len()).div_ceil(BLOCK) * BLOCK * n <= self.quantised.len(), "detail blocks");
+        assert!(first + h.len() <= nf && self.mean.len() == nf && self.step.len() == nf && gains.is_none_or(|g| g.len() == nf), "detail vertices");
+        for (b, h) in h.chunks_mut(BLOCK).enumerate() {
+            let i0 = first + b * BLOCK;
+            let q = self.quantised.as_ptr().add(i0 * n);
+            let (mut s0, mut s1) = (_mm256_setzero_pd(), _mm256_setzero_pd());
+            for (f, &wf) in w.iter().enumerate().take(n) {
+                // SAFETY: block `i0 / BLOCK` of the quantised values exists (asserted above).
+                let v = _mm256_cvtepi16_epi32(unsafe { _mm_loadu_si128(q.add(f * BLOCK) as *const __m128i) });
+                let wf = _mm256_set1_pd(wf);
+                s0 = _mm256_fmadd_pd(_mm256_cvtepi32_pd(_mm256_castsi256_si128(v)), wf, s0);
+                s1 = _mm256_fmadd_pd(_mm256_cvtepi32_pd(_mm256_extracti128_si256::<1>(v)), wf, s1);
+            }
+            if h.len() == BLOCK {
+                // d = mean + (gain · step) · s, eight vertices of `f32` data at once.
+                // SAFETY: vertices i0..i0 + 8 exist (a full block), eight f64 into `h`.
+                unsafe {
+                    let wide = |v: &[f32]| {
+                        let x = _mm256_loadu_ps(v.as_ptr().add(i0));
+                        (_mm256_cvtps_pd(_mm256_castps256_ps128(x)), _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(x)))
+                    };
+                    let (m0, m1) = wide(&self.mean);
+                    let (mut c0, mut c1) = wide(&self.step);
+                    if let Some(g) = gains {
+                        let (g0, g1) = wide(g);
+                        (c0, c1) = (_mm256_mul_pd(g0, c0), _mm256_mul_pd(g1, c1));
+                    }
+                    _mm256_storeu_pd(h.as_mut_ptr(), _mm256_fmadd_pd(c0, s0, m0));
+                    _mm256_storeu_pd(h.as_mut_ptr().add(4), _mm256_fmadd_pd(c1, s1, m1));
+                }
+                continue;
+            }
+            let mut s = [0.0f64; BLOCK];
+            // SAFETY: eight f64 into an eight-element array.
+            unsafe {
+                _mm256_storeu_pd(s.as_mut_ptr(), s0);
+                _mm256_storeu_pd(s.as_mut_ptr().add(4), s1);
+            }
+            for (k, d) in h.iter_mut().enumerate() {
+                let i = i0 + k;
+                let g = gains.map_or(1.0, |g| g[i] as f64);
+                *d = (g * self.step[i] as f64).mul_add(s[k], self.mean[i] as f64);
+            }
+        }
+    }
+
     pub(crate) fn write(&self, w: &mut Writer) {
         w.u64(b"DLVL", self.levels() as u64);
         w.u64(b"DNEX", self.n_examples as u64);
@@ -888,6 +931,17 @@ mod tests {
         let side = (0..3).map(|k| hi[k] - lo[k]).fold(0.0, f64::max);
         for x in [0.3, 0.8] {
             let h = layer.displacements(DetailMode::Predicted, &[x], None).unwrap();
+            // The chunk's displacements (the vector build where the CPU has one) and the plain ones.
+            let w = layer.blend_weights(DetailMode::Predicted, &[x], None).unwrap().unwrap();
+            for gains in [Some(&layer.gain[..]), None] {
+                let (mut a, mut b) = (vec![0.0; fine.len()], vec![0.0; fine.len()]);
+                layer.chunk_displacements(0, &w, gains, &mut a);
+                layer.chunk_displacements_portable(0, &w, gains, &mut b);
+                for i in 0..fine.len() {
+                    let want = if gains.is_some() { h[i] } else { b[i] };
+                    assert!((a[i] - want).abs() <= 1e-14 * (1.0 + want.abs()) && b[i] == want, "vertex {i}: {} vs {want}", a[i]);
+                }
+            }
             let (got, _) = layer.synthesize(&posed, DetailMode::Predicted, &[x], None).unwrap();
             for i in 0..fine.len() {
                 for k in 0..3 {

@@ -70,10 +70,73 @@ pub struct VertexNormalsOperator {
     /// first of each fan marked with [`FAN_START`].
     offsets: Vec<u32>,
     fans: Vec<u32>,
+    /// The same fans regrouped for [`Self::displace_span`]'s four-vertex gather.
+    groups: FanGroups,
 }
 
 /// Marks the first neighbour of a fan (no triangle closes on it).
 pub const FAN_START: u32 = 1 << 31;
+
+/// Vertices per span of [`VertexNormalsOperator::displace_span`] (a caller's parallel work
+/// item; a multiple of 8).
+pub const SPAN: usize = 4096;
+
+/// Vertices gathered together by the vector build of [`VertexNormalsOperator::displace_span`]
+/// (the lanes of a 256-bit `f64` register).
+const LANES: usize = 4;
+
+/// The fans of each span of [`SPAN`] vertices as groups of [`LANES`] vertices that have one
+/// fan each, of one length (lane = vertex: most vertices of a Loop mesh have valence 6, so
+/// seven entries), and the span's other vertices (several fans, or too few of a length to
+/// fill a group), taken one at a time. Built from the fans, kept in memory, not in the model.
+#[derive(Debug, Clone, Default)]
+struct FanGroups {
+    /// Span `s`'s groups are `span_groups[s]..span_groups[s + 1]` (#spans + 1).
+    span_groups: Vec<u32>,
+    /// Group `g` is `words[group_offsets[g]..group_offsets[g + 1]]` (#G + 1): its [`LANES`]
+    /// vertices, then for each fan position `t` (`t = 0` the fan's first) their neighbours `t`.
+    group_offsets: Vec<usize>,
+    words: Vec<u32>,
+    /// Span `s`'s other vertices are `rest[span_rest[s]..span_rest[s + 1]]` (#spans + 1).
+    span_rest: Vec<u32>,
+    rest: Vec<u32>,
+}
+
+/// [`FanGroups`] of the fans `fans`/`offsets` of [`VertexNormalsOperator`]; within a span,
+/// groups by ascending fan length, each of vertices in ascending order.
+fn fan_groups(offsets: &[u32], fans: &[u32]) -> FanGroups {
+    let n = offsets.len() - 1;
+    let mut g = FanGroups { span_groups: vec![0], group_offsets: vec![0], span_rest: vec![0], ..Default::default() };
+    let mut by_len: Vec<Vec<u32>> = Vec::new();
+    for first in (0..n).step_by(SPAN) {
+        for i in first..(first + SPAN).min(n) {
+            let f = &fans[offsets[i] as usize..offsets[i + 1] as usize];
+            if f.len() >= 2 && f[1..].iter().all(|&e| e & FAN_START == 0) {
+                if by_len.len() <= f.len() {
+                    by_len.resize(f.len() + 1, Vec::new());
+                }
+                by_len[f.len()].push(i as u32);
+            } else {
+                g.rest.push(i as u32);
+            }
+        }
+        for (len, vs) in by_len.iter_mut().enumerate() {
+            let mut quads = vs.chunks_exact(LANES);
+            for q in &mut quads {
+                g.words.extend_from_slice(q);
+                for t in 0..len {
+                    g.words.extend(q.iter().map(|&i| fans[offsets[i as usize] as usize + t] & !FAN_START));
+                }
+                g.group_offsets.push(g.words.len());
+            }
+            g.rest.extend_from_slice(quads.remainder());
+            vs.clear();
+        }
+        g.span_groups.push((g.group_offsets.len() - 1) as u32);
+        g.span_rest.push(g.rest.len() as u32);
+    }
+    g
+}
 
 impl VertexNormalsOperator {
     /// For `faces` (#T) over `n_vertices` vertices (validated; fewer than 2³¹ vertices).
@@ -119,7 +182,8 @@ impl VertexNormalsOperator {
             fans.extend_from_slice(&f);
             offsets.push(fans.len() as u32);
         }
-        Ok(Self { offsets, fans })
+        let groups = fan_groups(&offsets, &fans);
+        Ok(Self { offsets, fans, groups })
     }
 
     /// #V.
@@ -136,9 +200,11 @@ impl VertexNormalsOperator {
         (&self.offsets, &self.fans)
     }
 
-    /// Bytes of the operator's per-frame data (the fans and their offsets).
+    /// Bytes of the operator's per-frame data (the fans, their offsets, and the fans
+    /// regrouped for [`Self::displace_span`]).
     pub fn bytes(&self) -> usize {
-        4 * (self.offsets.len() + self.fans.len())
+        let g = &self.groups;
+        4 * (self.offsets.len() + self.fans.len() + g.span_groups.len() + g.words.len() + g.span_rest.len() + g.rest.len()) + 8 * g.group_offsets.len()
     }
 
     /// The unit normal of vertex `i` of `vertices` (#V, unchecked beyond the indexing);
@@ -201,6 +267,129 @@ impl VertexNormalsOperator {
         unsafe { _mm256_storeu_pd(v.as_mut_ptr(), s) };
         let len = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
         if len > 0.0 { [v[0] / len, v[1] / len, v[2] / len] } else { [0.0; 3] }
+    }
+
+    /// The vertices of span `span` (`i ∈ first..first + out.len()`, `first = span · SPAN`)
+    /// displaced along their unit normals in `vertices` (#V): `out[i − first] = p_i + h[i −
+    /// first] · n_i` with `n_i` of [`Self::normal_at`] (a vertex whose faces cancel out stays
+    /// at `p_i`); `out` and `h` as long as the span. Whether every coordinate written (and
+    /// every `h`) is finite. This is the detail layer's per-frame pass (Eq. 4).
+    ///
+    /// On x86-64 CPUs with AVX2 and FMA, four vertices at a time ([`FanGroups`]): the
+    /// differences and cross products of four fans in one register per coordinate, fused
+    /// multiply-adds, one square root and division per four vertices, `p + (h / |s|) s`.
+    /// That rounds differently from the plain build (`p + h (s / |s|)`, the bits of the
+    /// straightforward per-vertex code): both are `f64`, within a few units in the last place
+    /// of the normal and of `p` (tested far from the origin).
+    #[track_caller]
+    pub fn displace_span(&self, span: usize, vertices: &[Vec3], h: &[f64], out: &mut [Vec3]) -> bool {
+        assert_eq!(vertices.len(), self.n_vertices(), "normals: vertex count");
+        let first = span * SPAN;
+        assert!(first < self.n_vertices(), "normals: span {span} past the vertices");
+        let len = SPAN.min(self.n_vertices() - first);
+        assert_eq!(out.len(), len, "normals: span output length");
+        assert_eq!(h.len(), len, "normals: span displacement length");
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: AVX2 and FMA checked just above; the lengths checked above.
+            return unsafe { self.displace_span_avx2(span, vertices, h, out) };
+        }
+        self.displace_span_portable(first, vertices, h, out)
+    }
+
+    /// [`Self::displace_span`], one vertex at a time in order.
+    fn displace_span_portable(&self, first: usize, vertices: &[Vec3], h: &[f64], out: &mut [Vec3]) -> bool {
+        // Stays 0 unless a coordinate is infinite or NaN (`x · 0` is then NaN): no branch per vertex.
+        let mut not_finite = 0.0f64;
+        for (k, (o, &d)) in out.iter_mut().zip(h).enumerate() {
+            let nrm = self.normal_at(first + k, vertices);
+            let p = vertices[first + k];
+            *o = [p[0] + d * nrm[0], p[1] + d * nrm[1], p[2] + d * nrm[2]];
+            not_finite += (o[0] * 0.0) + (o[1] * 0.0) + (o[2] * 0.0);
+        }
+        not_finite == 0.0
+    }
+
+    /// [`Self::displace_span`] four vertices at a time.
+    ///
+    /// # Safety
+    /// The running CPU must support AVX2 and FMA; `vertices` has [`Self::n_vertices`]
+    /// entries, `out` and `h` the span's length.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn displace_span_avx2(&self, span: usize, vertices: &[Vec3], h: &[f64], out: &mut [Vec3]) -> bool {
+        use std::arch::x86_64::*;
+        let first = span * SPAN;
+        let g = &self.groups;
+        // xyz lanes, no read past a vertex (the last one ends the buffer).
+        let mask = _mm256_setr_epi64x(-1, -1, -1, 0);
+        let base = vertices.as_ptr() as *const f64;
+        // SAFETY (all loads): every vertex and fan entry of a group is below `vertices.len()`.
+        let load = |j: u32| unsafe { _mm256_maskload_pd(base.add(3 * j as usize), mask) };
+        // Four vertices' x, y, z, lane = vertex.
+        let soa = |v: &[u32]| {
+            let (a, b, c, d) = (load(v[0]), load(v[1]), load(v[2]), load(v[3]));
+            let (t0, t1) = (_mm256_unpacklo_pd(a, b), _mm256_unpackhi_pd(a, b));
+            let (t2, t3) = (_mm256_unpacklo_pd(c, d), _mm256_unpackhi_pd(c, d));
+            [_mm256_permute2f128_pd::<0x20>(t0, t2), _mm256_permute2f128_pd::<0x20>(t1, t3), _mm256_permute2f128_pd::<0x31>(t0, t2)]
+        };
+        let zero = _mm256_setzero_pd();
+        let mut bad = zero;
+        let o_ptr = out.as_mut_ptr() as *mut f64;
+        for gi in g.span_groups[span] as usize..g.span_groups[span + 1] as usize {
+            // SAFETY: the group offsets are within `words`, by construction.
+            let words = unsafe { g.words.get_unchecked(g.group_offsets[gi]..g.group_offsets[gi + 1]) };
+            let (vs, rows) = words.split_at(LANES);
+            let p = soa(vs);
+            let q = soa(&rows[..LANES]);
+            let mut prev = [_mm256_sub_pd(q[0], p[0]), _mm256_sub_pd(q[1], p[1]), _mm256_sub_pd(q[2], p[2])];
+            let mut s = [zero; 3];
+            for row in rows[LANES..].chunks_exact(LANES) {
+                let q = soa(row);
+                let d = [_mm256_sub_pd(q[0], p[0]), _mm256_sub_pd(q[1], p[1]), _mm256_sub_pd(q[2], p[2])];
+                // s += prev × d.
+                s[0] = _mm256_fnmadd_pd(prev[2], d[1], _mm256_fmadd_pd(prev[1], d[2], s[0]));
+                s[1] = _mm256_fnmadd_pd(prev[0], d[2], _mm256_fmadd_pd(prev[2], d[0], s[1]));
+                s[2] = _mm256_fnmadd_pd(prev[1], d[0], _mm256_fmadd_pd(prev[0], d[1], s[2]));
+                prev = d;
+            }
+            let len2 = _mm256_fmadd_pd(s[0], s[0], _mm256_fmadd_pd(s[1], s[1], _mm256_mul_pd(s[2], s[2])));
+            let k = [vs[0] as usize - first, vs[1] as usize - first, vs[2] as usize - first, vs[3] as usize - first];
+            // SAFETY: a group's vertices lie in its span, so `k` indexes `h` and `out`.
+            let hv = unsafe { _mm256_setr_pd(*h.get_unchecked(k[0]), *h.get_unchecked(k[1]), *h.get_unchecked(k[2]), *h.get_unchecked(k[3])) };
+            // h / |s|, and 0 where the faces cancel out (`h` still enters the finiteness check).
+            let f = _mm256_and_pd(_mm256_div_pd(hv, _mm256_sqrt_pd(len2)), _mm256_cmp_pd::<_CMP_GT_OQ>(len2, zero));
+            let o = [_mm256_fmadd_pd(f, s[0], p[0]), _mm256_fmadd_pd(f, s[1], p[1]), _mm256_fmadd_pd(f, s[2], p[2])];
+            bad = _mm256_fmadd_pd(o[0], zero, _mm256_fmadd_pd(o[1], zero, _mm256_fmadd_pd(o[2], zero, _mm256_fmadd_pd(hv, zero, bad))));
+            // Back to xyz per vertex: (x, y) pairs from the interleaved x and y, z lane by lane.
+            let (xy02, xy13) = (_mm256_unpacklo_pd(o[0], o[1]), _mm256_unpackhi_pd(o[0], o[1]));
+            let (z01, z23) = (_mm256_castpd256_pd128(o[2]), _mm256_extractf128_pd::<1>(o[2]));
+            // SAFETY: `k` indexes `out`, three f64 a vertex.
+            unsafe {
+                _mm_storeu_pd(o_ptr.add(3 * k[0]), _mm256_castpd256_pd128(xy02));
+                _mm_storeu_pd(o_ptr.add(3 * k[1]), _mm256_castpd256_pd128(xy13));
+                _mm_storeu_pd(o_ptr.add(3 * k[2]), _mm256_extractf128_pd::<1>(xy02));
+                _mm_storeu_pd(o_ptr.add(3 * k[3]), _mm256_extractf128_pd::<1>(xy13));
+                _mm_store_sd(o_ptr.add(3 * k[0] + 2), z01);
+                _mm_storeh_pd(o_ptr.add(3 * k[1] + 2), z01);
+                _mm_store_sd(o_ptr.add(3 * k[2] + 2), z23);
+                _mm_storeh_pd(o_ptr.add(3 * k[3] + 2), z23);
+            }
+        }
+        let mut lanes = [0.0f64; 4];
+        // SAFETY: four f64 into a four-element array.
+        unsafe { _mm256_storeu_pd(lanes.as_mut_ptr(), bad) };
+        let mut not_finite = lanes[0] + lanes[1] + lanes[2] + lanes[3];
+        for &i in &g.rest[g.span_rest[span] as usize..g.span_rest[span + 1] as usize] {
+            let i = i as usize;
+            // SAFETY: AVX2 is there (the caller's contract), `vertices` has the operator's size.
+            let nrm = unsafe { self.normal_at_avx2(i, vertices) };
+            let (p, d) = (vertices[i], h[i - first]);
+            let o = &mut out[i - first];
+            *o = [p[0] + d * nrm[0], p[1] + d * nrm[1], p[2] + d * nrm[2]];
+            not_finite += (o[0] * 0.0) + (o[1] * 0.0) + (o[2] * 0.0) + d * 0.0;
+        }
+        not_finite == 0.0
     }
 
     /// Normals of `vertices` (#V) into `out` (#V), in parallel.
@@ -425,6 +614,7 @@ mod tests {
                     assert!((a[k] - b[k]).abs() < 1e-9, "vertex {i}: {a:?} vs {b:?}");
                 }
             }
+            four_vertex_pass_matches_the_plain_pass(&op, &v);
             // The vector gather gives the scalar gather's bits (an isolated vertex included).
             #[cfg(target_arch = "x86_64")]
             if std::arch::is_x86_feature_detected!("avx2") {
@@ -433,6 +623,57 @@ mod tests {
                     assert_eq!(unsafe { op.normal_at_avx2(i, &v) }, *a, "vertex {i}");
                 }
             }
+        }
+    }
+
+    /// `displace_span` (the vector build where the CPU has one) against the plain per-vertex
+    /// pass over every span: within 1e-13 of the bbox, every vertex written, and a
+    /// non-finite displacement reported.
+    fn four_vertex_pass_matches_the_plain_pass(op: &VertexNormalsOperator, v: &[Vec3]) {
+        let (lo, hi) = crate::mesh::bounding_box(v);
+        let side = (0..3).map(|k| hi[k] - lo[k]).fold(0.0, f64::max);
+        let h: Vec<f64> = (0..v.len()).map(|i| 0.02 * side * (((i * 7919) % 13) as f64 / 6.0 - 1.0)).collect();
+        for span in 0..v.len().div_ceil(SPAN) {
+            let r = span * SPAN..((span + 1) * SPAN).min(v.len());
+            let mut got = vec![[f64::NAN; 3]; r.len()];
+            let mut want = got.clone();
+            assert!(op.displace_span(span, v, &h[r.clone()], &mut got));
+            assert!(op.displace_span_portable(r.start, v, &h[r.clone()], &mut want));
+            for (i, (a, b)) in got.iter().zip(&want).enumerate() {
+                for k in 0..3 {
+                    assert!((a[k] - b[k]).abs() <= 1e-13 * side, "vertex {}: {a:?} vs {b:?}", r.start + i);
+                }
+            }
+            let mut bad = h[r.clone()].to_vec();
+            bad[r.len() / 2] = f64::NAN;
+            assert!(!op.displace_span(span, v, &bad, &mut got));
+            assert!(!op.displace_span_portable(r.start, v, &bad, &mut want));
+        }
+    }
+
+    #[test]
+    fn four_vertex_groups_cover_every_vertex_once_over_several_spans() {
+        // 16,386 vertices (four spans), far from the origin, with a border.
+        let sphere = crate::geodesic::tests::sphere(6);
+        let v: Vec<Vec3> = sphere.vertices().iter().map(|q| [q[0] * 2.0 + 500.0, q[1] - 300.0, q[2] * 0.5 + 40.0]).collect();
+        let open: Vec<[usize; 3]> = sphere.faces().iter().copied().filter(|t| t.iter().all(|&i| v[i][2] < 40.3)).collect();
+        for f in [sphere.faces(), &open[..]] {
+            let op = VertexNormalsOperator::new(f, v.len()).unwrap();
+            let g = &op.groups;
+            let mut seen = vec![0u32; v.len()];
+            for gi in 0..g.group_offsets.len() - 1 {
+                let w = &g.words[g.group_offsets[gi]..g.group_offsets[gi + 1]];
+                for (k, &i) in w[..LANES].iter().enumerate() {
+                    seen[i as usize] += 1;
+                    // The group's neighbours are the vertex's fan, in order.
+                    let fan: Vec<u32> = op.fans[op.offsets[i as usize] as usize..op.offsets[i as usize + 1] as usize].iter().map(|&e| e & !FAN_START).collect();
+                    let col: Vec<u32> = w[LANES..].chunks_exact(LANES).map(|row| row[k]).collect();
+                    assert_eq!(fan, col, "vertex {i}");
+                }
+            }
+            g.rest.iter().for_each(|&i| seen[i as usize] += 1);
+            assert!(seen.iter().all(|&c| c == 1));
+            four_vertex_pass_matches_the_plain_pass(&op, &v);
         }
     }
 }
