@@ -217,6 +217,53 @@ impl EdgeStretch {
         }
     }
 
+    /// `s_e` of the eight edges `8·block..8·block + 8` (all of them edges), as
+    /// [`Self::edges_into`] computes them but left in registers, lane = edge: `[half][k]`
+    /// holds component `k` of the edges `8·block + 4·half..8·block + 4·half + 4` (the fused
+    /// translation pass rotates them there). Each lane's sum over the examples is one `f32`
+    /// fused multiply-add chain in example order: a rounding difference from `edges_into`'s
+    /// fixed tree of partial sums (`f32` both; within `1e-6` of the edge's largest stretch).
+    ///
+    /// # Safety
+    /// The running CPU must support AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    pub(crate) unsafe fn block_avx2(&self, block: usize, beta: &[f32]) -> [[std::arch::x86_64::__m256d; 3]; 2] {
+        use std::arch::x86_64::*;
+        const { assert!(std::mem::size_of::<Vector3<f64>>() == 24) };
+        let n = self.n_examples;
+        assert!(beta.len() == n && (block + 1) * LANES <= self.rest.len(), "edge stretch: block out of range");
+        // SAFETY (all loads): the block exists (asserted), `3·n·LANES` values, eight `rest`
+        // vectors of three f64 and eight scales.
+        let q = unsafe { self.quantised.as_ptr().add(block * 3 * n * LANES) };
+        let mut s = [_mm256_setzero_ps(); 3];
+        for (l, &b) in beta.iter().enumerate() {
+            let b = _mm256_set1_ps(b);
+            for (k, sk) in s.iter_mut().enumerate() {
+                let v = _mm256_cvtepi16_epi32(unsafe { _mm_loadu_si128(q.add((k * n + l) * LANES) as *const __m128i) });
+                *sk = _mm256_fmadd_ps(_mm256_cvtepi32_ps(v), b, *sk);
+            }
+        }
+        let mask = _mm256_setr_epi64x(-1, -1, -1, 0);
+        let rest = self.rest.as_ptr() as *const f64;
+        let mut out = [[_mm256_setzero_pd(); 3]; 2];
+        for (half, o) in out.iter_mut().enumerate() {
+            let e = block * LANES + 4 * half;
+            let ld = |j: usize| unsafe { _mm256_maskload_pd(rest.add(3 * (e + j)), mask) };
+            let (a, b, c, d) = (ld(0), ld(1), ld(2), ld(3));
+            let (t0, t1) = (_mm256_unpacklo_pd(a, b), _mm256_unpackhi_pd(a, b));
+            let (t2, t3) = (_mm256_unpacklo_pd(c, d), _mm256_unpackhi_pd(c, d));
+            let r = [_mm256_permute2f128_pd::<0x20>(t0, t2), _mm256_permute2f128_pd::<0x20>(t1, t3), _mm256_permute2f128_pd::<0x31>(t0, t2)];
+            let scale = _mm256_cvtps_pd(unsafe { _mm_loadu_ps(self.scale.as_ptr().add(e)) });
+            for k in 0..3 {
+                let sk = if half == 0 { _mm256_castps256_ps128(s[k]) } else { _mm256_extractf128_ps::<1>(s[k]) };
+                o[k] = _mm256_fmadd_pd(_mm256_cvtps_pd(sk), scale, r[k]);
+            }
+        }
+        out
+    }
+
     /// The quantised deltas in the file's order, `(3e + k)·F + l`.
     fn stored(&self) -> Vec<i16> {
         let n = self.n_examples;
@@ -339,6 +386,38 @@ mod tests {
         stretch.edges_into_portable(1, &beta, &mut b);
         assert_eq!(a, b);
         assert_eq!(stretch.predict(&x)[1..], a[..]);
+    }
+
+    #[test]
+    fn the_register_blocks_match_the_blend() {
+        // `block_avx2` (one f32 fused chain per lane) against `edges_into` (the fixed tree).
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            for n in [1, 5, 11, 17] {
+                let (poisson, examples, rotations, xs) = stretched_grid(n);
+                let stretch = EdgeStretch::fit(&examples, &rotations, &xs, &poisson).unwrap();
+                let dim = xs.len() / n;
+                let x: Vec<f64> = (0..dim).map(|i| 0.6 * xs[i] + 0.4 * xs[(n - 1) * dim + i] - 0.02).collect();
+                let beta = stretch.coefficients(&x);
+                let want = stretch.predict(&x);
+                for block in 0..stretch.n_edges() / LANES {
+                    // SAFETY: AVX2 and FMA checked above.
+                    let got = unsafe { stretch.block_avx2(block, &beta) };
+                    for (half, v) in got.iter().enumerate() {
+                        for (k, vk) in v.iter().enumerate() {
+                            let mut lanes = [0.0f64; 4];
+                            // SAFETY: four f64 into a four-element array.
+                            unsafe { std::arch::x86_64::_mm256_storeu_pd(lanes.as_mut_ptr(), *vk) };
+                            for (i, g) in lanes.iter().enumerate() {
+                                let e = block * LANES + 4 * half + i;
+                                let tol = 1e-6 * stretch.scale[e] as f64 * Q_MAX * beta.iter().map(|b| b.abs() as f64).sum::<f64>();
+                                assert!((g - want[e][k]).abs() <= tol + 1e-15, "n {n} edge {e} component {k}: {g} vs {}", want[e][k]);
+                            }
+                        }
+                    }
+                }
+            }
+        }
     }
 
     #[test]

@@ -429,9 +429,9 @@ impl PoissonTranslation {
                 if d.len() != self.edges.len() {
                     return Err(Error::ShapeMismatch { what: "rest edge vectors", expected: self.edges.len(), got: d.len() });
                 }
-                self.solve_with(rotations, controls_pos, prior, |first, out| out.copy_from_slice(&d[first..first + out.len()]))
+                self.solve_with(rotations, controls_pos, prior, None, |first, out| out.copy_from_slice(&d[first..first + out.len()]))
             }
-            None => self.solve_with(rotations, controls_pos, prior, |first, out| {
+            None => self.solve_with(rotations, controls_pos, prior, None, |first, out| {
                 for (o, d) in out.iter_mut().zip(&self.rest_edges[first..]) {
                     *o = Vector3::from(*d);
                 }
@@ -458,17 +458,20 @@ impl PoissonTranslation {
             return Err(Error::ShapeMismatch { what: "edge stretch control vector", expected: stretch.input_dim(), got: x.len() });
         }
         let beta = stretch.coefficients(x);
-        self.solve_with(rotations, controls_pos, prior, |first, out| stretch.edges_into(first, &beta, out))
+        self.solve_with(rotations, controls_pos, prior, Some((stretch, &beta)), |first, out| stretch.edges_into(first, &beta, out))
     }
 
     /// The solve, with `target(first, out)` writing the rest-frame vectors that `R̃_e` rotates
     /// for the edges `first..first + out.len()` (a block at a time: the stretch blend
-    /// vectorises over a block, not edge by edge).
+    /// vectorises over a block, not edge by edge). `stretch`: the edge-stretch model and its
+    /// coefficients that `target` blends, for the fused vector pass
+    /// ([`Self::residual_chunk_stretch_avx2`]) where the CPU has AVX2 and FMA.
     fn solve_with(
         &self,
         rotations: &[Matrix3<f64>],
         controls_pos: &[Vec3],
         prior: Option<&[Vector3<f64>]>,
+        stretch: Option<(&EdgeStretch, &[f32])>,
         target: impl Fn(usize, &mut [Vector3<f64>]) + Sync,
     ) -> Result<Vec<Vector3<f64>>> {
         match (prior, self.prior_scale > 0.0) {
@@ -507,7 +510,13 @@ impl PoissonTranslation {
         // `w_a − w_b` row into per-thread #B × 3 partial sums.
         residual.resize(self.edges.len(), [0.0; 3]);
         let avx2 = has_avx2();
+        let fma = avx2 && has_fma();
         residual.par_chunks_mut(EDGE_CHUNK).enumerate().for_each(|(chunk, out)| {
+            #[cfg(target_arch = "x86_64")]
+            if let (true, Some((stretch, beta))) = (fma, stretch) {
+                // SAFETY: the running CPU supports AVX2 and FMA (`has_avx2`, `has_fma`).
+                return unsafe { self.residual_chunk_stretch_avx2(chunk * EDGE_CHUNK, frame, stretch, beta, out) };
+            }
             #[cfg(target_arch = "x86_64")]
             if avx2 {
                 // SAFETY: the running CPU supports AVX2 (`has_avx2`).
@@ -583,6 +592,100 @@ impl PoissonTranslation {
             for ((r, ends), d) in out.iter_mut().zip(&self.edge_ends[first..]).zip(targets.iter()) {
                 let [a, b] = *ends;
                 let t = rotate_by_sum(&frame[a as usize].q, &frame[b as usize].q, d);
+                *r = [t.x, t.y, t.z];
+            }
+        }
+    }
+
+    /// The edge residuals `R̃_e s_e` of the edges `first..first + out.len()` (`first` a
+    /// multiple of 8) for the stretched edges `s_e` of `stretch` (coefficients `beta`), four
+    /// edges a register: each block's `s_e` straight from [`EdgeStretch::block_avx2`] (never
+    /// stored), the two ends' quaternions transposed to `w, x, y, z` registers, and the
+    /// rotation of [`rotate_by_sum`] lane by lane with fused multiply-adds and one division
+    /// (a rounding difference from the plain pass). The last, partial block edge by edge.
+    ///
+    /// # Safety
+    /// The running CPU must support AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn residual_chunk_stretch_avx2(&self, first: usize, frame: &[VertexFrame], stretch: &EdgeStretch, beta: &[f32], out: &mut [[f64; 3]]) {
+        use std::arch::x86_64::*;
+        assert!(first % 8 == 0 && first + out.len() <= self.edge_ends.len() && stretch.n_edges() == self.edge_ends.len(), "residual chunk");
+        let end = first + out.len();
+        let nv = frame.len();
+        let fp = frame.as_ptr() as *const f64;
+        // Four vertices' quaternions as w, x, y, z registers, lane = vertex.
+        let quats = |v: [u32; 4]| {
+            assert!(v.iter().all(|&j| (j as usize) < nv), "edge end out of range");
+            // SAFETY: every index is a vertex (asserted); frames are 32-byte aligned.
+            let [a, b, c, d] = v.map(|j| unsafe { _mm256_load_pd(fp.add(4 * j as usize)) });
+            let (t0, t1) = (_mm256_unpacklo_pd(a, b), _mm256_unpackhi_pd(a, b));
+            let (t2, t3) = (_mm256_unpacklo_pd(c, d), _mm256_unpackhi_pd(c, d));
+            [
+                _mm256_permute2f128_pd::<0x20>(t0, t2),
+                _mm256_permute2f128_pd::<0x20>(t1, t3),
+                _mm256_permute2f128_pd::<0x31>(t0, t2),
+                _mm256_permute2f128_pd::<0x31>(t1, t3),
+            ]
+        };
+        let zero = _mm256_setzero_pd();
+        let (neg, one, two) = (_mm256_set1_pd(-0.0), _mm256_set1_pd(1.0), _mm256_set1_pd(2.0));
+        let o_ptr = out.as_mut_ptr() as *mut f64;
+        let mut e = first;
+        while e + 8 <= end {
+            // SAFETY: AVX2 and FMA (the caller's contract); edges e..e + 8 exist.
+            let blocks = unsafe { stretch.block_avx2(e / 8, beta) };
+            for (half, v) in blocks.iter().enumerate() {
+                let e4 = e + 4 * half;
+                let ends = &self.edge_ends[e4..e4 + 4];
+                let qa = quats([ends[0][0], ends[1][0], ends[2][0], ends[3][0]]);
+                let qb = quats([ends[0][1], ends[1][1], ends[2][1], ends[3][1]]);
+                // The sign-aligned sum (`aligned_sum`).
+                let dot = _mm256_fmadd_pd(qa[0], qb[0], _mm256_fmadd_pd(qa[1], qb[1], _mm256_fmadd_pd(qa[2], qb[2], _mm256_mul_pd(qa[3], qb[3]))));
+                let sign = _mm256_and_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(dot, zero), neg);
+                let [w, x, y, z] = [0, 1, 2, 3].map(|c| _mm256_add_pd(qa[c], _mm256_xor_pd(qb[c], sign)));
+                // ((w² − |u|²) v + 2 (u·v) u + 2 w (u × v)) / |q|², as `rotate_by_sum`.
+                let uu = _mm256_fmadd_pd(x, x, _mm256_fmadd_pd(y, y, _mm256_mul_pd(z, z)));
+                let n2 = _mm256_fmadd_pd(w, w, uu);
+                let a = _mm256_fmsub_pd(w, w, uu);
+                let ud = _mm256_mul_pd(two, _mm256_fmadd_pd(x, v[0], _mm256_fmadd_pd(y, v[1], _mm256_mul_pd(z, v[2]))));
+                let w2 = _mm256_add_pd(w, w);
+                let c = [
+                    _mm256_fmsub_pd(y, v[2], _mm256_mul_pd(z, v[1])),
+                    _mm256_fmsub_pd(z, v[0], _mm256_mul_pd(x, v[2])),
+                    _mm256_fmsub_pd(x, v[1], _mm256_mul_pd(y, v[0])),
+                ];
+                let u = [x, y, z];
+                let inv = _mm256_div_pd(one, n2);
+                // An edge no bone influences (|q|² = 0) keeps its `s_e`.
+                let moved = _mm256_cmp_pd::<_CMP_GT_OQ>(n2, zero);
+                let r = [0, 1, 2].map(|k| {
+                    let rk = _mm256_fmadd_pd(a, v[k], _mm256_fmadd_pd(ud, u[k], _mm256_mul_pd(w2, c[k])));
+                    _mm256_blendv_pd(v[k], _mm256_mul_pd(rk, inv), moved)
+                });
+                let (xy02, xy13) = (_mm256_unpacklo_pd(r[0], r[1]), _mm256_unpackhi_pd(r[0], r[1]));
+                let (z01, z23) = (_mm256_castpd256_pd128(r[2]), _mm256_extractf128_pd::<1>(r[2]));
+                let k = e4 - first;
+                // SAFETY: edges e4..e4 + 4 are in the chunk, three f64 each.
+                unsafe {
+                    _mm_storeu_pd(o_ptr.add(3 * k), _mm256_castpd256_pd128(xy02));
+                    _mm_storeu_pd(o_ptr.add(3 * k + 3), _mm256_castpd256_pd128(xy13));
+                    _mm_storeu_pd(o_ptr.add(3 * k + 6), _mm256_extractf128_pd::<1>(xy02));
+                    _mm_storeu_pd(o_ptr.add(3 * k + 9), _mm256_extractf128_pd::<1>(xy13));
+                    _mm_store_sd(o_ptr.add(3 * k + 2), z01);
+                    _mm_storeh_pd(o_ptr.add(3 * k + 5), z01);
+                    _mm_store_sd(o_ptr.add(3 * k + 8), z23);
+                    _mm_storeh_pd(o_ptr.add(3 * k + 11), z23);
+                }
+            }
+            e += 8;
+        }
+        if e < end {
+            let mut targets = [Vector3::zeros(); 8];
+            let targets = &mut targets[..end - e];
+            stretch.edges_into(e, beta, targets);
+            for ((r, ends), d) in out[e - first..].iter_mut().zip(&self.edge_ends[e..]).zip(targets.iter()) {
+                let t = rotate_by_sum(&frame[ends[0] as usize].q, &frame[ends[1] as usize].q, d);
                 *r = [t.x, t.y, t.z];
             }
         }
@@ -785,6 +888,14 @@ fn has_avx2() -> bool {
     false
 }
 
+/// Whether the running CPU has FMA (with AVX2: the fused vector passes).
+fn has_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return std::arch::is_x86_feature_detected!("fma");
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
 /// `[w, i, j, k]` of each rotation's unit quaternion.
 fn unit_quaternions(rotations: &[Matrix3<f64>]) -> Vec<[f64; 4]> {
     rotations
@@ -928,6 +1039,49 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_fused_stretch_pass_matches_the_plain_solve() {
+        // A 20 × 20 grid (1,121 edges: full blocks of 8 and a partial one), 16 bones, six
+        // examples with large random bone rotations and stretch, far from the origin: the
+        // fused residual pass (the vector build where the CPU has one) against the plain solve
+        // of the predicted edges.
+        let grid = grid_rig(20, 4, 4);
+        let shifted = |s: f64| Rig { rest: grid.rest.iter().map(|p| [p[0] * s + 300.0, p[1] / s - 200.0, p[2] + 50.0]).collect(), edges: grid.edges.clone(), weights: grid.weights.clone(), n_bones: grid.n_bones };
+        let rig = shifted(1.0);
+        let ctrl = controls(rig.rest.len(), 6);
+        let solver = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &ctrl, 1.0, 0.0).unwrap();
+        let mut seed = 3u64;
+        let pose = |seed: &mut u64| -> (Vec<Matrix3<f64>>, Vec<Vector3<f64>>) {
+            let r = (0..rig.n_bones).map(|_| Rotation3::from_euler_angles(3.0 * lcg(seed), 1.5 * lcg(seed), 3.0 * lcg(seed)).into_inner()).collect();
+            let t = (0..rig.n_bones).map(|_| Vector3::new(lcg(seed), lcg(seed), lcg(seed))).collect();
+            (r, t)
+        };
+        let (mut examples, mut rotations, mut xs) = (Vec::new(), Vec::new(), Vec::new());
+        for l in 0..6 {
+            let (r, t) = if l == 0 { (vec![Matrix3::identity(); rig.n_bones], vec![Vector3::zeros(); rig.n_bones]) } else { pose(&mut seed) };
+            let p: Vec<Vec3> = skinned(&shifted(1.0 + 0.05 * l as f64), &r, &t).into_iter().map(Into::into).collect();
+            xs.extend(ctrl.iter().flat_map(|&k| p[k]));
+            examples.push(p);
+            rotations.push(r);
+        }
+        let stretch = EdgeStretch::fit(&examples, &rotations, &xs, &solver).unwrap();
+        let dim = xs.len() / 6;
+        let x: Vec<f64> = (0..dim).map(|i| 0.5 * xs[2 * dim + i] + 0.5 * xs[4 * dim + i]).collect();
+        let c: Vec<Vec3> = x.chunks_exact(3).map(|q| [q[0], q[1], q[2]]).collect();
+        let (r, _) = pose(&mut seed);
+        let fused = solver.solve_stretched(&r, &c, None, &stretch, &x).unwrap();
+        let plain = solver.solve(&r, &c, None, Some(&stretch.predict(&x))).unwrap();
+        let unstretched = solver.solve(&r, &c, None, None).unwrap();
+        let (mut diff, mut effect) = (0.0f64, 0.0f64);
+        for ((a, b), u) in fused.iter().zip(&plain).zip(&unstretched) {
+            diff = diff.max((a - b).norm());
+            effect = effect.max((b - u).norm());
+        }
+        // The stretch moves the bones (the test sees it), the two passes agree to the f32
+        // rounding of the stretch sums (1e-7 of it, relative).
+        assert!(effect > 1e-3 && diff < 1e-6 * effect, "difference {diff:e}, stretch effect {effect:e}");
     }
 
     #[test]
