@@ -128,8 +128,8 @@ impl LoopSubdivision {
         assert_eq!(out.len(), self.n_fine(), "fine vertex count");
         out.par_chunks_mut(4096).enumerate().for_each(|(chunk, out)| {
             #[cfg(target_arch = "x86_64")]
-            if std::arch::is_x86_feature_detected!("avx2") {
-                // SAFETY: the running CPU supports AVX2, checked just above.
+            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                // SAFETY: the running CPU supports AVX2 and FMA, checked just above.
                 return unsafe { self.rows_into_avx2(chunk * 4096, coarse, out) };
             }
             self.rows_into(chunk * 4096, coarse, out)
@@ -139,27 +139,29 @@ impl LoopSubdivision {
     /// # Safety
     /// The running CPU must support AVX2.
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
+    #[target_feature(enable = "avx2,fma")]
     unsafe fn rows_into_avx2(&self, first: usize, coarse: &[Vec3], out: &mut [Vec3]) {
         use std::arch::x86_64::*;
-        // Each point's xyz in one register (no read past a point: the last ends the buffer);
-        // per lane the same products and sums in the same order as `rows_into`: the same bits.
+        // Each point's xyz in one register (no read past a point: the last ends the buffer),
+        // the weighted sum in fused multiply-adds (a rounding difference from `rows_into`).
         let mask = _mm256_setr_epi64x(-1, -1, -1, 0);
         let base = coarse.as_ptr() as *const f64;
-        let n = coarse.len();
-        for (i, q) in out.iter_mut().enumerate() {
-            let r = self.offsets[first + i] as usize..self.offsets[first + i + 1] as usize;
-            let mut s = _mm256_setzero_pd();
-            for (&c, &w) in self.columns[r.clone()].iter().zip(&self.weights[r]) {
-                assert!((c as usize) < n, "stencil column out of range");
-                // SAFETY: `c` is a coarse vertex (checked), three f64 from its start.
-                let p = unsafe { _mm256_maskload_pd(base.add(3 * c as usize), mask) };
-                s = _mm256_add_pd(s, _mm256_mul_pd(_mm256_set1_pd(w), p));
+        assert_eq!(coarse.len(), self.n_coarse, "coarse vertex count");
+        assert!(first + out.len() < self.offsets.len(), "fine rows out of range");
+        let o_ptr = out.as_mut_ptr() as *mut f64;
+        for i in 0..out.len() {
+            // SAFETY: row `first + i` exists (asserted), its entries are within `columns` and
+            // `weights`, and every column is a coarse vertex, by construction in `new`.
+            unsafe {
+                let r = *self.offsets.get_unchecked(first + i) as usize..*self.offsets.get_unchecked(first + i + 1) as usize;
+                let (cols, ws) = (self.columns.get_unchecked(r.clone()), self.weights.get_unchecked(r));
+                let mut s = _mm256_setzero_pd();
+                for (&c, &w) in cols.iter().zip(ws) {
+                    s = _mm256_fmadd_pd(_mm256_set1_pd(w), _mm256_maskload_pd(base.add(3 * c as usize), mask), s);
+                }
+                _mm_storeu_pd(o_ptr.add(3 * i), _mm256_castpd256_pd128(s));
+                _mm_store_sd(o_ptr.add(3 * i + 2), _mm256_extractf128_pd::<1>(s));
             }
-            let mut v = [0.0f64; 4];
-            // SAFETY: four f64 into a four-element array.
-            unsafe { _mm256_storeu_pd(v.as_mut_ptr(), s) };
-            *q = [v[0], v[1], v[2]];
         }
     }
 
@@ -255,15 +257,20 @@ mod tests {
     use crate::mesh::edges;
 
     #[test]
-    fn the_vector_rows_give_the_bits_of_the_plain_rows() {
-        // Two levels of an octahedron moved far from the origin, the last vertex included.
+    fn the_vector_rows_match_the_plain_rows() {
+        // Two levels of an octahedron moved far from the origin, the last vertex included:
+        // the fused multiply-adds round differently, within a few units in the last place.
         let m = octahedron();
         let sub = LoopSubdivision::new(m.faces(), m.vertices().len(), 2).unwrap();
         let coarse: Vec<Vec3> = m.vertices().iter().enumerate().map(|(i, q)| [q[0] * 3.0 + 1e4, q[1] - 2e3 + i as f64 * 0.1, q[2] * 0.7 + 5e2]).collect();
         let got = sub.apply(&coarse);
         let mut plain = vec![[0.0; 3]; sub.n_fine()];
         sub.rows_into(0, &coarse, &mut plain);
-        assert_eq!(got, plain);
+        for (a, b) in got.iter().zip(&plain) {
+            for k in 0..3 {
+                assert!((a[k] - b[k]).abs() <= 4.0 * f64::EPSILON * b[k].abs(), "{a:?} vs {b:?}");
+            }
+        }
     }
 
     #[test]

@@ -696,7 +696,28 @@ impl PoissonTranslation {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     unsafe fn vertex_sums_avx2(&self, first: usize, residual: &[[f64; 3]], out: &mut [[f64; 3]]) {
-        self.vertex_sums(first, residual, out)
+        use std::arch::x86_64::*;
+        // Each residual's xyz in one register, its sign flipped without a branch (the signs
+        // of a vertex's edges follow no pattern the predictor learns); the same sums in the
+        // same order as `vertex_sums` (`s − r` is `s + (−r)`), so the same bits.
+        let mask = _mm256_setr_epi64x(-1, -1, -1, 0);
+        let base = residual.as_ptr() as *const f64;
+        assert!(first + out.len() < self.incidence_offsets.len(), "vertex sums out of range");
+        assert_eq!(residual.len(), self.edges.len(), "edge residual count");
+        for (i, gv) in out.iter_mut().enumerate() {
+            let v = first + i;
+            let mut s = _mm256_setzero_pd();
+            for &e in &self.incidence[self.incidence_offsets[v]..self.incidence_offsets[v + 1]] {
+                // SAFETY: every incidence entry is an edge, by construction in `new`.
+                let r = unsafe { _mm256_maskload_pd(base.add(3 * (e & !INCOMING) as usize), mask) };
+                let sign = _mm256_castsi256_pd(_mm256_set1_epi64x(((e & INCOMING) as i64) << 32));
+                s = _mm256_add_pd(s, _mm256_xor_pd(r, sign));
+            }
+            let mut lanes = [0.0f64; 4];
+            // SAFETY: four f64 into a four-element array.
+            unsafe { _mm256_storeu_pd(lanes.as_mut_ptr(), s) };
+            *gv = [lanes[0], lanes[1], lanes[2]];
+        }
     }
 
     /// `g_v` of the vertices `first..first + out.len()`: their signed edge residuals summed.
@@ -1038,6 +1059,24 @@ mod tests {
                     assert!((q - Vector3::from(*mv)).norm() < 1e-9);
                 }
             }
+        }
+    }
+
+    #[test]
+    fn the_branchless_vertex_sums_give_the_bits_of_the_plain_sums() {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            let rig = grid_rig(20, 4, 4);
+            let solver = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &controls(rig.rest.len(), 6), 1.0, 0.0).unwrap();
+            let mut seed = 11u64;
+            let residual: Vec<[f64; 3]> = (0..rig.edges.len()).map(|_| [lcg(&mut seed) * 1e3, lcg(&mut seed), -0.0]).collect();
+            let nv = rig.rest.len();
+            let (mut a, mut b) = (vec![[0.0; 3]; nv - 3], vec![[0.0; 3]; nv - 3]);
+            // SAFETY: AVX2 checked above.
+            unsafe { solver.vertex_sums_avx2(3, &residual, &mut a) };
+            solver.vertex_sums(3, &residual, &mut b);
+            let bits = |v: &[[f64; 3]]| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&a), bits(&b));
         }
     }
 
