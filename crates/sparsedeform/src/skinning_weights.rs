@@ -390,6 +390,16 @@ impl LbsOperator {
                 [r[(0, 0)], r[(0, 1)], r[(0, 2)], v.x, r[(1, 0)], r[(1, 1)], r[(1, 2)], v.y, r[(2, 0)], r[(2, 1)], r[(2, 2)], v.z]
             })
             .collect();
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // Column-major, one register a column: `[s R | t]`'s columns `(x, y, z, 0)`.
+            let columns: Vec<[f64; 16]> = m.iter().map(|a| [a[0], a[4], a[8], 0.0, a[1], a[5], a[9], 0.0, a[2], a[6], a[10], 0.0, a[3], a[7], a[11], 0.0]).collect();
+            out.par_chunks_mut(4096).enumerate().for_each(|(chunk, out)| {
+                // SAFETY: the running CPU supports AVX2 and FMA, checked just above.
+                unsafe { self.rows_into_fma(chunk * 4096, rest, &columns, out) }
+            });
+            return;
+        }
         out.par_chunks_mut(4096).enumerate().for_each(|(chunk, out)| {
             #[cfg(target_arch = "x86_64")]
             if std::arch::is_x86_feature_detected!("avx2") {
@@ -398,6 +408,40 @@ impl LbsOperator {
             }
             self.rows_into(chunk * 4096, rest, &m, out)
         });
+    }
+
+    /// Vertices `first..first + out.len()` with each bone's `[s R | t]` as four column
+    /// registers (`columns`, #B × 16): four fused multiply-adds a bone, then `p = c₀ x + c₁ y
+    /// + c₂ z + c₃` in one register (a rounding difference from [`Self::rows_into`]).
+    ///
+    /// # Safety
+    /// The running CPU must support AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn rows_into_fma(&self, first: usize, rest: &[Vec3], columns: &[[f64; 16]], out: &mut [Vec3]) {
+        use std::arch::x86_64::*;
+        assert!(first + out.len() < self.offsets.len() && columns.len() == self.n_bones, "lbs rows");
+        let o_ptr = out.as_mut_ptr() as *mut f64;
+        for i in 0..out.len() {
+            let v = first + i;
+            let r = self.offsets[v] as usize..self.offsets[v + 1] as usize;
+            let mut c = [_mm256_setzero_pd(); 4];
+            for (&b, &w) in self.bone[r.clone()].iter().zip(&self.weight[r]) {
+                // SAFETY: every bone index is below #B (checked in `new`), 16 f64 a bone.
+                let p = unsafe { columns.as_ptr().add(b as usize) } as *const f64;
+                let w = _mm256_set1_pd(w);
+                for (k, ck) in c.iter_mut().enumerate() {
+                    *ck = _mm256_fmadd_pd(w, unsafe { _mm256_loadu_pd(p.add(4 * k)) }, *ck);
+                }
+            }
+            let q = rest[v];
+            let o = _mm256_fmadd_pd(c[0], _mm256_set1_pd(q[0]), _mm256_fmadd_pd(c[1], _mm256_set1_pd(q[1]), _mm256_fmadd_pd(c[2], _mm256_set1_pd(q[2]), c[3])));
+            // SAFETY: vertex `i` of `out`, three f64.
+            unsafe {
+                _mm_storeu_pd(o_ptr.add(3 * i), _mm256_castpd256_pd128(o));
+                _mm_store_sd(o_ptr.add(3 * i + 2), _mm256_extractf128_pd::<1>(o));
+            }
+        }
     }
 
     /// # Safety
@@ -563,8 +607,22 @@ mod tests {
         let side = (0..3).map(|k| hi[k] - lo[k]).fold(0.0, f64::max);
         for tr in &bones.transforms {
             let tr: Vec<RigidTransform> = tr.iter().map(|t| RigidTransform { scale: 1.3, ..*t }).collect();
-            for (a, b) in op.apply(&rest, &tr).iter().zip(&lbs(&rest, &truth, &tr)) {
-                assert!((0..3).all(|k| (a[k] - b[k]).abs() < 1e-12 * side), "{a:?} vs {b:?}");
+            // The dispatched build (column registers with FMA where the CPU has them) and the
+            // plain rows.
+            let mut plain = vec![[0.0; 3]; rest.len()];
+            let m: Vec<[f64; 12]> = tr
+                .iter()
+                .map(|t| {
+                    let r = t.rotation * t.scale;
+                    [r[(0, 0)], r[(0, 1)], r[(0, 2)], t.translation.x, r[(1, 0)], r[(1, 1)], r[(1, 2)], t.translation.y, r[(2, 0)], r[(2, 1)], r[(2, 2)], t.translation.z]
+                })
+                .collect();
+            op.rows_into(0, &rest, &m, &mut plain);
+            let want = lbs(&rest, &truth, &tr);
+            for got in [op.apply(&rest, &tr), plain] {
+                for (a, b) in got.iter().zip(&want) {
+                    assert!((0..3).all(|k| (a[k] - b[k]).abs() < 1e-12 * side), "{a:?} vs {b:?}");
+                }
             }
         }
         let bad = SkinningWeights { influences: vec![vec![(4, 1.0)]], n_bones: 4 };
