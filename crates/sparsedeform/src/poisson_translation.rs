@@ -55,6 +55,10 @@ use std::sync::Mutex;
 /// (every sum below is a gather in a fixed order, so results do not depend on it anyway).
 const EDGE_CHUNK: usize = 4096;
 
+/// Vertices per parallel work item of the right-hand side's sums (fixed, so that the sums'
+/// grouping, and with it their rounding, does not depend on the threads).
+const SUM_SPAN: usize = 16384;
+
 /// Edges whose rest-frame targets are made at once, into a buffer that stays in L1 (12 KiB).
 const TARGET_BLOCK: usize = 512;
 
@@ -135,8 +139,8 @@ struct Scratch {
     frame: Vec<VertexFrame>,
     /// `r_e`, #E.
     residual: Vec<[f64; 3]>,
-    /// `g_v`, #V.
-    g: Vec<[f64; 3]>,
+    /// Per span of [`SUM_SPAN`] vertices its part of `Σ_v w_v g_v`, #B each (xyz, 0).
+    partial: Vec<Vec<[f64; 4]>>,
 }
 
 /// The factorised translation solve for one rig and control layout.
@@ -150,8 +154,6 @@ pub struct PoissonTranslation {
     /// The bone of each vertex's largest weight (the sign reference of its quaternion
     /// blend), `#V`; `u32::MAX` for a vertex no bone influences.
     anchor: Vec<u32>,
-    /// `weights` transposed: per bone its `(vertex, weight)` pairs (`#B` rows).
-    bone_vertices: SparseRows,
     /// Rest edges `(a, b)`, `#E`.
     edges: Vec<[usize; 2]>,
     /// The same edges, compact, for the per-frame pass.
@@ -368,7 +370,6 @@ impl PoissonTranslation {
         Ok(Self {
             n_bones,
             coupling,
-            bone_vertices,
             anchor,
             weights: w,
             edges: edges.to_vec(),
@@ -499,7 +500,7 @@ impl PoissonTranslation {
         let mut own = Scratch::default();
         let mut guard = self.scratch.try_lock().ok();
         let scratch = guard.as_deref_mut().unwrap_or(&mut own);
-        let Scratch { frame, residual, g } = scratch;
+        let Scratch { frame, residual, partial } = scratch;
         self.vertex_frame(rotations, frame);
         let frame = &frame[..];
 
@@ -525,39 +526,44 @@ impl PoissonTranslation {
             self.residual_chunk(chunk * EDGE_CHUNK, frame, &target, out)
         });
         let residual = &residual[..];
-        g.resize(self.rest.len(), [0.0; 3]);
-        g.par_chunks_mut(EDGE_CHUNK).enumerate().for_each(|(chunk, out)| {
+        // Σ_v w_v g_v scattered bone by bone as each g_v is summed (a #B × 3 accumulator per
+        // span of vertices, in L1), the spans' accumulators then added in span order: no g_v
+        // written and gathered back per bone.
+        let nv = self.rest.len();
+        partial.resize_with(nv.div_ceil(SUM_SPAN), Vec::new);
+        partial.par_iter_mut().enumerate().for_each(|(span, acc)| {
+            acc.clear();
+            acc.resize(nb, [0.0; 4]);
+            let range = span * SUM_SPAN..((span + 1) * SUM_SPAN).min(nv);
             #[cfg(target_arch = "x86_64")]
-            if avx2 {
-                // SAFETY: the running CPU supports AVX2 (`has_avx2`).
-                return unsafe { self.vertex_sums_avx2(chunk * EDGE_CHUNK, residual, out) };
+            if fma {
+                // SAFETY: the running CPU supports AVX2 and FMA (`has_avx2`, `has_fma`).
+                return unsafe { self.bone_sums_avx2(range, residual, acc) };
             }
-            self.vertex_sums(chunk * EDGE_CHUNK, residual, out)
+            self.bone_sums(range, residual, acc)
         });
-        for (&k, c) in self.controls.iter().zip(controls_pos) {
-            for d in 0..3 {
-                g[k][d] += c[d] * self.control_weight;
+        let mut rhs_rows: Vec<[f64; 3]> = partial[0].iter().map(|a| [a[0], a[1], a[2]]).collect();
+        for p in &partial[1..] {
+            for (s, a) in rhs_rows.iter_mut().zip(p) {
+                *s = [s[0] + a[0], s[1] + a[1], s[2] + a[2]];
             }
         }
-        let rhs_rows: Vec<[f64; 3]> = (0..nb)
-            .into_par_iter()
-            .with_min_len(64)
-            .map(|j| {
-                let (vs, ws) = self.bone_vertices.row(j);
-                let mut s = [0.0; 3];
-                for (&v, &x) in vs.iter().zip(ws) {
-                    let gv = &g[v as usize];
-                    s = [s[0] + x * gv[0], s[1] + x * gv[1], s[2] + x * gv[2]];
-                }
-                let c = &self.coupling;
-                for p in c.offsets[j]..c.offsets[j + 1] {
-                    let gk = Vector3::from(c.g[p]);
-                    let ra = rotations[c.bone[p] as usize] * gk;
-                    s = [s[0] - ra.x, s[1] - ra.y, s[2] - ra.z];
-                }
-                s
-            })
-            .collect();
+        for (&k, c) in self.controls.iter().zip(controls_pos) {
+            let (bs, ws) = self.weights.row(k);
+            let gk = [c[0] * self.control_weight, c[1] * self.control_weight, c[2] * self.control_weight];
+            for (&j, &x) in bs.iter().zip(ws) {
+                let s = &mut rhs_rows[j as usize];
+                *s = [s[0] + x * gk[0], s[1] + x * gk[1], s[2] + x * gk[2]];
+            }
+        }
+        rhs_rows.par_iter_mut().enumerate().with_min_len(64).for_each(|(j, s)| {
+            let c = &self.coupling;
+            for p in c.offsets[j]..c.offsets[j + 1] {
+                let gk = Vector3::from(c.g[p]);
+                let ra = rotations[c.bone[p] as usize] * gk;
+                *s = [s[0] - ra.x, s[1] - ra.y, s[2] - ra.z];
+            }
+        });
         let mut rhs = Mat::<f64>::from_fn(nb, 3, |j, c| rhs_rows[j][c]);
         if let Some(p) = prior {
             for (j, t) in p.iter().enumerate() {
@@ -615,7 +621,9 @@ impl PoissonTranslation {
         let nv = frame.len();
         let fp = frame.as_ptr() as *const f64;
         // Four vertices' quaternions as w, x, y, z registers, lane = vertex.
-        let quats = |v: [u32; 4]| {
+        #[target_feature(enable = "avx2")]
+        #[inline]
+        unsafe fn quats(fp: *const f64, nv: usize, v: [u32; 4]) -> [__m256d; 4] {
             assert!(v.iter().all(|&j| (j as usize) < nv), "edge end out of range");
             // SAFETY: every index is a vertex (asserted); frames are 32-byte aligned.
             let [a, b, c, d] = v.map(|j| unsafe { _mm256_load_pd(fp.add(4 * j as usize)) });
@@ -627,7 +635,7 @@ impl PoissonTranslation {
                 _mm256_permute2f128_pd::<0x31>(t0, t2),
                 _mm256_permute2f128_pd::<0x31>(t1, t3),
             ]
-        };
+        }
         let zero = _mm256_setzero_pd();
         let (neg, one, two) = (_mm256_set1_pd(-0.0), _mm256_set1_pd(1.0), _mm256_set1_pd(2.0));
         let o_ptr = out.as_mut_ptr() as *mut f64;
@@ -638,8 +646,9 @@ impl PoissonTranslation {
             for (half, v) in blocks.iter().enumerate() {
                 let e4 = e + 4 * half;
                 let ends = &self.edge_ends[e4..e4 + 4];
-                let qa = quats([ends[0][0], ends[1][0], ends[2][0], ends[3][0]]);
-                let qb = quats([ends[0][1], ends[1][1], ends[2][1], ends[3][1]]);
+                // SAFETY: AVX2 (the caller's contract); `fp` is `frame`'s, `nv` its length.
+                let qa = unsafe { quats(fp, nv, [ends[0][0], ends[1][0], ends[2][0], ends[3][0]]) };
+                let qb = unsafe { quats(fp, nv, [ends[0][1], ends[1][1], ends[2][1], ends[3][1]]) };
                 // The sign-aligned sum (`aligned_sum`).
                 let dot = _mm256_fmadd_pd(qa[0], qb[0], _mm256_fmadd_pd(qa[1], qb[1], _mm256_fmadd_pd(qa[2], qb[2], _mm256_mul_pd(qa[3], qb[3]))));
                 let sign = _mm256_and_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(dot, zero), neg);
@@ -691,51 +700,81 @@ impl PoissonTranslation {
         }
     }
 
+    /// [`Self::bone_sums`] with `g_v` and each bone's accumulator in one register (xyz, 0),
+    /// updated by a fused multiply-add (a rounding difference from the plain sums).
+    ///
+    /// # Safety
+    /// The running CPU must support AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn bone_sums_avx2(&self, range: std::ops::Range<usize>, residual: &[[f64; 3]], acc: &mut [[f64; 4]]) {
+        use std::arch::x86_64::*;
+        assert_eq!(acc.len(), self.n_bones, "one accumulator per bone");
+        let a_ptr = acc.as_mut_ptr() as *mut f64;
+        for v in range {
+            // SAFETY: AVX2 is there (the caller's contract).
+            let g = unsafe { self.vertex_sum_avx2(v, residual) };
+            let (bs, ws) = self.weights.row(v);
+            for (&j, &x) in bs.iter().zip(ws) {
+                // SAFETY: every bone index is below #B (checked in `new`), four f64 a bone.
+                unsafe {
+                    let p = a_ptr.add(4 * j as usize);
+                    _mm256_storeu_pd(p, _mm256_fmadd_pd(_mm256_set1_pd(x), g, _mm256_loadu_pd(p)));
+                }
+            }
+        }
+    }
+
+    /// `acc_j += Σ_v w_vj g_v` over the vertices `range` (in order; `acc`: #B, xyz and a 0).
+    fn bone_sums(&self, range: std::ops::Range<usize>, residual: &[[f64; 3]], acc: &mut [[f64; 4]]) {
+        for v in range {
+            let g = self.vertex_sum(v, residual);
+            let (bs, ws) = self.weights.row(v);
+            for (&j, &x) in bs.iter().zip(ws) {
+                let s = &mut acc[j as usize];
+                *s = [s[0] + x * g[0], s[1] + x * g[1], s[2] + x * g[2], 0.0];
+            }
+        }
+    }
+
+    /// [`Self::vertex_sum`] with each residual's xyz in one register (lane 3 is 0), its sign
+    /// flipped without a branch (the signs of a vertex's edges follow no pattern the
+    /// predictor learns); the same sums in the same order (`s − r` is `s + (−r)`), so the
+    /// same bits.
+    ///
     /// # Safety
     /// The running CPU must support AVX2.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    unsafe fn vertex_sums_avx2(&self, first: usize, residual: &[[f64; 3]], out: &mut [[f64; 3]]) {
+    #[inline]
+    unsafe fn vertex_sum_avx2(&self, v: usize, residual: &[[f64; 3]]) -> std::arch::x86_64::__m256d {
         use std::arch::x86_64::*;
-        // Each residual's xyz in one register, its sign flipped without a branch (the signs
-        // of a vertex's edges follow no pattern the predictor learns); the same sums in the
-        // same order as `vertex_sums` (`s − r` is `s + (−r)`), so the same bits.
         let mask = _mm256_setr_epi64x(-1, -1, -1, 0);
         let base = residual.as_ptr() as *const f64;
-        assert!(first + out.len() < self.incidence_offsets.len(), "vertex sums out of range");
         assert_eq!(residual.len(), self.edges.len(), "edge residual count");
-        for (i, gv) in out.iter_mut().enumerate() {
-            let v = first + i;
-            let mut s = _mm256_setzero_pd();
-            for &e in &self.incidence[self.incidence_offsets[v]..self.incidence_offsets[v + 1]] {
-                // SAFETY: every incidence entry is an edge, by construction in `new`.
-                let r = unsafe { _mm256_maskload_pd(base.add(3 * (e & !INCOMING) as usize), mask) };
-                let sign = _mm256_castsi256_pd(_mm256_set1_epi64x(((e & INCOMING) as i64) << 32));
-                s = _mm256_add_pd(s, _mm256_xor_pd(r, sign));
-            }
-            let mut lanes = [0.0f64; 4];
-            // SAFETY: four f64 into a four-element array.
-            unsafe { _mm256_storeu_pd(lanes.as_mut_ptr(), s) };
-            *gv = [lanes[0], lanes[1], lanes[2]];
+        let mut s = _mm256_setzero_pd();
+        for &e in &self.incidence[self.incidence_offsets[v]..self.incidence_offsets[v + 1]] {
+            // SAFETY: every incidence entry is an edge, by construction in `new`.
+            let r = unsafe { _mm256_maskload_pd(base.add(3 * (e & !INCOMING) as usize), mask) };
+            let sign = _mm256_castsi256_pd(_mm256_set1_epi64x(((e & INCOMING) as i64) << 32));
+            s = _mm256_add_pd(s, _mm256_xor_pd(r, sign));
         }
+        s
     }
 
-    /// `g_v` of the vertices `first..first + out.len()`: their signed edge residuals summed.
+    /// `g_v`: vertex `v`'s signed edge residuals summed.
     #[inline(always)]
-    fn vertex_sums(&self, first: usize, residual: &[[f64; 3]], out: &mut [[f64; 3]]) {
-        for (i, gv) in out.iter_mut().enumerate() {
-            let v = first + i;
-            let mut s = [0.0; 3];
-            for &e in &self.incidence[self.incidence_offsets[v]..self.incidence_offsets[v + 1]] {
-                let r = &residual[(e & !INCOMING) as usize];
-                if e & INCOMING == 0 {
-                    s = [s[0] + r[0], s[1] + r[1], s[2] + r[2]];
-                } else {
-                    s = [s[0] - r[0], s[1] - r[1], s[2] - r[2]];
-                }
+    fn vertex_sum(&self, v: usize, residual: &[[f64; 3]]) -> [f64; 3] {
+        let mut s = [0.0; 3];
+        for &e in &self.incidence[self.incidence_offsets[v]..self.incidence_offsets[v + 1]] {
+            let r = &residual[(e & !INCOMING) as usize];
+            if e & INCOMING == 0 {
+                s = [s[0] + r[0], s[1] + r[1], s[2] + r[2]];
+            } else {
+                s = [s[0] - r[0], s[1] - r[1], s[2] - r[2]];
             }
-            *gv = s;
         }
+        s
     }
 
     /// Per vertex its blended quaternion.
@@ -1070,13 +1109,12 @@ mod tests {
             let solver = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &controls(rig.rest.len(), 6), 1.0, 0.0).unwrap();
             let mut seed = 11u64;
             let residual: Vec<[f64; 3]> = (0..rig.edges.len()).map(|_| [lcg(&mut seed) * 1e3, lcg(&mut seed), -0.0]).collect();
-            let nv = rig.rest.len();
-            let (mut a, mut b) = (vec![[0.0; 3]; nv - 3], vec![[0.0; 3]; nv - 3]);
-            // SAFETY: AVX2 checked above.
-            unsafe { solver.vertex_sums_avx2(3, &residual, &mut a) };
-            solver.vertex_sums(3, &residual, &mut b);
-            let bits = |v: &[[f64; 3]]| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
-            assert_eq!(bits(&a), bits(&b));
+            for v in 0..rig.rest.len() {
+                // SAFETY: AVX2 checked above.
+                let mut a = [0.0f64; 4];
+                unsafe { std::arch::x86_64::_mm256_storeu_pd(a.as_mut_ptr(), solver.vertex_sum_avx2(v, &residual)) };
+                assert_eq!([a[0], a[1], a[2]].map(f64::to_bits), solver.vertex_sum(v, &residual).map(f64::to_bits), "vertex {v}");
+            }
         }
     }
 
