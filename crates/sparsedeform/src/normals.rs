@@ -207,6 +207,15 @@ impl VertexNormalsOperator {
         4 * (self.offsets.len() + self.fans.len() + g.span_groups.len() + g.words.len() + g.span_rest.len() + g.rest.len()) + 8 * g.group_offsets.len()
     }
 
+    /// Bytes of the operator that one frame of [`Self::displace_span`]'s vector build reads:
+    /// the groups, and the fans and offsets of the other vertices (the plain build reads the
+    /// fans, [`Self::bytes`] less the groups).
+    pub fn frame_bytes(&self) -> usize {
+        let g = &self.groups;
+        let rest: usize = g.rest.iter().map(|&i| (self.offsets[i as usize + 1] - self.offsets[i as usize]) as usize + 2).sum();
+        4 * (g.span_groups.len() + g.words.len() + g.span_rest.len() + g.rest.len() + rest) + 8 * g.group_offsets.len()
+    }
+
     /// The unit normal of vertex `i` of `vertices` (#V, unchecked beyond the indexing);
     /// zero where its faces cancel out.
     #[inline]
