@@ -56,8 +56,9 @@ use std::sync::Mutex;
 const EDGE_CHUNK: usize = 4096;
 
 /// Vertices per parallel work item of the right-hand side's sums (fixed, so that the sums'
-/// grouping, and with it their rounding, does not depend on the threads).
-const SUM_SPAN: usize = 16384;
+/// grouping, and with it their rounding, does not depend on the threads; small enough that
+/// two threads get even shares: 13 spans for the hand's 50,434 vertices).
+const SUM_SPAN: usize = 4096;
 
 /// Edges whose rest-frame targets are made at once, into a buffer that stays in L1 (12 KiB).
 const TARGET_BLOCK: usize = 512;
