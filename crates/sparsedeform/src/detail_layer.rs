@@ -531,6 +531,8 @@ impl DetailLayer {
     fn chunk_displacements_portable(&self, first: usize, w: &[f64], gains: Option<&[f32]>, h: &mut [f64]) {
         debug_assert_eq!(first % BLOCK, 0);
         let n = self.n_examples;
+        // As the vector build: a short weight vector is a caller's error, not fewer examples.
+        assert!(w.len() >= n, "detail weights");
         for (b, h) in h.chunks_mut(BLOCK).enumerate() {
             let i0 = first + b * BLOCK;
             // The block's 8 sums, lane by lane in example order (as `displacement`).
@@ -604,6 +606,7 @@ impl DetailLayer {
         }
     }
 
+    /// Appends the layer to a model file payload.
     pub(crate) fn write(&self, w: &mut Writer) {
         w.u64(b"DLVL", self.levels() as u64);
         w.u64(b"DNEX", self.n_examples as u64);
@@ -938,9 +941,18 @@ mod tests {
                 let (mut a, mut b) = (vec![0.0; fine.len()], vec![0.0; fine.len()]);
                 layer.chunk_displacements(0, &w, gains, &mut a);
                 layer.chunk_displacements_portable(0, &w, gains, &mut b);
+                let n = layer.n_examples;
                 for i in 0..fine.len() {
-                    let want = if gains.is_some() { h[i] } else { b[i] };
-                    assert!((a[i] - want).abs() <= 1e-14 * (1.0 + want.abs()) && b[i] == want, "vertex {i}: {} vs {want}", a[i]);
+                    // Without gains: the unit-gain sum over the blocked layout, written out.
+                    let want = match gains {
+                        Some(_) => h[i],
+                        None => {
+                            let s: f64 = (0..n).map(|f| layer.quantised[(i / BLOCK) * BLOCK * n + f * BLOCK + i % BLOCK] as f64 * w[f]).sum();
+                            (layer.step[i] as f64).mul_add(s, layer.mean[i] as f64)
+                        }
+                    };
+                    assert!((a[i] - want).abs() <= 1e-14 * (1.0 + want.abs()), "vertex {i}: {} vs {want}", a[i]);
+                    assert!((b[i] - want).abs() <= 1e-14 * (1.0 + want.abs()), "vertex {i} (plain): {} vs {want}", b[i]);
                 }
             }
             let (got, _) = layer.synthesize(&posed, DetailMode::Predicted, &[x], None).unwrap();
