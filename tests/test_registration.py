@@ -185,8 +185,10 @@ def test_a_hole_and_a_wrong_marker_stay_local():
     for scan, markers, where in [(holed, (idx, v[idx]), np.array([6.0, 0.5, 0.0])), ((fine_v, fine_f), (idx, pts), v[idx[k]])]:
         got = sd.register((v, f), [scan], [markers], include_template=False).examples.vertices[0]
         far = np.linalg.norm(v - where, axis=1) > 2.0
-        # Far from the defect the fit is as good as the clean one; near it, it is worse.
-        assert rms(got[far], v[far], side) < 1.1 * rms(clean[far], v[far], side) + 1e-4
+        # Far from the defect the fit is as good as the clean one, to 3e-4 of the side (the
+        # wrong marker, 3 radii off and kept here, reaches 2e-4 beyond 2 units through the
+        # long, stiff point-to-plane ICP; its near error is 0.026); near it, it is worse.
+        assert rms(got[far], v[far], side) < 1.1 * rms(clean[far], v[far], side) + 3e-4
         assert rms(got[~far], v[~far], side) < 0.05
 
 
@@ -448,11 +450,18 @@ def test_the_graph_start_is_taken_when_it_lies_closer_to_the_scan():
     ring_x = np.linspace(0.0, 8.0, 41)
     rings = [i for i in range(41) if ring_x[i] < 3.5][::5] + [i for i in range(41) if 4.4 <= ring_x[i] < 5.0][::2]
     idx = np.asarray([i * 12 + j * 3 for i in rings for j in range(4)], dtype=np.int64)
+    # The start shows after a short point-to-point ICP (the schedule before the converged
+    # one); the default's long point-to-plane ICP brings even the sheared start back onto this
+    # clean tube (0.0068 against 0.0075), so it is checked for its choice and its end.
+    short = dict(stiffness=[10, 3, 1, 0.3, 0.1, 0.03], point_to_plane=0.0, start_shape=False)
     got = {}
     for nodes in (200, 0):
-        reg = sd.register((v, f), [(fine_truth, fine_f)], [(idx, truth[idx])], include_template=False, graph_nodes=nodes)
+        reg = sd.register((v, f), [(fine_truth, fine_f)], [(idx, truth[idx])], include_template=False, graph_nodes=nodes, **short)
         got[nodes] = (rms(reg.transforms[0].inverse().apply(reg.examples.vertices[0]), truth, side), reg.errors[0]["graph_used"])
     assert got[200][1] and not got[0][1]
     assert got[200][0] < 0.7 * got[0][0], got
+    reg = sd.register((v, f), [(fine_truth, fine_f)], [(idx, truth[idx])], include_template=False)
+    full = rms(reg.transforms[0].inverse().apply(reg.examples.vertices[0]), truth, side)
+    assert reg.errors[0]["graph_used"] and full < 0.01, (full, got)
     reg = sd.register((v, f), [(fine_v, fine_f)], [(idx, v[idx])], include_template=False)
     assert reg.errors[0]["graph_used"] is False

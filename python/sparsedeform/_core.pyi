@@ -181,6 +181,7 @@ class RegisterOptions(TypedDict):
     reject_boundary: bool
     point_to_plane: float
     marker_outlier: float
+    start_shape: bool
     marker_stretch: float
     wrong_marker_factor: float
 

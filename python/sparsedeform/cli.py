@@ -399,7 +399,7 @@ def _parser() -> argparse.ArgumentParser:
     rg.add_argument("--no-template", action="store_true", help="do not make the template pose the first example")
     rg.add_argument("--scale", action="store_true", help="estimate a uniform scale in the rigid alignment")
     rg.add_argument("--stiffness", type=_stiffness, help="comma-separated stiffness schedule, non-increasing; a value repeated "
-                                        "runs more iterations at it (default: the core's, 10,3,1,0.3,0.1,0.03)")
+                                        "runs more iterations at it (default: the core's, 10,10,10,3,3,3,1,1,1,0.3,0.1,0.03)")
     rg.set_defaults(run=_register, command_name="register")
     return p
 

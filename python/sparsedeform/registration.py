@@ -343,7 +343,11 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
         thin-plate start, see docs/registration-results.md; 0: always the linear start),
         ``graph_data`` (the graph's coarse-ICP data weights per level, default [0.3, 1, 3];
         empty: markers only), ``iterations``, ``tolerance``, ``max_normal_angle`` in degrees,
-        ``distance_rejection``, ``reject_boundary``, ``point_to_plane``, ``marker_outlier``,
+        ``distance_rejection``, ``reject_boundary``, ``point_to_plane`` (default 1: the
+        closest points pull along the scan's normal only, the stiffness sets the tangential
+        layout), ``start_shape`` (default True: near the markers the stiffness keeps the marker
+        stage's local shape, the stretch the markers measured, and the template's far from
+        them; False: the template's everywhere), ``marker_outlier``,
         ``marker_stretch``: a marker farther from more than half of its 6 geodesically nearest
         markers than this many times their geodesic distance on the template plus 5% of its
         size is dropped before the fit, default 2, 0 keeps every marker; bending does not
@@ -358,7 +362,7 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
     for k in lists:
         opts[k] = [float(s) for s in opts[k]]
     # The core's option types: the counts as int, flags as bool, the rest as float.
-    counts, flags = ("marker_rings", "marker_iterations", "graph_nodes", "iterations"), ("reject_boundary",)
+    counts, flags = ("marker_rings", "marker_iterations", "graph_nodes", "iterations"), ("reject_boundary", "start_shape")
     core_options = {k: (v if k in lists else int(v) if k in counts else bool(v) if k in flags else float(v))
                     for k, v in opts.items()}
     core_options["with_scale"] = bool(with_scale)

@@ -838,6 +838,7 @@ fn register_scan<'py>(
         reject_boundary: o.reject_boundary,
         point_to_plane: o.point_to_plane,
         marker_outlier: o.marker_outlier,
+        start_shape: o.start_shape,
     };
     let options = RegisterOptions { with_scale: o.with_scale, marker_stretch: o.marker_stretch, wrong_marker_factor: o.wrong_marker_factor, fit };
     let r = py.allow_threads(|| core_register_scan(&template, &scan, &markers, &options)).map_err(to_py)?;
@@ -876,6 +877,7 @@ fn fit_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     d.set_item("reject_boundary", o.reject_boundary)?;
     d.set_item("point_to_plane", o.point_to_plane)?;
     d.set_item("marker_outlier", o.marker_outlier)?;
+    d.set_item("start_shape", o.start_shape)?;
     d.set_item("marker_stretch", RegisterOptions::default().marker_stretch)?;
     d.set_item("wrong_marker_factor", RegisterOptions::default().wrong_marker_factor)?;
     Ok(d)
@@ -900,6 +902,7 @@ struct RegisterArgs {
     reject_boundary: bool,
     point_to_plane: f64,
     marker_outlier: f64,
+    start_shape: bool,
     marker_stretch: f64,
     wrong_marker_factor: f64,
 }

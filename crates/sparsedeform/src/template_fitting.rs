@@ -29,7 +29,7 @@
 //! 2. **Closest points** (per stiffness `s` of the schedule, up to `iterations` solves):
 //!
 //!    ```text
-//!    E(x) = s Σ_i Σ_{j∈N(i)} w_ij |(x_i − x_j) − R_i (p_i − p_j)|²      (ARAP stiffness)
+//!    E(x) = s Σ_i Σ_{j∈N(i)} w_ij |(x_i − x_j) − R_i e_ij|²            (ARAP stiffness)
 //!         + Σ_i d_i |x_i − y_i|²_π                                     (closest points)
 //!         + m s Σ_k |x_{v_k} − z_k|²                                   (markers)
 //!    ```
@@ -37,10 +37,14 @@
 //!    with `R_i` the polar rotations of the local edge covariances of the previous iterate
 //!    (Sorkine & Alexa 2007), `y_i` the closest scan point (a BVH, [`ScanSurface`]), `d_i` the
 //!    vertex's lumped area over its mean for an accepted match and 0 for a rejected one, and
-//!    `|·|²_π` a blend of point-to-point and point-to-plane (`point_to_plane`). The normal
-//!    equations `(2sL + D + msK) x = s Σ_j w_ij (R_i + R_j)(p_i − p_j) + D y + ms z` are one
-//!    #V × #V sparse Cholesky (faer, symbolic step once) with three right-hand sides, or
-//!    one 3V × 3V system with a point-to-plane share.
+//!    `|·|²_π` a blend of point-to-point and point-to-plane (`point_to_plane`, by default all
+//!    point-to-plane, so that the stiffness alone sets the tangential layout). The rest edges
+//!    `e_ij` are the template's `p_i − p_j` far from the markers and, near them, the marker
+//!    stage's own edges turned back by its rotation at `i` (`start_shape`: there the start
+//!    carries the stretch the markers measured). The normal equations
+//!    `(2sL + D + msK) x = s Σ_j w_ij (R_i e_ij − R_j e_ji) + D y + ms z` are one #V × #V
+//!    sparse Cholesky (faer, symbolic step once) with three right-hand sides, or one
+//!    3V × 3V system with a point-to-plane share.
 //!
 //! The stiffness falls over the schedule (Amberg, Romdhani & Vetter 2007, "Optimal step
 //! nonrigid ICP"), and the marker pull with it, so the fit ends on the surface and imprecise
@@ -87,8 +91,10 @@ pub struct Marker {
 #[derive(Debug, Clone, PartialEq)]
 pub struct FitOptions {
     /// The stiffness schedule `s`, non-increasing (a repeated value runs more iterations at
-    /// it): the ARAP weight relative to the closest-point term. Default `[10, 3, 1, 0.3, 0.1,
-    /// 0.03]`.
+    /// it): the ARAP weight relative to the closest-point term. Default `[10, 10, 10, 3, 3, 3,
+    /// 1, 1, 1, 0.3, 0.1, 0.03]`: the stiff levels converged (three times `iterations` each),
+    /// so that marker-free parts turn and the layout relaxes, then the soft ones to end on the
+    /// surface (docs/registration-results.md).
     pub stiffness: Vec<f64>,
     /// `m`: the weight of one marker relative to the stiffness (so markers fade with `s`).
     /// Default 30.
@@ -137,15 +143,25 @@ pub struct FitOptions {
     /// `π ∈ [0, 1]`: the share of the closest-point term measured along the scan's normal
     /// (point-to-plane), the rest point-to-point. A point-to-point pull resists sliding along
     /// the surface, so layout errors of the marker stage stay; point-to-plane leaves the
-    /// tangential layout to the stiffness. Above 0 the solve is 3V × 3V: on the simulated
-    /// horse scans 0.9 lowered the error by 5–10% at twice the time. Default 0.
+    /// tangential layout to the stiffness (about the start's shape near the markers,
+    /// `start_shape`). Above 0 the solve is 3V × 3V, about twice the time per iteration.
+    /// Default 1.
     pub point_to_plane: f64,
+    /// Near the markers the ICP's stiffness keeps the local shape of the marker stage's
+    /// result (each edge of the start turned back by the start's rotation at its vertex)
+    /// instead of the template's: there the start carries the stretch the markers measured
+    /// (a face's expression). The share falls with the edge-path distance `g` to the nearest
+    /// marker as `exp(−(g/h)²)`, `h` the markers' median spacing, so that far from every
+    /// marker, where the start is an extrapolation, the template's shape holds
+    /// (docs/registration-results.md). Default true; false: the template's edges everywhere
+    /// (the method before).
+    pub start_shape: bool,
 }
 
 impl Default for FitOptions {
     fn default() -> Self {
         Self {
-            stiffness: vec![10.0, 3.0, 1.0, 0.3, 0.1, 0.03],
+            stiffness: vec![10.0, 10.0, 10.0, 3.0, 3.0, 3.0, 1.0, 1.0, 1.0, 0.3, 0.1, 0.03],
             marker_weight: 30.0,
             marker_rings: 0,
             marker_iterations: 2,
@@ -156,7 +172,8 @@ impl Default for FitOptions {
             max_normal_angle: 60.0,
             distance_rejection: 4.0,
             reject_boundary: true,
-            point_to_plane: 0.0,
+            point_to_plane: 1.0,
+            start_shape: true,
             marker_outlier: 0.0,
         }
     }
@@ -395,6 +412,31 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
     // The ICP stages: ARAP stiffness (2sL), closest points, markers fading with s. With a
     // point-to-plane share the coordinates couple: a 3V × 3V system, (3i + c) ordering.
     let cos_max = options.max_normal_angle.to_radians().cos();
+    // The stiffness's rest edge of every ordered pair (i → nbr[k]): near the markers the
+    // start's edge turned back by the start's rotation at i, far from them the template's,
+    // blended by `marker_trust` (`start_shape`); or the template's everywhere.
+    let rest_edges: Vec<Vector3<f64>> = {
+        let pairs = || (0..n).flat_map(|i| (nbr_offsets[i]..nbr_offsets[i + 1]).map(move |k| (i, k)));
+        if options.start_shape {
+            let r0 = rotations(rest, &x, &nbr_offsets, &nbr, &weight);
+            let trust = marker_trust(template, markers)?;
+            pairs()
+                .map(|(i, k)| {
+                    let (j, a) = (nbr[k], trust[i]);
+                    (1.0 - a) * (p(rest, i) - p(rest, j)) + a * (r0[i].transpose() * (p(&x, i) - p(&x, j)))
+                })
+                .collect()
+        } else {
+            pairs().map(|(i, k)| p(rest, i) - p(rest, nbr[k])).collect()
+        }
+    };
+    let reverse: Vec<usize> = (0..n)
+        .flat_map(|i| (nbr_offsets[i]..nbr_offsets[i + 1]).map(move |k| (i, k)))
+        .map(|(i, k)| {
+            let j = nbr[k];
+            (nbr_offsets[j]..nbr_offsets[j + 1]).find(|&q| nbr[q] == i).expect("symmetric neighbours")
+        })
+        .collect();
     let mut matches = closest(scan, &x, faces, options, cos_max, mean_edge);
     let plane = options.point_to_plane;
     let mut symbolic3: Option<SymbolicLlt<usize>> = None;
@@ -406,7 +448,7 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
             for &(_, j, w) in &patches {
                 marker_diag[j] += mw * w;
             }
-            let rot = rotations(rest, &x, &nbr_offsets, &nbr, &weight);
+            let rot = edge_rotations(&rest_edges, &x, &nbr_offsets, &nbr, &weight);
             // Per vertex the 3 × 3 data block D_i = d_i ((1 − π) I + π n nᵀ) and its target D_i y_i.
             let block = |i: usize| -> Matrix3<f64> {
                 let nn = Vector3::from(matches.normals[i]);
@@ -417,7 +459,7 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
                 let mut b = Vector3::zeros();
                 for k in nbr_offsets[i]..nbr_offsets[i + 1] {
                     let j = nbr[k];
-                    b += weight[k] * ((rot[i] + rot[j]) * (p(rest, i) - p(rest, j)));
+                    b += weight[k] * (rot[i] * rest_edges[k] - rot[j] * rest_edges[reverse[k]]);
                 }
                 b = s * b + block(i) * Vector3::from(matches.points[i]);
                 for c in 0..3 {
@@ -697,6 +739,58 @@ fn arap_weights(mesh: &TriMesh) -> (Vec<usize>, Vec<usize>, Vec<f64>) {
 }
 
 /// The ARAP rotation of every vertex: the polar rotation of `Σ_j w_ij (x_i − x_j)(p_i − p_j)ᵀ`.
+/// How far each template vertex trusts the marker stage's local shape: `exp(−(g/h)²)`, `g`
+/// its edge-path distance to the nearest marker, `h` the markers' median spacing (each
+/// marker's edge-path distance to its nearest other marker). 1 at a marker, 0.37 at one
+/// spacing, 0.02 at two; 0 where no marker is reachable.
+fn marker_trust(template: &TriMesh, markers: &[Marker]) -> Result<Vec<f64>> {
+    use crate::local_controls::{dijkstra_from, edge_graph};
+    let n = template.n_vertices();
+    let sources: Vec<usize> = markers.iter().map(|m| m.vertex).collect();
+    let adj = edge_graph(template, &sources, "marker template vertex")?;
+    let fixed = vec![false; n];
+    // One Dijkstra a marker, folded as it goes (#V per thread, not #markers × #V): the
+    // nearest-marker distance of every vertex, and each marker's nearest other marker.
+    let (g, mut spacing) = sources
+        .par_iter()
+        .map(|&s| {
+            let mut d = vec![f64::INFINITY; n];
+            d[s] = 0.0;
+            dijkstra_from(&adj, &mut d, &fixed);
+            let nearest = sources.iter().filter(|&&t| t != s).map(|&t| d[t]).fold(f64::INFINITY, f64::min);
+            (d, vec![nearest])
+        })
+        .reduce(
+            || (vec![f64::INFINITY; n], Vec::new()),
+            |(mut a, mut sa), (b, sb)| {
+                a.iter_mut().zip(&b).for_each(|(x, &y)| *x = x.min(y));
+                sa.extend(sb);
+                (a, sa)
+            },
+        );
+    spacing.retain(|h| h.is_finite());
+    spacing.sort_unstable_by(f64::total_cmp);
+    let h = spacing.get(spacing.len() / 2).copied().unwrap_or(f64::INFINITY);
+    Ok(g.iter().map(|&g| if g.is_finite() && h.is_finite() && h > 0.0 { (-(g / h).powi(2)).exp() } else { 0.0 }).collect())
+}
+
+fn edge_rotations(edges: &[Vector3<f64>], x: &[Vec3], offsets: &[usize], nbr: &[usize], weight: &[f64]) -> Vec<Matrix3<f64>> {
+    (0..x.len())
+        .into_par_iter()
+        .with_min_len(1024)
+        .map(|i| {
+            let mut cov = Matrix3::zeros();
+            for k in offsets[i]..offsets[i + 1] {
+                cov += weight[k] * (p(x, i) - p(x, nbr[k])) * edges[k].transpose();
+            }
+            let svd = cov.svd(true, true);
+            let (u, v_t) = (svd.u.expect("requested U"), svd.v_t.expect("requested Vᵀ"));
+            let d = (u * v_t).determinant().signum();
+            u * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * v_t
+        })
+        .collect()
+}
+
 fn rotations(rest: &[Vec3], x: &[Vec3], offsets: &[usize], nbr: &[usize], weight: &[f64]) -> Vec<Matrix3<f64>> {
     (0..rest.len())
         .into_par_iter()
@@ -835,12 +929,19 @@ pub(crate) mod tests {
         let mut idx = ring_markers(nu, nv, len, 0.0..3.5, 5);
         idx.extend(ring_markers(nu, nv, len, 4.4..5.0, 2));
         let markers = markers_of(&truth, &idx);
-        let graph = fit_template(&template, &scan, &markers, &FitOptions::default()).unwrap();
-        let linear = fit_template(&template, &scan, &markers, &FitOptions { graph_nodes: 0, ..FitOptions::default() }).unwrap();
+        // The start shows after a short ICP (the schedule before issue 16's convergence
+        // change, point-to-point); the default's longer point-to-plane ICP brings even the
+        // sheared start back onto this clean tube, so it is checked for its end only.
+        let short = FitOptions { stiffness: vec![10.0, 3.0, 1.0, 0.3, 0.1, 0.03], point_to_plane: 0.0, ..FitOptions::default() };
+        let graph = fit_template(&template, &scan, &markers, &short).unwrap();
+        let linear = fit_template(&template, &scan, &markers, &FitOptions { graph_nodes: 0, ..short }).unwrap();
         assert!(graph.graph_used && !linear.graph_used);
         let side = template.largest_side();
         let (eg, el) = (rms(&graph.vertices, &truth) / side, rms(&linear.vertices, &truth) / side);
         assert!(eg < 0.7 * el, "graph {eg}, linear {el}");
+        let full = fit_template(&template, &scan, &markers, &FitOptions::default()).unwrap();
+        let ef = rms(&full.vertices, &truth) / side;
+        assert!(full.graph_used && ef <= eg && ef < 0.01, "default {ef}, short ICP {eg}");
     }
 
 
@@ -855,11 +956,18 @@ pub(crate) mod tests {
         let truth: Vec<Vec3> = template.vertices().iter().map(|&q| bend_capped(q, len, angle)).collect();
         let scan_mesh = scan_mesh.with_vertices(fine.vertices().iter().map(|&q| bend_capped(q, len, angle)).collect()).unwrap();
         let scan = ScanSurface::new(&scan_mesh).unwrap();
-        let fit = fit_template(&template, &scan, &markers_of(&truth, &spread(template.n_vertices(), 20)), &FitOptions::default()).unwrap();
+        let markers = markers_of(&truth, &spread(template.n_vertices(), 20));
+        let fit = fit_template(&template, &scan, &markers, &FitOptions::default()).unwrap();
         let err = rms(&fit.vertices, &truth) / template.largest_side();
+        let pulled = fit_template(&template, &scan, &markers, &FitOptions { start_shape: false, ..FitOptions::default() }).unwrap();
+        let err_template_shape = rms(&pulled.vertices, &truth) / template.largest_side();
         // 20 markers on 402 vertices, a 28-gon scan against a 16-gon template: what is left is
-        // tangential sliding along the tube, under 1% of its length.
-        assert!(err < 1e-2, "bend error {err}");
+        // tangential sliding along the tube, under 1% of its length with the template's
+        // shape as the stiffness's rest (0.0041). This bend is exactly isometric, so keeping
+        // the marker stage's shape near the markers (the default, for skin that stretches)
+        // keeps some of that stage's shear too (0.0112): the price measured here.
+        assert!(err_template_shape < 1e-2, "bend error with the template's shape {err_template_shape}");
+        assert!(err < 1.5e-2, "bend error {err}");
         // The unbent start is far off: the fit did the work.
         assert!(rms(template.vertices(), &truth) / template.largest_side() > 0.1);
     }
@@ -906,6 +1014,49 @@ pub(crate) mod tests {
         // The fit stays on the surface and recovers most of the sliding.
         assert!(fit.rms_distance < 1e-3, "{}", fit.rms_distance);
         assert!(after < 0.1 * before, "twist: {after} of {before} left");
+    }
+
+    #[test]
+    fn marker_trust_is_one_at_the_markers_and_falls_with_the_spacing() {
+        // Rings of markers every 8 rings along a tube: the median spacing is a ring's
+        // circumference step or the 8-ring gap, whichever is nearer; the trust is 1 at a
+        // marker, falls monotonically along the tube away from one, and stays in (0, 1].
+        let (nu, nv) = (41, 12);
+        let m = capsule(nu, nv, 8.0, 0.4);
+        let idx: Vec<usize> = (0..nu).step_by(8).map(|i| i * nv).collect();
+        let markers = markers_of(m.vertices(), &idx);
+        let t = marker_trust(&m, &markers).unwrap();
+        assert!(idx.iter().all(|&i| t[i] == 1.0));
+        assert!(t.iter().all(|&x| x > 0.0 && x <= 1.0));
+        // Along the generator through the first ring's marker: ring 0 (marker) → ring 4 (midway).
+        let along: Vec<f64> = (0..=4).map(|i| t[i * nv]).collect();
+        assert!(along.windows(2).all(|w| w[1] < w[0]), "{along:?}");
+        // Midway between two marker rings the nearest marker is 4 rings away: half the
+        // 8-ring spacing, exp(−1/4).
+        assert!((along[4] - (-0.25f64).exp()).abs() < 1e-9, "{along:?}");
+    }
+
+    #[test]
+    fn a_stretch_the_markers_measure_is_kept_by_the_start_shape() {
+        // Skin that stretches (a face's expression, not a limb's turn): the truth stretches
+        // the tube along its length by up to 50%, unevenly (x → x + 0.25 x² / len), and the
+        // scan is its surface. The markers measure the stretch; the marker stage puts it
+        // between them, and a stiffness that keeps the start's shape keeps it there, while
+        // one that pulls back to the template's edges slides the vertices towards their
+        // unstretched spacing.
+        let (len, r) = (4.0, 0.5);
+        let stretch = |q: Vec3| [q[0] + 0.25 * q[0].clamp(0.0, len).powi(2) / len + if q[0] > len { 0.5 * (q[0] - len) } else { 0.0 }, q[1], q[2]];
+        let template = capsule(25, 16, len, r);
+        let fine = capsule(49, 28, len, r);
+        let scan = ScanSurface::new(&fine.with_vertices(fine.vertices().iter().map(|&q| stretch(q)).collect()).unwrap()).unwrap();
+        let truth: Vec<Vec3> = template.vertices().iter().map(|&q| stretch(q)).collect();
+        let markers = markers_of(&truth, &spread(template.n_vertices(), 20));
+        let side = template.largest_side();
+        let kept = fit_template(&template, &scan, &markers, &FitOptions::default()).unwrap();
+        let pulled = fit_template(&template, &scan, &markers, &FitOptions { start_shape: false, ..FitOptions::default() }).unwrap();
+        let (ek, ep) = (rms(&kept.vertices, &truth) / side, rms(&pulled.vertices, &truth) / side);
+        assert!(kept.rms_distance < 1e-3, "{}", kept.rms_distance);
+        assert!(ek < 0.8 * ep, "start shape {ek}, template shape {ep}");
     }
 
     #[test]
