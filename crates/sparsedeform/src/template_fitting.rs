@@ -738,7 +738,6 @@ fn arap_weights(mesh: &TriMesh) -> (Vec<usize>, Vec<usize>, Vec<f64>) {
     (count, nbr, weight)
 }
 
-/// The ARAP rotation of every vertex: the polar rotation of `Σ_j w_ij (x_i − x_j)(p_i − p_j)ᵀ`.
 /// How far each template vertex trusts the marker stage's local shape: `exp(−(g/h)²)`, `g`
 /// its edge-path distance to the nearest marker, `h` the markers' median spacing (each
 /// marker's edge-path distance to its nearest other marker). 1 at a marker, 0.37 at one
@@ -774,32 +773,26 @@ fn marker_trust(template: &TriMesh, markers: &[Marker]) -> Result<Vec<f64>> {
     Ok(g.iter().map(|&g| if g.is_finite() && h.is_finite() && h > 0.0 { (-(g / h).powi(2)).exp() } else { 0.0 }).collect())
 }
 
+/// The ARAP rotation of every vertex about the rest edges `e` of its ordered pairs (indexed
+/// like `nbr`): the polar rotation of `Σ_j w_ij (x_i − x_j) e_ijᵀ`.
 fn edge_rotations(edges: &[Vector3<f64>], x: &[Vec3], offsets: &[usize], nbr: &[usize], weight: &[f64]) -> Vec<Matrix3<f64>> {
+    rotations_by(x, offsets, nbr, weight, |_, k| edges[k])
+}
+
+/// The ARAP rotation of every vertex: the polar rotation of `Σ_j w_ij (x_i − x_j)(p_i − p_j)ᵀ`.
+fn rotations(rest: &[Vec3], x: &[Vec3], offsets: &[usize], nbr: &[usize], weight: &[f64]) -> Vec<Matrix3<f64>> {
+    rotations_by(x, offsets, nbr, weight, |i, k| p(rest, i) - p(rest, nbr[k]))
+}
+
+/// The polar rotation of `Σ_k w_k (x_i − x_{nbr[k]}) e(i, k)ᵀ` for every vertex `i`.
+fn rotations_by(x: &[Vec3], offsets: &[usize], nbr: &[usize], weight: &[f64], e: impl Fn(usize, usize) -> Vector3<f64> + Sync) -> Vec<Matrix3<f64>> {
     (0..x.len())
         .into_par_iter()
         .with_min_len(1024)
         .map(|i| {
             let mut cov = Matrix3::zeros();
             for k in offsets[i]..offsets[i + 1] {
-                cov += weight[k] * (p(x, i) - p(x, nbr[k])) * edges[k].transpose();
-            }
-            let svd = cov.svd(true, true);
-            let (u, v_t) = (svd.u.expect("requested U"), svd.v_t.expect("requested Vᵀ"));
-            let d = (u * v_t).determinant().signum();
-            u * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * v_t
-        })
-        .collect()
-}
-
-fn rotations(rest: &[Vec3], x: &[Vec3], offsets: &[usize], nbr: &[usize], weight: &[f64]) -> Vec<Matrix3<f64>> {
-    (0..rest.len())
-        .into_par_iter()
-        .with_min_len(1024)
-        .map(|i| {
-            let mut cov = Matrix3::zeros();
-            for k in offsets[i]..offsets[i + 1] {
-                let j = nbr[k];
-                cov += weight[k] * (p(x, i) - p(x, j)) * (p(rest, i) - p(rest, j)).transpose();
+                cov += weight[k] * (p(x, i) - p(x, nbr[k])) * e(i, k).transpose();
             }
             let svd = cov.svd(true, true);
             let (u, v_t) = (svd.u.expect("requested U"), svd.v_t.expect("requested Vᵀ"));
