@@ -255,16 +255,24 @@ def test_train_rejects_bad_requests_and_leaves_nothing(hand_dir, tmp_path):
     (tmp_path / "c.txt").write_text("0\n5\n99999\n")
     cases = [
         (["--method", "nope"], "unknown method 'nope'; choose one of " + ", ".join(METHODS)),
-        (["--bones", "0"], "bones must be a positive integer"),
-        (["--kc", "0"], "kc must be an integer >= 1"),
-        (["--max-influences", "9"], "max_influences"),
-        (["--beta", "-1"], "β must be positive"),
         (["--controls", tmp_path / "c.txt"], "c.txt line 3: vertex index 99999 is out of range"),
         (["--controls", tmp_path / "none.txt"], "none.txt: no such file"),
     ]
     for extra, match in cases:
         code, _, err = call("train", ex, *extra, "-o", tmp_path / "m.model")
         assert code == 1 and match in err, (extra, err)
+    # Numbers out of range are usage errors (2), named by their option, before any work.
+    usage = [
+        (["--bones", "0"], "argument --bones: 0 is out of range (must be at least 1)"),
+        (["--kc", "0"], "argument --kc: 0 is out of range (must be at least 1)"),
+        (["--kp", "x"], "argument --kp: 'x' is not an integer"),
+        (["--max-influences", "9"], "argument --max-influences: 9 is out of range (must be in 1..8)"),
+        (["--beta", "-1"], "argument --beta: -1 is out of range (must be finite, > 0)"),
+        (["--beta", "nan"], "argument --beta: nan is out of range"),
+    ]
+    for extra, match in usage:
+        code, _, err = call("train", ex, *extra, "-o", tmp_path / "m.model")
+        assert code == 2 and match in err and err.count("\n") == 1, (extra, err)
     code, _, err = call("train", ex, "-o", tmp_path / "no" / "m.model")
     assert code == 1 and "folder" in err and "does not exist" in err
     code, _, err = call("train", tmp_path / "none.npz", "-o", tmp_path / "m.model")
@@ -338,14 +346,15 @@ def test_crossval_all_methods_with_train_frames(hand_dir, tmp_path):
         (["--train-frames", "0,,2"], "empty entry"),
         (["--train-frames", ",".join(map(str, range(14)))], "nothing is left to predict"),
         (["--method", "nope"], "choose one of " + ", ".join(METHODS) + " or all"),
-        (["--bones", "0"], "bones must be a positive integer"),
-        (["--beta", "0"], "β must be positive"),
+        (["--bones", "0"], "argument --bones: 0 is out of range"),
+        (["--beta", "0"], "argument --beta: 0 is out of range (must be finite, > 0)"),
     ],
 )
 def test_crossval_rejects_bad_requests_and_leaves_nothing(hand_dir, tmp_path, extra, match):
     code, _, err = call("crossval", hand_dir / "examples.npz", "--train-frames", "0,7", *extra,
                         "--out", tmp_path / "p.npz", "--json", tmp_path / "r.json")
-    assert code == 1 and match in err and err.count("\n") == 1, err
+    # A number out of range is a usage error (2); the rest are bad input (1).
+    assert code == (2 if "argument --" in match else 1) and match in err and err.count("\n") == 1, err
     assert _only(tmp_path) == []
 
 
@@ -392,14 +401,15 @@ def test_run_bench_poses_are_novel_interpolations(hand_dir):
 @pytest.mark.parametrize(
     "extra,match",
     [
-        (["--frames", "0"], "--frames must be at least 1"),
-        (["--upsample", "5"], "--upsample must be in 0..4"),
+        (["--frames", "0"], "argument --frames: 0 is out of range (must be at least 1)"),
+        (["--upsample", "5"], "argument --upsample: 5 is out of range (must be in 0..4)"),
+        (["--rounds", "0", "--compare", "elsewhere"], "argument --rounds: 0 is out of range"),
         (["--method", "nope"], "unknown method 'nope'"),
     ],
 )
 def test_bench_rejects_bad_requests(hand_dir, tmp_path, extra, match):
     code, _, err = call("bench", hand_dir / "examples.npz", *extra, "--json", tmp_path / "b.json")
-    assert code == 1 and match in err, err
+    assert code == (2 if "argument --" in match else 1) and match in err, err
     assert _only(tmp_path) == []
 
 

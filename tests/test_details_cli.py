@@ -81,13 +81,13 @@ def test_bench_with_details(hand_dir, tmp_path):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--details", "smooth", "--subdivisions", "3"], "--subdivisions must be in 0..2"),
-    (["--details", "smooth", "--smoothing", "-1"], "--smoothing must be at least 0"),
+    (["--details", "smooth", "--subdivisions", "3"], "argument --subdivisions: 3 is out of range (must be in 0..2)"),
+    (["--details", "smooth", "--smoothing", "-1"], "argument --smoothing: -1 is out of range (must be at least 0)"),
     (["--details", "nowhere.npz"], "no such file"),
 ])
 def test_train_rejects_bad_detail_options(hand_dir, tmp_path, args, message):
     p = run("train", hand_dir / "examples.npz", "--bones", BONES, *args, "-o", tmp_path / "m.model")
-    assert p.returncode == 1 and message in p.stderr, p.stderr
+    assert p.returncode == (2 if "argument --" in message else 1) and message in p.stderr, p.stderr
     assert not (tmp_path / "m.model").exists()
 
 

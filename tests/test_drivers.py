@@ -503,7 +503,7 @@ def test_cli_animate_capture_and_bad_input(model_path, hand_dir, tmp_path, track
     p = run("animate", model_path, capture, "-o", out)
     assert p.returncode == 1 and "--mode capture" in p.stderr
     p = run("animate", model_path, hand_dir / "track.npz", "-o", out, "--ik", hand_dir / "skeleton.json", "--damping", "0")
-    assert p.returncode == 1 and "damping" in p.stderr
+    assert p.returncode == 2 and "argument --damping: 0 is out of range (must be finite, > 0)" in p.stderr
     p = run("animate", model_path, hand_dir / "track.npz", "-o", out, "--ik", hand_dir / "examples.npz")
     assert p.returncode == 1 and "skeleton" in p.stderr
 

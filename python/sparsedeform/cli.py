@@ -216,9 +216,9 @@ def _parser() -> argparse.ArgumentParser:
     train = sub.add_parser("train", help="train a deformation model from example poses")
     train.add_argument("examples", help="example set (.npz, mesh folder or mesh file)")
     _add_fit_options(train)
-    train.add_argument("--kc", type=int, default=7, help="control points per bone, §6.1.1 (default: %(default)s)")
-    train.add_argument("--kp", type=int, default=7, help="neighbouring poses per local model, §6.1.2 (default: %(default)s)")
-    train.add_argument("--max-influences", type=int, default=4, help="skinning influences per vertex, 1..8 (default: %(default)s)")
+    train.add_argument("--kc", type=_integer(1), default=7, help="control points per bone, §6.1.1 (default: %(default)s)")
+    train.add_argument("--kp", type=_integer(1), default=7, help="neighbouring poses per local model, §6.1.2 (default: %(default)s)")
+    train.add_argument("--max-influences", type=_integer(1, 8), default=4, help="skinning influences per vertex, 1..8 (default: %(default)s)")
     train.add_argument("--no-align", action="store_true",
                        help="train on the examples as they are (already registered), without rigid alignment to frame 0")
     _add_detail_options(train)
@@ -250,7 +250,7 @@ def _parser() -> argparse.ArgumentParser:
     anim.add_argument("--ik-method", choices=["prior", "prior_start", "dls"],
                       help="with --ik: prior (the examples' pose prior places the internal controls; the default), "
                            "prior_start (damped least squares from the prior's pose) or dls (the paper's plain IK)")
-    anim.add_argument("--damping", type=float, default=0.02,
+    anim.add_argument("--damping", type=_number(0.0, low_open=True), default=0.02,
                       help="with --ik: the damped-least-squares damping, a fraction of the skeleton's size "
                            "(default: %(default)s)")
     anim.add_argument("--mode", choices=["keyframe", "capture"], default="keyframe",
@@ -283,10 +283,10 @@ def _parser() -> argparse.ArgumentParser:
                     help="the detail layer as blend shapes (default: on when the model has one)")
     ex.add_argument("--detail-mode", default="predicted", choices=["predicted", "static", "cascaded"],
                     help="whose displacements the blend shapes are (default: %(default)s)")
-    ex.add_argument("--influences", type=int, metavar="N",
+    ex.add_argument("--influences", type=_integer(1, 16), metavar="N",
                     help="with details: skinning influences per detailed vertex, 1..16 (default: 8, or the model's "
                          "limit if higher; the subdivided weights have up to ~20, and cutting them to 4 costs accuracy)")
-    ex.add_argument("--fps", type=float,
+    ex.add_argument("--fps", type=_number(0.0, 10000.0, low_open=True),
                     help="resample the track to this rate first (cubic, as in `animate`; default: the track's rate)")
     ex.add_argument("--mode", choices=["keyframe", "capture"], default="keyframe",
                     help="how the track drives the model, as in `animate` (default: %(default)s)")
@@ -294,7 +294,7 @@ def _parser() -> argparse.ArgumentParser:
     ex.add_argument("--ik-method", choices=["prior", "prior_start", "dls"],
                     help="with --ik: as in `animate` (default: the pose prior learned from the model's examples)")
     ex.add_argument("--markers", metavar="MAPPING", help="marker mapping (JSON), capture mode")
-    ex.add_argument("--beta", type=float, help="capture mode: the Poisson control weight (default: 0.3)")
+    ex.add_argument("--beta", type=_number(0.0), help="capture mode: the Poisson control weight (default: 0.3)")
     ex.add_argument("--bake", action="store_true",
                     help="write the synthesised frames as a time-sampled USD point cache instead of a rig (needs a track)")
     ex.set_defaults(run=_export, command_name="export")
@@ -314,16 +314,16 @@ def _parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="time training and the synthesis stages on novel poses")
     bench.add_argument("examples", help="example set (.npz, mesh folder or mesh file)")
     _add_fit_options(bench, beta=False)
-    bench.add_argument("--upsample", type=int, default=0,
+    bench.add_argument("--upsample", type=_integer(0, 4), default=0,
                        help="Loop-subdivide every example this many times first, to reach a larger scale, 0..4 "
                             "(default: %(default)s)")
     _add_detail_options(bench, mode=True)
-    bench.add_argument("--frames", type=int, default=50, help="novel poses to time (default: %(default)s)")
+    bench.add_argument("--frames", type=_integer(1), default=50, help="novel poses to time (default: %(default)s)")
     bench.add_argument("--json", required=True, metavar="OUT.json", help="the benchmark report")
     bench.add_argument("--compare", metavar="OTHER", default=None,
                        help="time another build side by side: its virtual environment or Python executable "
                             "(e.g. an older commit installed there); reports per-stage ratios (sparsedeform.bench_compare)")
-    bench.add_argument("--rounds", type=int, default=10,
+    bench.add_argument("--rounds", type=_integer(1), default=10,
                        help="with --compare: alternating rounds of --frames poses per build (default: %(default)s)")
     bench.set_defaults(run=_bench, command_name="bench")
 
@@ -362,7 +362,7 @@ def _parser() -> argparse.ArgumentParser:
     ssug.add_argument("--metric", choices=["geodesic", "euclidean"], default="geodesic",
                       help="distance between controls (default: %(default)s: edge paths on the mesh)")
     ssug.add_argument("--controls", metavar="FILE", help="control vertex indices (default: the example set's)")
-    ssug.add_argument("--frame", type=int, default=0, help="frame whose mesh gives the distances (default: %(default)s)")
+    ssug.add_argument("--frame", type=_integer(0), default=0, help="frame whose mesh gives the distances (default: %(default)s)")
     ssug.add_argument("-o", "--output", required=True, help="skeleton file to write (skeleton.json)")
     ssug.set_defaults(run=_skeleton_suggest, command_name="skeleton_suggest")
 
@@ -389,7 +389,7 @@ def _parser() -> argparse.ArgumentParser:
     rg.add_argument("--markers", metavar="DIR",
                     help="folder of marker files SCAN_STEM.csv, lines template_vertex,x,y,z (required with scans)")
     rg.add_argument("-o", "--output", help="registered example set to write (.npz; required with scans)")
-    rg.add_argument("--suggest-markers", type=int, metavar="N",
+    rg.add_argument("--suggest-markers", type=_integer(1), metavar="N",
                     help="print N template vertices spread by geodesic farthest points (extremities first) with "
                          "their coordinates, as template_vertex,x,y,z lines, and exit: where to place the markers")
     rg.add_argument("--json", help="fitting errors report (default: OUTPUT with .json)")
@@ -411,9 +411,9 @@ def _add_fit_options(p: argparse.ArgumentParser, *, all_methods: bool = False, b
     extra = "; 'all' runs every method" if all_methods else ""
     p.add_argument("--method", default=DEFAULT_METHOD,
                    help=f"one of {', '.join(METHODS)}{extra} (default: %(default)s)")
-    p.add_argument("--bones", type=int, help="abstract bone count (default: triangles / 40, clamped to 50..1500)")
+    p.add_argument("--bones", type=_integer(1), help="abstract bone count (default: triangles / 40, clamped to 50..1500)")
     if beta:
-        p.add_argument("--beta", type=float, default=3.0,
+        p.add_argument("--beta", type=_number(0.0, low_open=True), default=3.0,
                        help="weight of the control term of the Poisson solve (default: %(default)s)")
 
 
@@ -422,9 +422,9 @@ def _add_detail_options(p: argparse.ArgumentParser, *, mode: bool = False) -> No
     p.add_argument("--details", metavar="PATH|smooth",
                    help="train the detail layer: high-res example meshes (one per example, e.g. hand/details.npz) "
                         "or 'smooth' (the detail the examples carry themselves, over Taubin-smoothed bases)")
-    p.add_argument("--subdivisions", type=int, default=1,
+    p.add_argument("--subdivisions", type=_integer(0, 2), default=1,
                    help="Loop levels of the detailed mesh over the base, 0..2 (default: %(default)s)")
-    p.add_argument("--smoothing", type=int, default=10,
+    p.add_argument("--smoothing", type=_integer(0), default=10,
                    help="Taubin iterations of --details smooth, the smoothing strength (default: %(default)s)")
     if mode:
         p.add_argument("--detail-mode", default="predicted",
@@ -436,10 +436,6 @@ def _detail_fit(args: argparse.Namespace) -> dict:
     """Model.fit keywords for the detail options (empty without --details)."""
     if args.details is None:
         return {}
-    if not 0 <= args.subdivisions <= 2:
-        raise InputError(f"--subdivisions must be in 0..2, got {args.subdivisions}")
-    if args.smoothing < 0:
-        raise InputError(f"--smoothing must be at least 0, got {args.smoothing}")
     if getattr(args, "detail_mode", None) is not None:
         from .details import check_detail_mode
 
@@ -668,10 +664,6 @@ def _bench(args: argparse.Namespace) -> None:
     from .report import write_json
 
     out = _check_output(args.json, "--json", (".json",))
-    if args.frames < 1:
-        raise InputError(f"--frames must be at least 1, got {args.frames}")
-    if not 0 <= args.upsample <= 4:
-        raise InputError(f"--upsample must be in 0..4, got {args.upsample}")
     detail = _detail_fit(args)
     ex, idx = _load_examples_and_controls(args)
     if detail:
@@ -679,8 +671,6 @@ def _bench(args: argparse.Namespace) -> None:
     if args.compare is not None:
         from .bench_compare import format_table, run_compare
 
-        if args.rounds < 1:
-            raise InputError(f"--rounds must be at least 1, got {args.rounds}")
         result = run_compare(ex, args.compare, idx, method=args.method, bones=args.bones, upsample=args.upsample,
                              frames=args.frames, rounds=args.rounds, **detail,
                              progress=lambda m: print(m, file=sys.stderr, flush=True))
