@@ -16,7 +16,7 @@
 //! and `O(#F·#E)` for the blend.
 
 use crate::model_format::{Reader, Writer};
-use crate::poisson_translation::PoissonTranslation;
+use crate::poisson_translation::{order_key, PoissonTranslation};
 use crate::rbf::{RbfOptions, RbfRegressor};
 use crate::regressor::Regressor;
 use crate::{Error, Result, Vec3};
@@ -27,6 +27,12 @@ use rayon::prelude::*;
 pub struct EdgeStretch {
     /// Full control vector (3K) → blend coefficients over the #F examples.
     blend: RbfRegressor,
+    /// The edge (file and [`PoissonTranslation::edges`] index) at each position of the
+    /// layout below, #E: the translation solve's edge order ([`PoissonTranslation::edge_order`]),
+    /// so that its edge pass streams the blocks in order. Everything below is by position.
+    order: Vec<u32>,
+    /// [`order_key`] of `order`.
+    key: u64,
     /// Rest edge vectors `d_e`, #E.
     rest: Vec<Vector3<f64>>,
     /// #F.
@@ -54,7 +60,8 @@ const Q_MAX: f64 = i16::MAX as f64;
 impl EdgeStretch {
     /// Fits from `examples` (#F × #V), their bone rotations `rotations` (#F × #B, the
     /// fitted `example_from_rest` rotations), the control vector of each example
-    /// (`controls_x`, #F × 3K row-major) and the rig's solve (for its edges and `R̃_e`).
+    /// (`controls_x`, #F × 3K row-major) and the rig's solve (for its edges, their order and
+    /// `R̃_e`).
     pub fn fit(examples: &[Vec<Vec3>], rotations: &[Vec<Matrix3<f64>>], controls_x: &[f64], poisson: &PoissonTranslation) -> Result<Self> {
         let n = examples.len();
         if rotations.len() != n || n == 0 {
@@ -79,11 +86,11 @@ impl EdgeStretch {
                 delta[e * n + l] = [v.x, v.y, v.z];
             }
         }
-        Ok(Self::quantise(blend, rest, &delta, n))
+        Ok(Self::quantise(blend, rest, &delta, n, poisson.edge_order()))
     }
 
-    /// The model from its edge-major deltas (`delta[e·n + l]`, #E × #F).
-    fn quantise(blend: RbfRegressor, rest: Vec<Vector3<f64>>, delta: &[[f64; 3]], n: usize) -> Self {
+    /// The model from its edge-major deltas (`delta[e·n + l]`, #E × #F), laid out in `order`.
+    fn quantise(blend: RbfRegressor, rest: Vec<Vector3<f64>>, delta: &[[f64; 3]], n: usize, order: &[u32]) -> Self {
         let ne = rest.len();
         let mut stored = vec![0i16; ne * 3 * n];
         let mut scale = vec![0f32; ne];
@@ -101,16 +108,20 @@ impl EdgeStretch {
                 }
             }
         });
-        Self::from_stored(blend, rest, scale, &stored, n)
+        Self::from_stored(blend, &rest, &scale, &stored, n, order)
     }
 
-    /// The model from the file's quantised deltas (`stored[(3e + k)·n + l]`).
-    fn from_stored(blend: RbfRegressor, rest: Vec<Vector3<f64>>, scale: Vec<f32>, stored: &[i16], n: usize) -> Self {
+    /// The model from the file's rest edges, steps and quantised deltas
+    /// (`stored[(3e + k)·n + l]`, the file's edge order), laid out in `order` (a permutation
+    /// of the #E edges).
+    #[track_caller]
+    fn from_stored(blend: RbfRegressor, rest: &[Vector3<f64>], scale: &[f32], stored: &[i16], n: usize, order: &[u32]) -> Self {
         let ne = rest.len();
+        assert!(order.len() == ne && scale.len() == ne && stored.len() == 3 * ne * n, "edge stretch layout");
         let mut quantised = vec![0i16; ne.div_ceil(LANES) * LANES * 3 * n];
         quantised.par_chunks_mut(3 * n * LANES).enumerate().for_each(|(block, q)| {
             for lane in 0..LANES.min(ne - block * LANES) {
-                let e = block * LANES + lane;
+                let e = order[block * LANES + lane] as usize;
                 for k in 0..3 {
                     for l in 0..n {
                         q[(k * n + l) * LANES + lane] = stored[(3 * e + k) * n + l];
@@ -118,10 +129,32 @@ impl EdgeStretch {
                 }
             }
         });
-        Self { blend, rest, n_examples: n, quantised, scale }
+        Self {
+            blend,
+            rest: order.iter().map(|&e| rest[e as usize]).collect(),
+            scale: order.iter().map(|&e| scale[e as usize]).collect(),
+            n_examples: n,
+            quantised,
+            key: order_key(order),
+            order: order.to_vec(),
+        }
     }
 
-    /// Edge `e`'s quantised component `k` of example `l`.
+    /// The position of each edge (file order) in the layout.
+    fn positions(&self) -> Vec<usize> {
+        let mut position = vec![0usize; self.order.len()];
+        for (p, &e) in self.order.iter().enumerate() {
+            position[e as usize] = p;
+        }
+        position
+    }
+
+    /// The [`order_key`] of the layout's edge order.
+    pub(crate) fn order_key(&self) -> u64 {
+        self.key
+    }
+
+    /// The quantised component `k` of example `l` of the edge at position `e`.
     fn quantised_at(&self, e: usize, k: usize, l: usize) -> i16 {
         self.quantised[(e / LANES) * 3 * self.n_examples * LANES + (k * self.n_examples + l) * LANES + e % LANES]
     }
@@ -136,11 +169,16 @@ impl EdgeStretch {
         self.blend.input_dim()
     }
 
-    /// The predicted rest-frame edges `s_e(c)`, #E, for the full control vector `x` (3K).
+    /// The predicted rest-frame edges `s_e(c)`, #E (the order of [`PoissonTranslation::edges`]),
+    /// for the full control vector `x` (3K).
     pub fn predict(&self, x: &[f64]) -> Vec<Vector3<f64>> {
         let beta = self.coefficients(x);
+        let mut laid_out = vec![Vector3::zeros(); self.rest.len()];
+        laid_out.par_chunks_mut(4096).enumerate().for_each(|(chunk, out)| self.edges_into(chunk * 4096, &beta, out));
         let mut out = vec![Vector3::zeros(); self.rest.len()];
-        out.par_chunks_mut(4096).enumerate().for_each(|(chunk, out)| self.edges_into(chunk * 4096, &beta, out));
+        for (s, &e) in laid_out.iter().zip(&self.order) {
+            out[e as usize] = *s;
+        }
         out
     }
 
@@ -150,7 +188,8 @@ impl EdgeStretch {
         self.blend.predict(x).iter().map(|&b| b as f32).collect()
     }
 
-    /// `s_e = d_e + Σ_l β_l (s_e^l − d_e)` of the edges `first..first + out.len()`, for the
+    /// `s_e = d_e + Σ_l β_l (s_e^l − d_e)` of the edges at positions `first..first + out.len()`
+    /// of the layout (the solve's order), for the
     /// coefficients `beta` of [`Self::coefficients`]. On x86-64 CPUs with AVX2 the same
     /// arithmetic runs in 256-bit registers (the lanes and the order of every sum are fixed
     /// in the code, and nothing is fused, so both paths give bit-identical results).
@@ -267,20 +306,25 @@ impl EdgeStretch {
     /// The quantised deltas in the file's order, `(3e + k)·F + l`.
     fn stored(&self) -> Vec<i16> {
         let n = self.n_examples;
-        (0..self.rest.len()).flat_map(|e| (0..3).flat_map(move |k| (0..n).map(move |l| self.quantised_at(e, k, l)))).collect()
+        let position = self.positions();
+        position.iter().flat_map(|&p| (0..3).flat_map(move |k| (0..n).map(move |l| self.quantised_at(p, k, l)))).collect()
     }
 
     pub(crate) fn write(&self, w: &mut Writer) {
         self.blend.write(w);
-        w.f64s(b"ESRE", &self.rest.iter().flat_map(|v| v.data.0[0]).collect::<Vec<_>>());
-        w.f32s(b"ESSC", &self.scale);
+        // The file keeps the edges' own order: it does not depend on the solve's.
+        let position = self.positions();
+        w.f64s(b"ESRE", &position.iter().flat_map(|&p| self.rest[p].data.0[0]).collect::<Vec<_>>());
+        w.f32s(b"ESSC", &position.iter().map(|&p| self.scale[p]).collect::<Vec<_>>());
         // Edge-major, without the blocks: the file does not depend on `LANES`.
         w.i16s(b"ESDQ", &self.stored());
     }
 
-    /// Reads [`Self::write`]'s fields; also the first model files' unquantised `f64` deltas
-    /// (example-major), quantised on reading.
-    pub(crate) fn read(r: &mut Reader, n_edges: usize, n_examples: usize, control_dim: usize) -> Result<Self> {
+    /// Reads [`Self::write`]'s fields for `order.len()` edges, laid out in `order` (the
+    /// solve's [`PoissonTranslation::edge_order`]); also the first model files' unquantised
+    /// `f64` deltas (example-major), quantised on reading.
+    pub(crate) fn read(r: &mut Reader, order: &[u32], n_examples: usize, control_dim: usize) -> Result<Self> {
+        let n_edges = order.len();
         let bad = || Error::Format("model file is inconsistent: edge stretch model".into());
         let blend = RbfRegressor::read(r)?;
         if blend.input_dim() != control_dim || blend.output_dim() != n_examples {
@@ -301,14 +345,14 @@ impl EdgeStretch {
                 let (l, e) = (i / n_edges, i % n_edges);
                 delta[e * n_examples + l] = [c[0], c[1], c[2]];
             }
-            return Ok(Self::quantise(blend, rest, &delta, n_examples));
+            return Ok(Self::quantise(blend, rest, &delta, n_examples, order));
         }
         let scale = r.f32s(b"ESSC")?;
         let stored = r.i16s(b"ESDQ")?;
         if n_examples == 0 || scale.len() != n_edges || scale.iter().any(|h| !(h.is_finite() && *h >= 0.0)) || stored.len() != 3 * n_edges * n_examples {
             return Err(bad());
         }
-        Ok(Self::from_stored(blend, rest, scale, &stored, n_examples))
+        Ok(Self::from_stored(blend, &rest, &scale, &stored, n_examples, order))
     }
 }
 
@@ -385,7 +429,10 @@ mod tests {
         stretch.edges_into(1, &beta, &mut a);
         stretch.edges_into_portable(1, &beta, &mut b);
         assert_eq!(a, b);
-        assert_eq!(stretch.predict(&x)[1..], a[..]);
+        let predicted = stretch.predict(&x);
+        for (p, s) in a.iter().enumerate() {
+            assert_eq!(predicted[stretch.order[p + 1] as usize], *s);
+        }
     }
 
     #[test]
@@ -399,7 +446,8 @@ mod tests {
                 let dim = xs.len() / n;
                 let x: Vec<f64> = (0..dim).map(|i| 0.6 * xs[i] + 0.4 * xs[(n - 1) * dim + i] - 0.02).collect();
                 let beta = stretch.coefficients(&x);
-                let want = stretch.predict(&x);
+                let mut want = vec![Vector3::zeros(); stretch.n_edges()];
+                stretch.edges_into(0, &beta, &mut want);
                 for block in 0..stretch.n_edges() / LANES {
                     // SAFETY: AVX2 and FMA checked above.
                     let got = unsafe { stretch.block_avx2(block, &beta) };
@@ -461,7 +509,7 @@ mod tests {
         stretch.write(&mut w);
         let bytes = w.finish();
         let mut r = Reader::new(&bytes).unwrap();
-        let back = EdgeStretch::read(&mut r, poisson.edges().len(), 6, xs.len() / 6).unwrap();
+        let back = EdgeStretch::read(&mut r, poisson.edge_order(), 6, xs.len() / 6).unwrap();
         assert_eq!(back.quantised, stretch.quantised);
         assert_eq!(back.scale, stretch.scale);
         let x = &xs[xs.len() / 6..2 * xs.len() / 6];
@@ -471,20 +519,22 @@ mod tests {
         let ne = poisson.edges().len();
         let mut w = Writer::new();
         stretch.blend.write(&mut w);
-        w.f64s(b"ESRE", &stretch.rest.iter().flat_map(|v| v.data.0[0]).collect::<Vec<_>>());
+        let position = stretch.positions();
+        w.f64s(b"ESRE", &position.iter().flat_map(|&p| stretch.rest[p].data.0[0]).collect::<Vec<_>>());
         let legacy: Vec<f64> = (0..6)
-            .flat_map(|l| (0..ne).flat_map(move |e| (0..3).map(move |k| (e, k, l))))
-            .map(|(e, k, l)| stretch.scale[e] as f64 * stretch.quantised_at(e, k, l) as f64)
+            .flat_map(|l| position.iter().flat_map(move |&p| (0..3).map(move |k| (p, k, l))))
+            .map(|(p, k, l)| stretch.scale[p] as f64 * stretch.quantised_at(p, k, l) as f64)
             .collect();
         w.f64s(b"ESDL", &legacy);
         let bytes = w.finish();
-        let old = EdgeStretch::read(&mut Reader::new(&bytes).unwrap(), ne, 6, xs.len() / 6).unwrap();
+        let old = EdgeStretch::read(&mut Reader::new(&bytes).unwrap(), poisson.edge_order(), 6, xs.len() / 6).unwrap();
         for (a, b) in old.predict(x).iter().zip(stretch.predict(x)) {
             assert!((a - b).norm() < 1e-4);
         }
 
         // Wrong counts are format errors, not panics.
         let mut r = Reader::new(&bytes).unwrap();
-        assert!(matches!(EdgeStretch::read(&mut r, ne + 1, 6, xs.len() / 6), Err(Error::Format(_))));
+        let longer: Vec<u32> = (0..ne as u32 + 1).collect();
+        assert!(matches!(EdgeStretch::read(&mut r, &longer, 6, xs.len() / 6), Err(Error::Format(_))));
     }
 }

@@ -14,6 +14,7 @@ pub mod abstract_bones;
 pub mod blend_shape_rig;
 pub mod closest_point;
 pub mod connected_pieces;
+pub mod cuthill_mckee;
 pub mod deformation_gradient;
 pub mod deformation_graph;
 pub mod detail_layer;

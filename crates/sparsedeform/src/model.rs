@@ -766,7 +766,7 @@ impl Model {
             }
             let poisson = PoissonTranslation::new(&rest, &mesh.edges(), &weights.influences, nb, &controls, beta, translation_prior)?;
             let stretch = if method.stretch() {
-                Some(EdgeStretch::read(&mut r, poisson.edges().len(), n_examples, 3 * controls.len())?)
+                Some(EdgeStretch::read(&mut r, poisson.edge_order(), n_examples, 3 * controls.len())?)
             } else {
                 None
             };

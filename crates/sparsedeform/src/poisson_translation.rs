@@ -51,14 +51,14 @@ use nalgebra::{Matrix3, Quaternion, Rotation3, UnitQuaternion, Vector3};
 use rayon::prelude::*;
 use std::sync::Mutex;
 
-/// Edges (or vertices) per parallel work item; fixed so that the work split is reproducible
-/// (every sum below is a gather in a fixed order, so results do not depend on it anyway).
-const EDGE_CHUNK: usize = 4096;
+/// Edges per parallel work item of the edge pass, in the solve's edge order (a multiple of 8,
+/// the stretch blocks); fixed, so that the grouping of every sum does not depend on the
+/// threads. 19 items for the hand's 151,296 edges; the vertices an item's edges touch (its
+/// window, at most 3,443 of them there: 110 KB of quaternions and as many of sums) stay in L2.
+const EDGE_CHUNK: usize = 8192;
 
-/// Vertices per parallel work item of the right-hand side's sums (fixed, so that the sums'
-/// grouping, and with it their rounding, does not depend on the threads; small enough that
-/// two threads get even shares: 13 spans for the hand's 50,434 vertices).
-const SUM_SPAN: usize = 4096;
+/// Vertices per parallel work item of the vertex quaternion pass (a multiple of 4).
+const FRAME_CHUNK: usize = 4096;
 
 /// Edges whose rest-frame targets are made at once, into a buffer that stays in L1 (12 KiB).
 const TARGET_BLOCK: usize = 512;
@@ -136,36 +136,67 @@ struct VertexFrame {
 /// per 4 KiB on first touch, as much as the arithmetic that fills them.
 #[derive(Default)]
 struct Scratch {
-    /// Per vertex, #V.
+    /// Per vertex (in the solve's order), #V.
     frame: Vec<VertexFrame>,
-    /// `r_e`, #E.
-    residual: Vec<[f64; 3]>,
-    /// Per span of [`SUM_SPAN`] vertices its part of `Σ_v w_v g_v`, #B each (xyz, 0).
+    /// Per chunk of [`EDGE_CHUNK`] edges its part of `Σ_v w_v g_v`, #B each (xyz, 0).
     partial: Vec<Vec<[f64; 4]>>,
+    /// Window sums `g_v` (xyz, 0), one buffer per running chunk, taken and put back: the
+    /// buffers stay in the cache of the thread that used them last.
+    windows: Mutex<Vec<Vec<[f64; 4]>>>,
+}
+
+/// The LBS weights of the per-frame passes, every row padded to `width` slots (a multiple of
+/// 4; padding: weight 0 on the row's first bone, or bone 0), in groups of 4 vertices (in the
+/// solve's order), slot-major, lane = vertex: slot `s` of vertex `p` is
+/// `[(p / 4)·4·width + 4 s + p % 4]`. Four vertices' slot `s` are one register.
+#[derive(Debug, Clone, Default)]
+struct PaddedRows {
+    width: usize,
+    bone: Vec<u32>,
+    weight: Vec<f64>,
+}
+
+impl PaddedRows {
+    #[inline]
+    fn at(&self, p: usize, s: usize) -> usize {
+        (p / 4) * 4 * self.width + 4 * s + p % 4
+    }
 }
 
 /// The factorised translation solve for one rig and control layout.
+///
+/// The per-frame passes run in their own order of vertices and edges (the *solve's order*):
+/// vertices in [`crate::cuthill_mckee`] order, edges sorted by their ends' positions in it, so
+/// that a run of edges touches a narrow window of vertices (cache-resident) and each vertex's
+/// sum over its edges is accumulated in that window as the edges go by. Only the grouping of
+/// sums depends on it; inputs and outputs keep the caller's order.
 pub struct PoissonTranslation {
     /// `#B`.
     n_bones: usize,
-    /// Rest positions, `#V`.
-    rest: Vec<Vector3<f64>>,
-    /// LBS weights, one sparse row per vertex (`#V` rows, sorted by bone, no zeros).
+    /// `#V`.
+    n_vertices: usize,
+    /// LBS weights, one sparse row per vertex (`#V` rows, the caller's order, sorted by bone,
+    /// no zeros): construction and the control term.
     weights: SparseRows,
-    /// The bone of each vertex's largest weight (the sign reference of its quaternion
-    /// blend), `#V`; `u32::MAX` for a vertex no bone influences.
+    /// The same weights in the solve's order, padded, for the per-frame passes.
+    rows: PaddedRows,
+    /// Per vertex (the solve's order) the bone of its largest weight, the sign reference of
+    /// its quaternion blend; bone 0 for a vertex no bone influences (its weights are 0).
     anchor: Vec<u32>,
-    /// Rest edges `(a, b)`, `#E`.
+    /// Position of each vertex in the solve's order, #V (caller's index → position).
+    vertex_position: Vec<u32>,
+    /// Rest edges `(a, b)`, `#E`, the caller's order.
     edges: Vec<[usize; 2]>,
-    /// The same edges, compact, for the per-frame pass.
+    /// Edge at each position of the solve's order, #E (position → caller's index).
+    edge_order: Vec<u32>,
+    /// A digest of `edge_order`, so that an [`EdgeStretch`] laid out in it can be checked.
+    order_key: u64,
+    /// The edges' ends as vertex positions, in the solve's order, #E.
     edge_ends: Vec<[u32; 2]>,
-    /// Rest edge vectors `d_e = a^r − b^r`, `#E`.
+    /// Rest edge vectors `d_e = a^r − b^r`, in the solve's order, `#E`.
     rest_edges: Vec<[f64; 3]>,
-    /// Signed vertex–edge incidence: vertex `v`'s edges are
-    /// `incidence[incidence_offsets[v]..incidence_offsets[v + 1]]`, `e` where `v = a`
-    /// and `e | INCOMING` where `v = b`.
-    incidence_offsets: Vec<usize>,
-    incidence: Vec<u32>,
+    /// Per chunk of [`EDGE_CHUNK`] edges the positions its edges' ends span, `[first, len]`.
+    windows: Vec<[u32; 2]>,
     /// Control vertex indices, `#K`.
     controls: Vec<usize>,
     /// The skinned term of the right-hand side, linear in the rotations (#B rows).
@@ -187,6 +218,11 @@ pub struct PoissonTranslation {
 
 /// Marks an incidence entry whose vertex is the edge's second end `b` (sign −1).
 const INCOMING: u32 = 1 << 31;
+
+/// The FNV-1a digest of an order (the check that an edge-stretch model and a solve agree).
+pub(crate) fn order_key(order: &[u32]) -> u64 {
+    order.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &x| (h ^ x as u64).wrapping_mul(0x0000_0100_0000_01b3))
+}
 
 impl PoissonTranslation {
     /// Builds and factorises the normal matrix.
@@ -263,7 +299,7 @@ impl PoissonTranslation {
             w.push(&buf);
         }
         // Ties go to the lowest bone, as in `crate::quaternion::blend`.
-        let anchor: Vec<u32> = (0..nv)
+        let anchor_of: Vec<u32> = (0..nv)
             .map(|v| {
                 let (bs, ws) = w.row(v);
                 (0..bs.len()).max_by(|&p, &q| ws[p].total_cmp(&ws[q]).then(q.cmp(&p))).map_or(u32::MAX, |p| bs[p])
@@ -350,6 +386,7 @@ impl PoissonTranslation {
         let (llt_symbolic, llt_values) = llt.map_err(|e| Error::Numerical(format!("Cholesky of the translation normal matrix: {e}")))?;
 
         let rest: Vec<Vector3<f64>> = rest.iter().map(|&q| Vector3::from(q)).collect();
+        let layout = SolveOrder::new(nv, edges, &w, &anchor_of, n_bones);
         let mut incidence_offsets = vec![0usize; nv + 1];
         for &[a, b] in edges {
             incidence_offsets[a + 1] += 1;
@@ -368,17 +405,28 @@ impl PoissonTranslation {
         }
         let bone_vertices = w.transpose(n_bones);
         let coupling = rotation_coupling(&w, &bone_vertices, &rest, edges, &incidence_offsets, &incidence, controls, control_weight, n_bones);
+        let rest_edges: Vec<[f64; 3]> = layout
+            .edge_order
+            .iter()
+            .map(|&e| {
+                let [a, b] = edges[e as usize];
+                (rest[a] - rest[b]).into()
+            })
+            .collect();
         Ok(Self {
             n_bones,
+            n_vertices: nv,
             coupling,
-            anchor,
             weights: w,
+            rows: layout.rows,
+            anchor: layout.anchor,
+            vertex_position: layout.vertex_position,
             edges: edges.to_vec(),
-            edge_ends: edges.iter().map(|&[a, b]| [a as u32, b as u32]).collect(),
-            rest_edges: edges.iter().map(|&[a, b]| (rest[a] - rest[b]).into()).collect(),
-            rest,
-            incidence_offsets,
-            incidence,
+            order_key: order_key(&layout.edge_order),
+            edge_order: layout.edge_order,
+            edge_ends: layout.edge_ends,
+            rest_edges,
+            windows: layout.windows,
             controls: controls.to_vec(),
             beta,
             control_weight,
@@ -426,14 +474,19 @@ impl PoissonTranslation {
         prior: Option<&[Vector3<f64>]>,
         rest_edges: Option<&[Vector3<f64>]>,
     ) -> Result<Vec<Vector3<f64>>> {
+        let vector = has_avx2() && has_fma();
         match rest_edges {
             Some(d) => {
                 if d.len() != self.edges.len() {
                     return Err(Error::ShapeMismatch { what: "rest edge vectors", expected: self.edges.len(), got: d.len() });
                 }
-                self.solve_with(rotations, controls_pos, prior, None, |first, out| out.copy_from_slice(&d[first..first + out.len()]))
+                self.solve_with(rotations, controls_pos, prior, None, vector, |first, out| {
+                    for (o, &e) in out.iter_mut().zip(&self.edge_order[first..]) {
+                        *o = d[e as usize];
+                    }
+                })
             }
-            None => self.solve_with(rotations, controls_pos, prior, None, |first, out| {
+            None => self.solve_with(rotations, controls_pos, prior, None, vector, |first, out| {
                 for (o, d) in out.iter_mut().zip(&self.rest_edges[first..]) {
                     *o = Vector3::from(*d);
                 }
@@ -444,7 +497,8 @@ impl PoissonTranslation {
     /// [`Self::solve`] with the rest-frame edges `s_e(c)` that `stretch` predicts for the
     /// full control vector `x` (3K), i.e. `solve(…, Some(&stretch.predict(x)))` up to
     /// rounding, fused: each `s_e` is blended where it is used, so no `#E` vector is
-    /// allocated, written and read back.
+    /// allocated, written and read back. `stretch` must be laid out in this solve's edge
+    /// order ([`EdgeStretch::fit`] and [`EdgeStretch::read`] with [`Self::edge_order`]).
     pub fn solve_stretched(
         &self,
         rotations: &[Matrix3<f64>],
@@ -453,27 +507,44 @@ impl PoissonTranslation {
         stretch: &EdgeStretch,
         x: &[f64],
     ) -> Result<Vec<Vector3<f64>>> {
+        self.solve_stretched_with(rotations, controls_pos, prior, stretch, x, has_avx2() && has_fma())
+    }
+
+    /// [`Self::solve_stretched`], the vector passes only when `vector` (and the CPU has them).
+    fn solve_stretched_with(
+        &self,
+        rotations: &[Matrix3<f64>],
+        controls_pos: &[Vec3],
+        prior: Option<&[Vector3<f64>]>,
+        stretch: &EdgeStretch,
+        x: &[f64],
+        vector: bool,
+    ) -> Result<Vec<Vector3<f64>>> {
         if stretch.n_edges() != self.edges.len() {
             return Err(Error::ShapeMismatch { what: "edge stretch model edges", expected: self.edges.len(), got: stretch.n_edges() });
+        }
+        if stretch.order_key() != self.order_key {
+            return Err(Error::InvalidInput("the edge stretch model is laid out for another edge order than this translation solve's".into()));
         }
         if x.len() != stretch.input_dim() {
             return Err(Error::ShapeMismatch { what: "edge stretch control vector", expected: stretch.input_dim(), got: x.len() });
         }
         let beta = stretch.coefficients(x);
-        self.solve_with(rotations, controls_pos, prior, Some((stretch, &beta)), |first, out| stretch.edges_into(first, &beta, out))
+        self.solve_with(rotations, controls_pos, prior, Some((stretch, &beta)), vector, |first, out| stretch.edges_into(first, &beta, out))
     }
 
     /// The solve, with `target(first, out)` writing the rest-frame vectors that `R̃_e` rotates
-    /// for the edges `first..first + out.len()` (a block at a time: the stretch blend
-    /// vectorises over a block, not edge by edge). `stretch`: the edge-stretch model and its
-    /// coefficients that `target` blends, for the fused vector pass
-    /// ([`Self::residual_chunk_stretch_avx2`]) where the CPU has AVX2 and FMA.
+    /// for the edges `first..first + out.len()` of the solve's order (a block at a time: the
+    /// stretch blend vectorises over a block, not edge by edge). `stretch`: the edge-stretch
+    /// model and its coefficients that `target` blends, for the fused vector pass. `vector`:
+    /// take the AVX2 + FMA passes (the caller checked the CPU).
     fn solve_with(
         &self,
         rotations: &[Matrix3<f64>],
         controls_pos: &[Vec3],
         prior: Option<&[Vector3<f64>]>,
         stretch: Option<(&EdgeStretch, &[f32])>,
+        vector: bool,
         target: impl Fn(usize, &mut [Vector3<f64>]) + Sync,
     ) -> Result<Vec<Vector3<f64>>> {
         match (prior, self.prior_scale > 0.0) {
@@ -497,54 +568,54 @@ impl PoissonTranslation {
             return Err(Error::NonFinite { what: "bone rotation", index });
         }
         crate::mesh::validate_points("control position", controls_pos)?;
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = (stretch, vector);
         let nb = self.n_bones;
         let mut own = Scratch::default();
         let mut guard = self.scratch.try_lock().ok();
         let scratch = guard.as_deref_mut().unwrap_or(&mut own);
-        let Scratch { frame, residual, partial } = scratch;
-        self.vertex_frame(rotations, frame);
+        let Scratch { frame, partial, windows } = scratch;
+        self.vertex_frame(rotations, frame, vector);
         let frame = &frame[..];
 
         // The right-hand side Σ_e (w_a − w_b) r_e + β′ Σ_k w_k (c_k − a_k), with the edge
         // residual r_e = R̃_e s_e − (a_a − a_b), regrouped by vertex: Σ_v w_v g_v with
         // g_v = Σ_{e = (v, ·)} r_e − Σ_{e = (·, v)} r_e (+ β′ (c_v − a_v) at controls).
-        // Three gathers (edges, vertices, bones) instead of scattering every edge's
-        // `w_a − w_b` row into per-thread #B × 3 partial sums.
-        residual.resize(self.edges.len(), [0.0; 3]);
-        let avx2 = has_avx2();
-        let fma = avx2 && has_fma();
-        residual.par_chunks_mut(EDGE_CHUNK).enumerate().for_each(|(chunk, out)| {
-            #[cfg(target_arch = "x86_64")]
-            if let (true, Some((stretch, beta))) = (fma, stretch) {
-                // SAFETY: the running CPU supports AVX2 and FMA (`has_avx2`, `has_fma`).
-                return unsafe { self.residual_chunk_stretch_avx2(chunk * EDGE_CHUNK, frame, stretch, beta, out) };
-            }
-            #[cfg(target_arch = "x86_64")]
-            if avx2 {
-                // SAFETY: the running CPU supports AVX2 (`has_avx2`).
-                return unsafe { self.residual_chunk_avx2(chunk * EDGE_CHUNK, frame, &target, out) };
-            }
-            self.residual_chunk(chunk * EDGE_CHUNK, frame, &target, out)
-        });
-        let residual = &residual[..];
-        // Σ_v w_v g_v scattered bone by bone as each g_v is summed (a #B × 3 accumulator per
-        // span of vertices, in L1), the spans' accumulators then added in span order: no g_v
-        // written and gathered back per bone.
-        let nv = self.rest.len();
-        partial.resize_with(nv.div_ceil(SUM_SPAN), Vec::new);
-        partial.par_iter_mut().enumerate().for_each(|(span, acc)| {
+        // Per chunk of edges (the solve's order), each R̃_e s_e is added to its ends' g in
+        // the chunk's window of vertices as it is made (no r_e stored), then the window's
+        // w_v g_v go to the chunk's #B accumulator; the chunks' accumulators are added in
+        // chunk order. The a-terms are the coupling G below.
+        partial.resize_with(self.windows.len(), Vec::new);
+        let pool = &*windows;
+        partial.par_iter_mut().enumerate().for_each(|(chunk, acc)| {
             acc.clear();
             acc.resize(nb, [0.0; 4]);
-            let range = span * SUM_SPAN..((span + 1) * SUM_SPAN).min(nv);
+            let mut g = pool.lock().ok().and_then(|mut p| p.pop()).unwrap_or_default();
+            g.clear();
+            g.resize(self.windows[chunk][1] as usize, [0.0; 4]);
             #[cfg(target_arch = "x86_64")]
-            if fma {
-                // SAFETY: the running CPU supports AVX2 and FMA (`has_avx2`, `has_fma`).
-                return unsafe { self.bone_sums_avx2(range, residual, acc) };
+            if vector {
+                // SAFETY: the caller checked AVX2 and FMA (`has_avx2`, `has_fma`).
+                unsafe {
+                    match stretch {
+                        Some((stretch, beta)) => self.edge_sums_stretch_avx2(chunk, frame, stretch, beta, &mut g),
+                        None => self.edge_sums_avx2(chunk, frame, &target, &mut g),
+                    }
+                    self.bone_sums_avx2(chunk, &g, acc);
+                }
+                if let Ok(mut p) = pool.lock() {
+                    p.push(g);
+                }
+                return;
             }
-            self.bone_sums(range, residual, acc)
+            self.edge_sums(chunk, frame, &target, &mut g);
+            self.bone_sums(chunk, &g, acc);
+            if let Ok(mut p) = pool.lock() {
+                p.push(g);
+            }
         });
-        let mut rhs_rows: Vec<[f64; 3]> = partial[0].iter().map(|a| [a[0], a[1], a[2]]).collect();
-        for p in &partial[1..] {
+        let mut rhs_rows: Vec<[f64; 3]> = vec![[0.0; 3]; nb];
+        for p in partial.iter() {
             for (s, a) in rhs_rows.iter_mut().zip(p) {
                 *s = [s[0] + a[0], s[1] + a[1], s[2] + a[2]];
             }
@@ -578,125 +649,167 @@ impl PoissonTranslation {
         Ok((0..nb).map(|j| Vector3::new(rhs[(j, 0)], rhs[(j, 1)], rhs[(j, 2)])).collect())
     }
 
-    /// # Safety
-    /// The running CPU must support AVX2.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn residual_chunk_avx2(&self, first: usize, frame: &[VertexFrame], target: &impl Fn(usize, &mut [Vector3<f64>]), out: &mut [[f64; 3]]) {
-        self.residual_chunk(first, frame, target, out)
+    /// The edges of chunk `chunk` (the solve's order) and the first vertex of its window.
+    #[inline]
+    fn chunk(&self, chunk: usize, window_len: usize) -> (std::ops::Range<usize>, usize) {
+        let [lo, len] = self.windows[chunk];
+        assert_eq!(window_len, len as usize, "one sum per vertex of the chunk's window");
+        (chunk * EDGE_CHUNK..((chunk + 1) * EDGE_CHUNK).min(self.edge_ends.len()), lo as usize)
     }
 
-    /// The edge residuals `R̃_e s_e` of the edges `first..first + out.len()`, a block of
-    /// targets at a time. Here and in the other per-frame passes the AVX2 build is the same
-    /// code in wider registers (nothing fused: the same bits).
-    #[inline(always)]
-    fn residual_chunk(&self, first: usize, frame: &[VertexFrame], target: &impl Fn(usize, &mut [Vector3<f64>]), out: &mut [[f64; 3]]) {
+    /// `g_v += R̃_e s_e` at `a`, `−=` at `b`, for the edges of chunk `chunk`, the targets `s_e`
+    /// from `target` a block at a time; `g`: the chunk's window (`g[v − first]`).
+    fn edge_sums(&self, chunk: usize, frame: &[VertexFrame], target: &impl Fn(usize, &mut [Vector3<f64>]), g: &mut [[f64; 4]]) {
+        let (edges, lo) = self.chunk(chunk, g.len());
         let mut targets = [Vector3::zeros(); TARGET_BLOCK];
-        for (block, out) in out.chunks_mut(TARGET_BLOCK).enumerate() {
-            let first = first + block * TARGET_BLOCK;
-            let targets = &mut targets[..out.len()];
+        for first in edges.clone().step_by(TARGET_BLOCK) {
+            let targets = &mut targets[..TARGET_BLOCK.min(edges.end - first)];
             target(first, targets);
-            for ((r, ends), d) in out.iter_mut().zip(&self.edge_ends[first..]).zip(targets.iter()) {
-                let [a, b] = *ends;
-                let t = rotate_by_sum(&frame[a as usize].q, &frame[b as usize].q, d);
-                *r = [t.x, t.y, t.z];
+            for (ends, d) in self.edge_ends[first..].iter().zip(targets.iter()) {
+                let [a, b] = ends.map(|v| v as usize);
+                add_edge(g, a - lo, b - lo, &rotate_by_sum(&frame[a].q, &frame[b].q, d));
             }
         }
     }
 
-    /// The edge residuals `R̃_e s_e` of the edges `first..first + out.len()` (`first` a
-    /// multiple of 8) for the stretched edges `s_e` of `stretch` (coefficients `beta`), four
+    /// [`Self::edge_sums`] for the stretched edges of `stretch` (coefficients `beta`), four
     /// edges a register: each block's `s_e` straight from [`EdgeStretch::block_avx2`] (never
-    /// stored), the two ends' quaternions transposed to `w, x, y, z` registers, and the
-    /// rotation of [`rotate_by_sum`] lane by lane with fused multiply-adds and one division
-    /// (a rounding difference from the plain pass). The last, partial block edge by edge.
+    /// stored), rotated by [`Self::rotate_add_avx2`]. The last, partial block edge by edge.
     ///
     /// # Safety
     /// The running CPU must support AVX2 and FMA.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn residual_chunk_stretch_avx2(&self, first: usize, frame: &[VertexFrame], stretch: &EdgeStretch, beta: &[f32], out: &mut [[f64; 3]]) {
-        use std::arch::x86_64::*;
-        assert!(first % 8 == 0 && first + out.len() <= self.edge_ends.len() && stretch.n_edges() == self.edge_ends.len(), "residual chunk");
-        let end = first + out.len();
-        let nv = frame.len();
-        let fp = frame.as_ptr() as *const f64;
-        // Four vertices' quaternions as w, x, y, z registers, lane = vertex.
-        #[target_feature(enable = "avx2")]
-        #[inline]
-        unsafe fn quats(fp: *const f64, nv: usize, v: [u32; 4]) -> [__m256d; 4] {
-            assert!(v.iter().all(|&j| (j as usize) < nv), "edge end out of range");
-            // SAFETY: every index is a vertex (asserted); frames are 32-byte aligned.
-            let [a, b, c, d] = v.map(|j| unsafe { _mm256_load_pd(fp.add(4 * j as usize)) });
-            let (t0, t1) = (_mm256_unpacklo_pd(a, b), _mm256_unpackhi_pd(a, b));
-            let (t2, t3) = (_mm256_unpacklo_pd(c, d), _mm256_unpackhi_pd(c, d));
-            [
-                _mm256_permute2f128_pd::<0x20>(t0, t2),
-                _mm256_permute2f128_pd::<0x20>(t1, t3),
-                _mm256_permute2f128_pd::<0x31>(t0, t2),
-                _mm256_permute2f128_pd::<0x31>(t1, t3),
-            ]
-        }
-        let zero = _mm256_setzero_pd();
-        let (neg, one, two) = (_mm256_set1_pd(-0.0), _mm256_set1_pd(1.0), _mm256_set1_pd(2.0));
-        let o_ptr = out.as_mut_ptr() as *mut f64;
-        let mut e = first;
-        while e + 8 <= end {
-            // SAFETY: AVX2 and FMA (the caller's contract); edges e..e + 8 exist.
-            let blocks = unsafe { stretch.block_avx2(e / 8, beta) };
-            for (half, v) in blocks.iter().enumerate() {
-                let e4 = e + 4 * half;
-                let ends = &self.edge_ends[e4..e4 + 4];
-                // SAFETY: AVX2 (the caller's contract); `fp` is `frame`'s, `nv` its length.
-                let qa = unsafe { quats(fp, nv, [ends[0][0], ends[1][0], ends[2][0], ends[3][0]]) };
-                let qb = unsafe { quats(fp, nv, [ends[0][1], ends[1][1], ends[2][1], ends[3][1]]) };
-                // The sign-aligned sum (`aligned_sum`).
-                let dot = _mm256_fmadd_pd(qa[0], qb[0], _mm256_fmadd_pd(qa[1], qb[1], _mm256_fmadd_pd(qa[2], qb[2], _mm256_mul_pd(qa[3], qb[3]))));
-                let sign = _mm256_and_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(dot, zero), neg);
-                let [w, x, y, z] = [0, 1, 2, 3].map(|c| _mm256_add_pd(qa[c], _mm256_xor_pd(qb[c], sign)));
-                // ((w² − |u|²) v + 2 (u·v) u + 2 w (u × v)) / |q|², as `rotate_by_sum`.
-                let uu = _mm256_fmadd_pd(x, x, _mm256_fmadd_pd(y, y, _mm256_mul_pd(z, z)));
-                let n2 = _mm256_fmadd_pd(w, w, uu);
-                let a = _mm256_fmsub_pd(w, w, uu);
-                let ud = _mm256_mul_pd(two, _mm256_fmadd_pd(x, v[0], _mm256_fmadd_pd(y, v[1], _mm256_mul_pd(z, v[2]))));
-                let w2 = _mm256_add_pd(w, w);
-                let c = [
-                    _mm256_fmsub_pd(y, v[2], _mm256_mul_pd(z, v[1])),
-                    _mm256_fmsub_pd(z, v[0], _mm256_mul_pd(x, v[2])),
-                    _mm256_fmsub_pd(x, v[1], _mm256_mul_pd(y, v[0])),
-                ];
-                let u = [x, y, z];
-                let inv = _mm256_div_pd(one, n2);
-                // An edge no bone influences (|q|² = 0) keeps its `s_e`.
-                let moved = _mm256_cmp_pd::<_CMP_GT_OQ>(n2, zero);
-                let r = [0, 1, 2].map(|k| {
-                    let rk = _mm256_fmadd_pd(a, v[k], _mm256_fmadd_pd(ud, u[k], _mm256_mul_pd(w2, c[k])));
-                    _mm256_blendv_pd(v[k], _mm256_mul_pd(rk, inv), moved)
-                });
-                let (xy02, xy13) = (_mm256_unpacklo_pd(r[0], r[1]), _mm256_unpackhi_pd(r[0], r[1]));
-                let (z01, z23) = (_mm256_castpd256_pd128(r[2]), _mm256_extractf128_pd::<1>(r[2]));
-                let k = e4 - first;
-                // SAFETY: edges e4..e4 + 4 are in the chunk, three f64 each.
-                unsafe {
-                    _mm_storeu_pd(o_ptr.add(3 * k), _mm256_castpd256_pd128(xy02));
-                    _mm_storeu_pd(o_ptr.add(3 * k + 3), _mm256_castpd256_pd128(xy13));
-                    _mm_storeu_pd(o_ptr.add(3 * k + 6), _mm256_extractf128_pd::<1>(xy02));
-                    _mm_storeu_pd(o_ptr.add(3 * k + 9), _mm256_extractf128_pd::<1>(xy13));
-                    _mm_store_sd(o_ptr.add(3 * k + 2), z01);
-                    _mm_storeh_pd(o_ptr.add(3 * k + 5), z01);
-                    _mm_store_sd(o_ptr.add(3 * k + 8), z23);
-                    _mm_storeh_pd(o_ptr.add(3 * k + 11), z23);
-                }
+    unsafe fn edge_sums_stretch_avx2(&self, chunk: usize, frame: &[VertexFrame], stretch: &EdgeStretch, beta: &[f32], g: &mut [[f64; 4]]) {
+        let (edges, lo) = self.chunk(chunk, g.len());
+        assert!(edges.start % 8 == 0 && stretch.n_edges() == self.edge_ends.len() && frame.len() >= self.n_vertices, "edge chunk");
+        let mut e = edges.start;
+        while e + 8 <= edges.end {
+            // SAFETY: AVX2 and FMA (the caller's contract); edges e..e + 8 exist; the chunk's
+            // edges' ends lie in its window, `g` (asserted by `chunk`), and in `frame`.
+            unsafe {
+                let blocks = stretch.block_avx2(e / 8, beta);
+                self.rotate_add_avx2(e, blocks[0], frame, lo, g);
+                self.rotate_add_avx2(e + 4, blocks[1], frame, lo, g);
             }
             e += 8;
         }
-        if e < end {
+        if e < edges.end {
             let mut targets = [Vector3::zeros(); 8];
-            let targets = &mut targets[..end - e];
+            let targets = &mut targets[..edges.end - e];
             stretch.edges_into(e, beta, targets);
-            for ((r, ends), d) in out[e - first..].iter_mut().zip(&self.edge_ends[e..]).zip(targets.iter()) {
-                let t = rotate_by_sum(&frame[ends[0] as usize].q, &frame[ends[1] as usize].q, d);
-                *r = [t.x, t.y, t.z];
+            for (ends, d) in self.edge_ends[e..].iter().zip(targets.iter()) {
+                let [a, b] = ends.map(|v| v as usize);
+                add_edge(g, a - lo, b - lo, &rotate_by_sum(&frame[a].q, &frame[b].q, d));
+            }
+        }
+    }
+
+    /// [`Self::edge_sums`] four edges a register ([`Self::rotate_add_avx2`]), the targets
+    /// from `target` a block at a time.
+    ///
+    /// # Safety
+    /// The running CPU must support AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn edge_sums_avx2(&self, chunk: usize, frame: &[VertexFrame], target: &impl Fn(usize, &mut [Vector3<f64>]), g: &mut [[f64; 4]]) {
+        use std::arch::x86_64::*;
+        const { assert!(std::mem::size_of::<Vector3<f64>>() == 24) };
+        let (edges, lo) = self.chunk(chunk, g.len());
+        assert!(frame.len() >= self.n_vertices, "edge chunk");
+        let mut targets = [Vector3::zeros(); TARGET_BLOCK];
+        let mask = _mm256_setr_epi64x(-1, -1, -1, 0);
+        for first in edges.clone().step_by(TARGET_BLOCK) {
+            let n = TARGET_BLOCK.min(edges.end - first);
+            target(first, &mut targets[..n]);
+            let tp = targets.as_ptr() as *const f64;
+            let mut i = 0;
+            while i + 4 <= n {
+                // SAFETY: targets i..i + 4 exist (three f64 each); AVX2 and FMA (the caller's
+                // contract); the ends as in `edge_sums_stretch_avx2`.
+                unsafe {
+                    let [a, b, c, d] = [0, 1, 2, 3].map(|j| _mm256_maskload_pd(tp.add(3 * (i + j)), mask));
+                    let [x, y, z, _] = transpose4([a, b, c, d]);
+                    self.rotate_add_avx2(first + i, [x, y, z], frame, lo, g);
+                }
+                i += 4;
+            }
+            for (ends, d) in self.edge_ends[first + i..first + n].iter().zip(&targets[i..n]) {
+                let [a, b] = ends.map(|v| v as usize);
+                add_edge(g, a - lo, b - lo, &rotate_by_sum(&frame[a].q, &frame[b].q, d));
+            }
+        }
+    }
+
+    /// The four edges `e4..e4 + 4` (the solve's order) rotated and added to their ends' sums:
+    /// `v` their targets `s_e` (x, y, z registers, lane = edge), the two ends' quaternions
+    /// transposed to `w, x, y, z` registers, the rotation of [`rotate_by_sum`] lane by lane
+    /// with fused multiply-adds and one division (a rounding difference from the plain
+    /// pass), then each edge's `R̃_e s_e` as one (x, y, z, 0) register added at `a` and
+    /// subtracted at `b` in `g` (the window from vertex `lo`).
+    ///
+    /// # Safety
+    /// The running CPU must support AVX2 and FMA; the four edges' ends must lie in `frame`
+    /// and in `lo..lo + g.len()`.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn rotate_add_avx2(&self, e4: usize, v: [std::arch::x86_64::__m256d; 3], frame: &[VertexFrame], lo: usize, g: &mut [[f64; 4]]) {
+        use std::arch::x86_64::*;
+        let ends: &[[u32; 2]; 4] = self.edge_ends[e4..e4 + 4].try_into().expect("four edges");
+        debug_assert!(ends.iter().flatten().all(|&p| (p as usize) < frame.len() && (p as usize).wrapping_sub(lo) < g.len()));
+        let fp = frame.as_ptr() as *const f64;
+        // SAFETY: the ends are vertices of `frame` (the caller's contract).
+        let qa = unsafe { transpose4(ends.map(|[a, _]| _mm256_load_pd(fp.add(4 * a as usize)))) };
+        let qb = unsafe { transpose4(ends.map(|[_, b]| _mm256_load_pd(fp.add(4 * b as usize)))) };
+        let zero = _mm256_setzero_pd();
+        let (neg, one, two) = (_mm256_set1_pd(-0.0), _mm256_set1_pd(1.0), _mm256_set1_pd(2.0));
+        // The sign-aligned sum (`aligned_sum`).
+        let dot = _mm256_fmadd_pd(qa[0], qb[0], _mm256_fmadd_pd(qa[1], qb[1], _mm256_fmadd_pd(qa[2], qb[2], _mm256_mul_pd(qa[3], qb[3]))));
+        let sign = _mm256_and_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(dot, zero), neg);
+        let [w, x, y, z] = [0, 1, 2, 3].map(|c| _mm256_add_pd(qa[c], _mm256_xor_pd(qb[c], sign)));
+        // ((w² − |u|²) v + 2 (u·v) u + 2 w (u × v)) / |q|², as `rotate_by_sum`.
+        let uu = _mm256_fmadd_pd(x, x, _mm256_fmadd_pd(y, y, _mm256_mul_pd(z, z)));
+        let n2 = _mm256_fmadd_pd(w, w, uu);
+        let a = _mm256_fmsub_pd(w, w, uu);
+        let ud = _mm256_mul_pd(two, _mm256_fmadd_pd(x, v[0], _mm256_fmadd_pd(y, v[1], _mm256_mul_pd(z, v[2]))));
+        let w2 = _mm256_add_pd(w, w);
+        let c = [
+            _mm256_fmsub_pd(y, v[2], _mm256_mul_pd(z, v[1])),
+            _mm256_fmsub_pd(z, v[0], _mm256_mul_pd(x, v[2])),
+            _mm256_fmsub_pd(x, v[1], _mm256_mul_pd(y, v[0])),
+        ];
+        let u = [x, y, z];
+        let inv = _mm256_div_pd(one, n2);
+        // An edge no bone influences (|q|² = 0) keeps its `s_e`.
+        let moved = _mm256_cmp_pd::<_CMP_GT_OQ>(n2, zero);
+        let r = [0, 1, 2].map(|k| {
+            let rk = _mm256_fmadd_pd(a, v[k], _mm256_fmadd_pd(ud, u[k], _mm256_mul_pd(w2, c[k])));
+            _mm256_blendv_pd(v[k], _mm256_mul_pd(rk, inv), moved)
+        });
+        let per_edge = transpose4([r[0], r[1], r[2], zero]);
+        let gp = g.as_mut_ptr() as *mut f64;
+        for (&[a, b], t) in ends.iter().zip(per_edge) {
+            // SAFETY: both ends lie in the window (the caller's contract), four f64 a vertex.
+            unsafe {
+                let pa = gp.add(4 * (a as usize - lo));
+                _mm256_storeu_pd(pa, _mm256_add_pd(_mm256_loadu_pd(pa), t));
+                let pb = gp.add(4 * (b as usize - lo));
+                _mm256_storeu_pd(pb, _mm256_sub_pd(_mm256_loadu_pd(pb), t));
+            }
+        }
+    }
+
+    /// `acc_j += Σ_v w_vj g_v` over the window of chunk `chunk` (`g[v − first]`, in order;
+    /// `acc`: #B, xyz and a 0), the padded rows (padding adds `0 · g_v`).
+    fn bone_sums(&self, chunk: usize, g: &[[f64; 4]], acc: &mut [[f64; 4]]) {
+        let (_, lo) = self.chunk(chunk, g.len());
+        let rows = &self.rows;
+        for (i, gv) in g.iter().enumerate() {
+            for s in 0..rows.width {
+                let k = rows.at(lo + i, s);
+                let (sum, x) = (&mut acc[rows.bone[k] as usize], rows.weight[k]);
+                *sum = [sum[0] + x * gv[0], sum[1] + x * gv[1], sum[2] + x * gv[2], 0.0];
             }
         }
     }
@@ -708,123 +821,107 @@ impl PoissonTranslation {
     /// The running CPU must support AVX2 and FMA.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn bone_sums_avx2(&self, range: std::ops::Range<usize>, residual: &[[f64; 3]], acc: &mut [[f64; 4]]) {
+    unsafe fn bone_sums_avx2(&self, chunk: usize, g: &[[f64; 4]], acc: &mut [[f64; 4]]) {
         use std::arch::x86_64::*;
+        let (_, lo) = self.chunk(chunk, g.len());
         assert_eq!(acc.len(), self.n_bones, "one accumulator per bone");
+        let rows = &self.rows;
+        assert!((lo + g.len()).div_ceil(4) * 4 * rows.width <= rows.bone.len(), "window rows");
         let a_ptr = acc.as_mut_ptr() as *mut f64;
-        for v in range {
-            // SAFETY: AVX2 is there (the caller's contract).
-            let g = unsafe { self.vertex_sum_avx2(v, residual) };
-            let (bs, ws) = self.weights.row(v);
-            for (&j, &x) in bs.iter().zip(ws) {
-                // SAFETY: every bone index is below #B (checked in `new`), four f64 a bone.
-                unsafe {
-                    let p = a_ptr.add(4 * j as usize);
-                    _mm256_storeu_pd(p, _mm256_fmadd_pd(_mm256_set1_pd(x), g, _mm256_loadu_pd(p)));
+        for (i, gv) in g.iter().enumerate() {
+            // SAFETY: four f64 a vertex; the rows exist (asserted); every bone index is below
+            // #B (checked in `new`), four f64 a bone.
+            unsafe {
+                let gv = _mm256_loadu_pd(gv.as_ptr());
+                let k0 = rows.at(lo + i, 0);
+                for s in 0..rows.width {
+                    let k = k0 + 4 * s;
+                    let p = a_ptr.add(4 * *rows.bone.get_unchecked(k) as usize);
+                    _mm256_storeu_pd(p, _mm256_fmadd_pd(_mm256_set1_pd(*rows.weight.get_unchecked(k)), gv, _mm256_loadu_pd(p)));
                 }
             }
         }
     }
 
-    /// `acc_j += Σ_v w_vj g_v` over the vertices `range` (in order; `acc`: #B, xyz and a 0).
-    fn bone_sums(&self, range: std::ops::Range<usize>, residual: &[[f64; 3]], acc: &mut [[f64; 4]]) {
-        for v in range {
-            let g = self.vertex_sum(v, residual);
-            let (bs, ws) = self.weights.row(v);
-            for (&j, &x) in bs.iter().zip(ws) {
-                let s = &mut acc[j as usize];
-                *s = [s[0] + x * g[0], s[1] + x * g[1], s[2] + x * g[2], 0.0];
-            }
-        }
-    }
-
-    /// [`Self::vertex_sum`] with each residual's xyz in one register (lane 3 is 0), its sign
-    /// flipped without a branch (the signs of a vertex's edges follow no pattern the
-    /// predictor learns); the same sums in the same order (`s − r` is `s + (−r)`), so the
-    /// same bits.
-    ///
-    /// # Safety
-    /// The running CPU must support AVX2.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    #[inline]
-    unsafe fn vertex_sum_avx2(&self, v: usize, residual: &[[f64; 3]]) -> std::arch::x86_64::__m256d {
-        use std::arch::x86_64::*;
-        let mask = _mm256_setr_epi64x(-1, -1, -1, 0);
-        let base = residual.as_ptr() as *const f64;
-        assert_eq!(residual.len(), self.edges.len(), "edge residual count");
-        let mut s = _mm256_setzero_pd();
-        for &e in &self.incidence[self.incidence_offsets[v]..self.incidence_offsets[v + 1]] {
-            // SAFETY: every incidence entry is an edge, by construction in `new`.
-            let r = unsafe { _mm256_maskload_pd(base.add(3 * (e & !INCOMING) as usize), mask) };
-            let sign = _mm256_castsi256_pd(_mm256_set1_epi64x(((e & INCOMING) as i64) << 32));
-            s = _mm256_add_pd(s, _mm256_xor_pd(r, sign));
-        }
-        s
-    }
-
-    /// `g_v`: vertex `v`'s signed edge residuals summed.
-    #[inline(always)]
-    fn vertex_sum(&self, v: usize, residual: &[[f64; 3]]) -> [f64; 3] {
-        let mut s = [0.0; 3];
-        for &e in &self.incidence[self.incidence_offsets[v]..self.incidence_offsets[v + 1]] {
-            let r = &residual[(e & !INCOMING) as usize];
-            if e & INCOMING == 0 {
-                s = [s[0] + r[0], s[1] + r[1], s[2] + r[2]];
-            } else {
-                s = [s[0] - r[0], s[1] - r[1], s[2] - r[2]];
-            }
-        }
-        s
-    }
-
-    /// Per vertex its blended quaternion.
-    fn vertex_frame(&self, rotations: &[Matrix3<f64>], frame: &mut Vec<VertexFrame>) {
+    /// Per vertex (the solve's order, padded to a multiple of 4) its blended quaternion.
+    fn vertex_frame(&self, rotations: &[Matrix3<f64>], frame: &mut Vec<VertexFrame>, vector: bool) {
         let quats = unit_quaternions(rotations);
-        frame.resize(self.rest.len(), VertexFrame::default());
-        let avx2 = has_avx2();
-        frame.par_chunks_mut(EDGE_CHUNK).enumerate().for_each(|(chunk, out)| {
+        assert_eq!(quats.len(), self.n_bones, "one rotation per bone");
+        frame.resize(self.anchor.len(), VertexFrame::default());
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = vector;
+        frame.par_chunks_mut(FRAME_CHUNK).enumerate().for_each(|(chunk, out)| {
             #[cfg(target_arch = "x86_64")]
-            if avx2 {
-                // SAFETY: the running CPU supports AVX2 (`has_avx2`).
-                return unsafe { self.frame_chunk_avx2(chunk * EDGE_CHUNK, &quats, out) };
+            if vector {
+                // SAFETY: the caller checked AVX2 and FMA.
+                return unsafe { self.frame_chunk_avx2(chunk * FRAME_CHUNK, &quats, out) };
             }
-            self.frame_chunk(chunk * EDGE_CHUNK, &quats, out)
+            self.frame_chunk(chunk * FRAME_CHUNK, &quats, out)
         });
     }
 
+    /// [`Self::frame_chunk`] four vertices a register: per slot the four vertices' bone
+    /// quaternions transposed to `w, x, y, z` registers, the sign test against the anchors'
+    /// and the weighted sum with fused multiply-adds (a rounding difference from the plain
+    /// blend; a dot product within rounding of 0 may take the other sign, as between any
+    /// two orders of its sum).
+    ///
     /// # Safety
-    /// The running CPU must support AVX2.
+    /// The running CPU must support AVX2 and FMA.
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
+    #[target_feature(enable = "avx2,fma")]
     unsafe fn frame_chunk_avx2(&self, first: usize, quats: &[[f64; 4]], out: &mut [VertexFrame]) {
-        self.frame_chunk(first, quats, out)
+        use std::arch::x86_64::*;
+        let rows = &self.rows;
+        let width = rows.width;
+        assert!(first % 4 == 0 && out.len() % 4 == 0 && first + out.len() <= self.anchor.len() && quats.len() == self.n_bones, "frame chunk");
+        let qp = quats.as_ptr() as *const f64;
+        let (zero, neg) = (_mm256_setzero_pd(), _mm256_set1_pd(-0.0));
+        for (group, o) in out.chunks_exact_mut(4).enumerate() {
+            let p = first + 4 * group;
+            let base = p * width;
+            let load = |bones: &[u32]| -> [__m256d; 4] {
+                // SAFETY: every bone index (rows and anchors) is below #B = quats.len()
+                // (checked in `new` and asserted above), four f64 a quaternion.
+                unsafe { transpose4([0, 1, 2, 3].map(|i| _mm256_loadu_pd(qp.add(4 * *bones.get_unchecked(i) as usize)))) }
+            };
+            let r = load(&self.anchor[p..p + 4]);
+            let mut q = [zero; 4];
+            for s in 0..width {
+                let qj = load(&rows.bone[base + 4 * s..base + 4 * s + 4]);
+                let dot = _mm256_fmadd_pd(qj[0], r[0], _mm256_fmadd_pd(qj[1], r[1], _mm256_fmadd_pd(qj[2], r[2], _mm256_mul_pd(qj[3], r[3]))));
+                let sign = _mm256_and_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(dot, zero), neg);
+                let w: &[f64; 4] = rows.weight[base + 4 * s..base + 4 * s + 4].try_into().expect("four lanes");
+                // SAFETY: four f64.
+                let x = _mm256_xor_pd(unsafe { _mm256_loadu_pd(w.as_ptr()) }, sign);
+                for c in 0..4 {
+                    q[c] = _mm256_fmadd_pd(x, qj[c], q[c]);
+                }
+            }
+            for (f, qv) in o.iter_mut().zip(transpose4(q)) {
+                // SAFETY: a frame is four f64, 32-byte aligned.
+                unsafe { _mm256_store_pd(f.q.as_mut_ptr(), qv) };
+            }
+        }
     }
 
-    /// The blended quaternions of the vertices `first..first + out.len()`.
-    #[inline(always)]
+    /// The blended quaternions of the vertices `first..first + out.len()` (the solve's order).
     fn frame_chunk(&self, first: usize, quats: &[[f64; 4]], out: &mut [VertexFrame]) {
-        {
-            for (i, f) in out.iter_mut().enumerate() {
-                let v = first + i;
-                let (bs, ws) = self.weights.row(v);
-                let anchor = self.anchor[v];
-                if anchor == u32::MAX {
-                    *f = VertexFrame::default();
-                    continue;
+        let rows = &self.rows;
+        for (i, f) in out.iter_mut().enumerate() {
+            let p = first + i;
+            let reference = quats[self.anchor[p] as usize];
+            let mut q = [0.0; 4];
+            for s in 0..rows.width {
+                let k = rows.at(p, s);
+                let (qj, x) = (&quats[rows.bone[k] as usize], rows.weight[k]);
+                let dot = qj[0] * reference[0] + qj[1] * reference[1] + qj[2] * reference[2] + qj[3] * reference[3];
+                let xs = if dot < 0.0 { -x } else { x };
+                for c in 0..4 {
+                    q[c] += xs * qj[c];
                 }
-                let reference = quats[anchor as usize];
-                let mut q = [0.0; 4];
-                for (&j, &x) in bs.iter().zip(ws) {
-                    let qj = &quats[j as usize];
-                    let dot = qj[0] * reference[0] + qj[1] * reference[1] + qj[2] * reference[2] + qj[3] * reference[3];
-                    let xs = if dot < 0.0 { -x } else { x };
-                    for c in 0..4 {
-                        q[c] += xs * qj[c];
-                    }
-                }
-                *f = VertexFrame { q };
             }
+            *f = VertexFrame { q };
         }
     }
 
@@ -833,15 +930,23 @@ impl PoissonTranslation {
         &self.edges
     }
 
-    /// `R̃_e` of every edge (#E) for bone rotations `rotations` (#B), as [`Self::solve`] uses it.
+    /// The edge at each position of the solve's order (#E, indices into [`Self::edges`]): the
+    /// layout an [`EdgeStretch`] used with this solve keeps its edges in.
+    pub fn edge_order(&self) -> &[u32] {
+        &self.edge_order
+    }
+
+    /// `R̃_e` of every edge (#E, the order of [`Self::edges`]) for bone rotations `rotations`
+    /// (#B), as [`Self::solve`] uses it.
     pub fn edge_rotations(&self, rotations: &[Matrix3<f64>]) -> Vec<UnitQuaternion<f64>> {
         let mut frame = Vec::new();
-        self.vertex_frame(rotations, &mut frame);
-        self.edge_ends
+        self.vertex_frame(rotations, &mut frame, has_avx2() && has_fma());
+        let at = |v: usize| &frame[self.vertex_position[v] as usize].q;
+        self.edges
             .par_iter()
-            .with_min_len(EDGE_CHUNK)
+            .with_min_len(4096)
             .map(|&[a, b]| {
-                let sum = aligned_sum(&frame[a as usize].q, &frame[b as usize].q);
+                let sum = aligned_sum(at(a), at(b));
                 let norm = sum.iter().map(|x| x * x).sum::<f64>().sqrt();
                 if norm > 0.0 {
                     UnitQuaternion::new_unchecked(Quaternion::new(sum[0] / norm, sum[1] / norm, sum[2] / norm, sum[3] / norm))
@@ -851,6 +956,84 @@ impl PoissonTranslation {
             })
             .collect()
     }
+}
+
+/// The solve's order and the per-frame data laid out in it (see [`PoissonTranslation`]).
+struct SolveOrder {
+    vertex_position: Vec<u32>,
+    edge_order: Vec<u32>,
+    edge_ends: Vec<[u32; 2]>,
+    windows: Vec<[u32; 2]>,
+    rows: PaddedRows,
+    anchor: Vec<u32>,
+}
+
+impl SolveOrder {
+    /// For `nv` vertices, the `edges` (caller's order), the weights `w` (caller's order),
+    /// each vertex's anchor bone (`u32::MAX`: none) and `#B`.
+    fn new(nv: usize, edges: &[[usize; 2]], w: &SparseRows, anchor_of: &[u32], n_bones: usize) -> Self {
+        let order = crate::cuthill_mckee::cuthill_mckee(nv, edges);
+        let mut vertex_position = vec![0u32; nv];
+        for (p, &v) in order.iter().enumerate() {
+            vertex_position[v as usize] = p as u32;
+        }
+        let ends = |e: u32| edges[e as usize].map(|v| vertex_position[v]);
+        let mut edge_order: Vec<u32> = (0..edges.len() as u32).collect();
+        edge_order.sort_unstable_by_key(|&e| {
+            let [a, b] = ends(e);
+            (a.min(b), a.max(b), e)
+        });
+        let edge_ends: Vec<[u32; 2]> = edge_order.iter().map(|&e| ends(e)).collect();
+        let windows = edge_ends
+            .chunks(EDGE_CHUNK)
+            .map(|c| {
+                let (lo, hi) = c.iter().flatten().fold((u32::MAX, 0), |(lo, hi), &p| (lo.min(p), hi.max(p)));
+                [lo, hi - lo + 1]
+            })
+            .collect();
+        let longest = (0..nv).map(|v| w.row(v).0.len()).max().unwrap_or(0);
+        let width = longest.div_ceil(4).max(1) * 4;
+        let padded = nv.div_ceil(4) * 4;
+        let mut rows = PaddedRows { width, bone: vec![0; padded * width], weight: vec![0.0; padded * width] };
+        let mut anchor = vec![0u32; padded];
+        for (p, &v) in order.iter().enumerate() {
+            let (bs, ws) = w.row(v as usize);
+            for s in 0..width {
+                let k = rows.at(p, s);
+                rows.bone[k] = bs.get(s).or(bs.first()).copied().unwrap_or(0);
+                rows.weight[k] = ws.get(s).copied().unwrap_or(0.0);
+            }
+            anchor[p] = if anchor_of[v as usize] == u32::MAX { 0 } else { anchor_of[v as usize] };
+        }
+        assert!(rows.bone.iter().chain(&anchor).all(|&j| (j as usize) < n_bones), "padded rows: bone out of range");
+        Self { vertex_position, edge_order, edge_ends, windows, rows, anchor }
+    }
+}
+
+/// `g[a] += r`, `g[b] −= r` (xyz of an `(x, y, z, 0)` sum).
+#[inline(always)]
+fn add_edge(g: &mut [[f64; 4]], a: usize, b: usize, r: &Vector3<f64>) {
+    let (sa, sb) = (&mut g[a], r);
+    *sa = [sa[0] + sb.x, sa[1] + sb.y, sa[2] + sb.z, 0.0];
+    let s = &mut g[b];
+    *s = [s[0] - r.x, s[1] - r.y, s[2] - r.z, 0.0];
+}
+
+/// The 4 × 4 transpose of four registers (rows ↔ lanes).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+fn transpose4(m: [std::arch::x86_64::__m256d; 4]) -> [std::arch::x86_64::__m256d; 4] {
+    use std::arch::x86_64::*;
+    let [a, b, c, d] = m;
+    let (t0, t1) = (_mm256_unpacklo_pd(a, b), _mm256_unpackhi_pd(a, b));
+    let (t2, t3) = (_mm256_unpacklo_pd(c, d), _mm256_unpackhi_pd(c, d));
+    [
+        _mm256_permute2f128_pd::<0x20>(t0, t2),
+        _mm256_permute2f128_pd::<0x20>(t1, t3),
+        _mm256_permute2f128_pd::<0x31>(t0, t2),
+        _mm256_permute2f128_pd::<0x31>(t1, t3),
+    ]
 }
 
 /// [`RotationCoupling`] for weights `w` (#V rows), their transpose `bone_vertices` (#B rows),
@@ -1102,20 +1285,94 @@ mod tests {
         }
     }
 
+    /// Random large bone rotations (any axis, up to ±3 rad).
+    fn random_rotations(n: usize, seed: &mut u64) -> Vec<Matrix3<f64>> {
+        (0..n).map(|_| Rotation3::from_euler_angles(3.0 * lcg(seed), 1.5 * lcg(seed), 3.0 * lcg(seed)).into_inner()).collect()
+    }
+
     #[test]
-    fn the_branchless_vertex_sums_give_the_bits_of_the_plain_sums() {
+    fn the_solve_order_is_a_permutation_with_narrow_windows() {
+        let rig = grid_rig(70, 5, 4); // 14,491 edges: two chunks, the second partial
+        let solver = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &controls(rig.rest.len(), 6), 1.0, 0.0).unwrap();
+        let mut seen = vec![false; rig.edges.len()];
+        for (p, &e) in solver.edge_order.iter().enumerate() {
+            assert!(!std::mem::replace(&mut seen[e as usize], true));
+            let [a, b] = rig.edges[e as usize].map(|v| solver.vertex_position[v]);
+            assert_eq!(solver.edge_ends[p], [a, b]);
+        }
+        assert!(solver.edge_ends.windows(2).all(|w| w[0][0].min(w[0][1]) <= w[1][0].min(w[1][1])), "edges sorted by their first end");
+        assert_eq!(solver.windows.len(), 2);
+        for (chunk, &[lo, len]) in solver.windows.iter().enumerate() {
+            let ends = solver.edge_ends[chunk * EDGE_CHUNK..].iter().take(EDGE_CHUNK).flatten();
+            assert!(ends.clone().all(|&p| p >= lo && p < lo + len));
+            // A 70 × 70 grid: the window is the chunk's own vertices and about two rows more.
+            assert!((len as usize) < EDGE_CHUNK / 3 + 4 * 70, "window {len}");
+        }
+        assert_eq!(order_key(&solver.edge_order), solver.order_key);
+    }
+
+    #[test]
+    fn the_vector_passes_match_the_plain_passes_far_from_the_origin() {
+        // Three chunks of edges (the last partial, not a multiple of 8), 300 units from the
+        // origin, rows of 4 and of 6 bones (padded to 4 and 8 slots), one vertex without
+        // bones; large random rotations, with and without stretched edges: the vector build
+        // (where the CPU has AVX2 and FMA) against the plain one, to rounding.
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            let rig = grid_rig(20, 4, 4);
-            let solver = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &controls(rig.rest.len(), 6), 1.0, 0.0).unwrap();
-            let mut seed = 11u64;
-            let residual: Vec<[f64; 3]> = (0..rig.edges.len()).map(|_| [lcg(&mut seed) * 1e3, lcg(&mut seed), -0.0]).collect();
-            for v in 0..rig.rest.len() {
-                // SAFETY: AVX2 checked above.
-                let mut a = [0.0f64; 4];
-                unsafe { std::arch::x86_64::_mm256_storeu_pd(a.as_mut_ptr(), solver.vertex_sum_avx2(v, &residual)) };
-                assert_eq!([a[0], a[1], a[2]].map(f64::to_bits), solver.vertex_sum(v, &residual).map(f64::to_bits), "vertex {v}");
+        let vector = has_avx2() && has_fma();
+        #[cfg(not(target_arch = "x86_64"))]
+        let vector = false;
+        for k in [4, 6] {
+            let grid = grid_rig(92, 5, k);
+            assert!(grid.edges.len() > 2 * EDGE_CHUNK && grid.edges.len() % 8 != 0);
+            let mut weights = grid.weights.clone();
+            weights[4321].clear();
+            let rig = Rig { rest: grid.rest.iter().map(|p| [p[0] + 300.0, p[1] - 200.0, p[2] + 50.0]).collect(), edges: grid.edges.clone(), weights, n_bones: grid.n_bones };
+            let ctrl = controls(rig.rest.len(), 8);
+            let solver = PoissonTranslation::new(&rig.rest, &rig.edges, &rig.weights, rig.n_bones, &ctrl, 1.0, 0.0).unwrap();
+            assert_eq!(solver.rows.width, k.div_ceil(4) * 4);
+            let mut seed = 5u64 + k as u64;
+            let (mut examples, mut rotations, mut xs) = (Vec::new(), Vec::new(), Vec::new());
+            for l in 0..5 {
+                let r = if l == 0 { vec![Matrix3::identity(); rig.n_bones] } else { random_rotations(rig.n_bones, &mut seed) };
+                let t: Vec<Vector3<f64>> = (0..rig.n_bones).map(|_| Vector3::new(lcg(&mut seed), lcg(&mut seed), lcg(&mut seed))).collect();
+                let p: Vec<Vec3> = skinned(&rig, &r, &t).into_iter().map(|q| [q.x * (1.0 + 0.03 * l as f64), q.y, q.z]).collect();
+                xs.extend(ctrl.iter().flat_map(|&c| p[c]));
+                examples.push(p);
+                rotations.push(r);
             }
+            let stretch = EdgeStretch::fit(&examples, &rotations, &xs, &solver).unwrap();
+            let dim = xs.len() / 5;
+            let x: Vec<f64> = (0..dim).map(|i| 0.4 * xs[dim + i] + 0.6 * xs[3 * dim + i]).collect();
+            let c: Vec<Vec3> = x.chunks_exact(3).map(|q| [q[0], q[1], q[2]]).collect();
+            let r = random_rotations(rig.n_bones, &mut seed);
+
+            let (mut plain_frame, mut vector_frame) = (Vec::new(), Vec::new());
+            solver.vertex_frame(&r, &mut plain_frame, false);
+            solver.vertex_frame(&r, &mut vector_frame, vector);
+            for (p, (a, b)) in plain_frame.iter().zip(&vector_frame).enumerate() {
+                assert!(a.q.iter().zip(&b.q).all(|(x, y)| (x - y).abs() < 1e-14), "k {k} vertex {p}: {:?} vs {:?}", a.q, b.q);
+            }
+            let no_bones = solver.vertex_position[4321] as usize;
+            assert_eq!(vector_frame[no_bones].q.map(f64::abs), [0.0; 4]);
+
+            let near = |a: &[Vector3<f64>], b: &[Vector3<f64>], tol: f64, what: &str| {
+                let size = b.iter().map(|t| t.norm()).fold(0.0, f64::max);
+                let diff = a.iter().zip(b).map(|(p, q)| (p - q).norm()).fold(0.0, f64::max);
+                assert!(size > 1e-3 && diff <= tol * size, "k {k} {what}: difference {diff:e} of {size:e}");
+            };
+            let target = |first: usize, out: &mut [Vector3<f64>]| {
+                for (o, d) in out.iter_mut().zip(&solver.rest_edges[first..]) {
+                    *o = Vector3::from(*d);
+                }
+            };
+            let plain = solver.solve_with(&r, &c, None, None, false, target).unwrap();
+            near(&solver.solve_with(&r, &c, None, None, vector, target).unwrap(), &plain, 1e-11, "rest edges");
+            near(&solver.solve(&r, &c, None, None).unwrap(), &plain, 1e-11, "solve");
+            // The stretch blend's f32 sums take another order in the vector build (one fused
+            // chain a lane instead of a tree: 1e-7 of the stretch, relative).
+            let plain = solver.solve_stretched_with(&r, &c, None, &stretch, &x, false).unwrap();
+            near(&solver.solve_stretched_with(&r, &c, None, &stretch, &x, vector).unwrap(), &plain, 1e-7, "stretched edges");
+            near(&solver.solve(&r, &c, None, Some(&stretch.predict(&x))).unwrap(), &plain, 1e-11, "predicted edges");
         }
     }
 
