@@ -35,6 +35,9 @@ pub struct EdgeStretch {
     key: u64,
     /// Rest edge vectors `d_e`, #E.
     rest: Vec<Vector3<f64>>,
+    /// The same in `f32`, in blocks of [`LANES`] edges, component-major (`[(e / LANES)·3·LANES
+    /// + k·LANES + e % LANES]`, padding zero): the fused translation pass's `f32` lanes.
+    rest32: Vec<f32>,
     /// #F.
     n_examples: usize,
     /// `s_e^l − d_e` quantised per edge, in blocks of [`LANES`] edges (lane = edge): edge
@@ -129,9 +132,17 @@ impl EdgeStretch {
                 }
             }
         });
+        let rest: Vec<Vector3<f64>> = order.iter().map(|&e| rest[e as usize]).collect();
+        let mut rest32 = vec![0f32; ne.div_ceil(LANES) * 3 * LANES];
+        for (p, d) in rest.iter().enumerate() {
+            for k in 0..3 {
+                rest32[(p / LANES) * 3 * LANES + k * LANES + p % LANES] = d[k] as f32;
+            }
+        }
         Self {
             blend,
-            rest: order.iter().map(|&e| rest[e as usize]).collect(),
+            rest,
+            rest32,
             scale: order.iter().map(|&e| scale[e as usize]).collect(),
             n_examples: n,
             quantised,
@@ -256,25 +267,24 @@ impl EdgeStretch {
         }
     }
 
-    /// `s_e` of the eight edges `8·block..8·block + 8` (all of them edges), as
-    /// [`Self::edges_into`] computes them but left in registers, lane = edge: `[half][k]`
-    /// holds component `k` of the edges `8·block + 4·half..8·block + 4·half + 4` (the fused
-    /// translation pass rotates them there). Each lane's sum over the examples is one `f32`
-    /// fused multiply-add chain in example order: a rounding difference from `edges_into`'s
-    /// fixed tree of partial sums (`f32` both; within `1e-6` of the edge's largest stretch).
+    /// `s_e` of the eight edges at positions `8·block..8·block + 8` (all of them edges), as
+    /// [`Self::edges_into`] computes them but in `f32` and left in a register per component,
+    /// lane = edge (the fused translation pass rotates them there): each lane's sum over the
+    /// examples is one `f32` fused multiply-add chain in example order (a rounding difference
+    /// from `edges_into`'s fixed tree of partial sums, `f32` both: within `1e-6` of the edge's
+    /// largest stretch), then `d_e + h_e s` with `d_e` rounded to `f32` (`6e-8` of the edge).
     ///
     /// # Safety
     /// The running CPU must support AVX2 and FMA.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     #[inline]
-    pub(crate) unsafe fn block_avx2(&self, block: usize, beta: &[f32]) -> [[std::arch::x86_64::__m256d; 3]; 2] {
+    pub(crate) unsafe fn block_f32_avx2(&self, block: usize, beta: &[f32]) -> [std::arch::x86_64::__m256; 3] {
         use std::arch::x86_64::*;
-        const { assert!(std::mem::size_of::<Vector3<f64>>() == 24) };
         let n = self.n_examples;
         assert!(beta.len() == n && (block + 1) * LANES <= self.rest.len(), "edge stretch: block out of range");
-        // SAFETY (all loads): the block exists (asserted), `3·n·LANES` values, eight `rest`
-        // vectors of three f64 and eight scales.
+        // SAFETY (all loads): the block exists (asserted): `3·n·LANES` values, `3·LANES` rest
+        // components and `LANES` scales.
         let q = unsafe { self.quantised.as_ptr().add(block * 3 * n * LANES) };
         let mut s = [_mm256_setzero_ps(); 3];
         for (l, &b) in beta.iter().enumerate() {
@@ -284,23 +294,9 @@ impl EdgeStretch {
                 *sk = _mm256_fmadd_ps(_mm256_cvtepi32_ps(v), b, *sk);
             }
         }
-        let mask = _mm256_setr_epi64x(-1, -1, -1, 0);
-        let rest = self.rest.as_ptr() as *const f64;
-        let mut out = [[_mm256_setzero_pd(); 3]; 2];
-        for (half, o) in out.iter_mut().enumerate() {
-            let e = block * LANES + 4 * half;
-            let ld = |j: usize| unsafe { _mm256_maskload_pd(rest.add(3 * (e + j)), mask) };
-            let (a, b, c, d) = (ld(0), ld(1), ld(2), ld(3));
-            let (t0, t1) = (_mm256_unpacklo_pd(a, b), _mm256_unpackhi_pd(a, b));
-            let (t2, t3) = (_mm256_unpacklo_pd(c, d), _mm256_unpackhi_pd(c, d));
-            let r = [_mm256_permute2f128_pd::<0x20>(t0, t2), _mm256_permute2f128_pd::<0x20>(t1, t3), _mm256_permute2f128_pd::<0x31>(t0, t2)];
-            let scale = _mm256_cvtps_pd(unsafe { _mm_loadu_ps(self.scale.as_ptr().add(e)) });
-            for k in 0..3 {
-                let sk = if half == 0 { _mm256_castps256_ps128(s[k]) } else { _mm256_extractf128_ps::<1>(s[k]) };
-                o[k] = _mm256_fmadd_pd(_mm256_cvtps_pd(sk), scale, r[k]);
-            }
-        }
-        out
+        let scale = unsafe { _mm256_loadu_ps(self.scale.as_ptr().add(block * LANES)) };
+        let rest = unsafe { self.rest32.as_ptr().add(block * 3 * LANES) };
+        [0, 1, 2].map(|k| _mm256_fmadd_ps(s[k], scale, unsafe { _mm256_loadu_ps(rest.add(k * LANES)) }))
     }
 
     /// The quantised deltas in the file's order, `(3e + k)·F + l`.
@@ -437,11 +433,16 @@ mod tests {
 
     #[test]
     fn the_register_blocks_match_the_blend() {
-        // `block_avx2` (one f32 fused chain per lane) against `edges_into` (the fixed tree).
+        // `block_f32_avx2` (one f32 fused chain per lane, the rest edge in f32) against
+        // `edges_into` (the fixed tree, the rest edge in f64), far from the origin (a stretch
+        // model sees only edge vectors, so the origin should not matter: it does not).
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
             for n in [1, 5, 11, 17] {
                 let (poisson, examples, rotations, xs) = stretched_grid(n);
+                let far = |p: &Vec<Vec3>| p.iter().map(|q| [q[0] + 400.0, q[1] - 300.0, q[2] + 200.0]).collect::<Vec<_>>();
+                let examples: Vec<Vec<Vec3>> = examples.iter().map(far).collect();
+                let xs: Vec<f64> = xs.chunks_exact(3).flat_map(|q| [q[0] + 400.0, q[1] - 300.0, q[2] + 200.0]).collect();
                 let stretch = EdgeStretch::fit(&examples, &rotations, &xs, &poisson).unwrap();
                 let dim = xs.len() / n;
                 let x: Vec<f64> = (0..dim).map(|i| 0.6 * xs[i] + 0.4 * xs[(n - 1) * dim + i] - 0.02).collect();
@@ -450,17 +451,16 @@ mod tests {
                 stretch.edges_into(0, &beta, &mut want);
                 for block in 0..stretch.n_edges() / LANES {
                     // SAFETY: AVX2 and FMA checked above.
-                    let got = unsafe { stretch.block_avx2(block, &beta) };
-                    for (half, v) in got.iter().enumerate() {
-                        for (k, vk) in v.iter().enumerate() {
-                            let mut lanes = [0.0f64; 4];
-                            // SAFETY: four f64 into a four-element array.
-                            unsafe { std::arch::x86_64::_mm256_storeu_pd(lanes.as_mut_ptr(), *vk) };
-                            for (i, g) in lanes.iter().enumerate() {
-                                let e = block * LANES + 4 * half + i;
-                                let tol = 1e-6 * stretch.scale[e] as f64 * Q_MAX * beta.iter().map(|b| b.abs() as f64).sum::<f64>();
-                                assert!((g - want[e][k]).abs() <= tol + 1e-15, "n {n} edge {e} component {k}: {g} vs {}", want[e][k]);
-                            }
+                    let got = unsafe { stretch.block_f32_avx2(block, &beta) };
+                    for (k, vk) in got.iter().enumerate() {
+                        let mut lanes = [0.0f32; 8];
+                        // SAFETY: eight f32 into an eight-element array.
+                        unsafe { std::arch::x86_64::_mm256_storeu_ps(lanes.as_mut_ptr(), *vk) };
+                        for (i, &g) in lanes.iter().enumerate() {
+                            let e = block * LANES + i;
+                            let stretch_size = stretch.scale[e] as f64 * Q_MAX * beta.iter().map(|b| b.abs() as f64).sum::<f64>();
+                            let tol = 1e-6 * stretch_size + 1.2e-7 * (stretch.rest[e].norm() + stretch_size);
+                            assert!((g as f64 - want[e][k]).abs() <= tol, "n {n} edge {e} component {k}: {g} vs {}", want[e][k]);
                         }
                     }
                 }

@@ -132,12 +132,20 @@ struct VertexFrame {
     q: [f64; 4],
 }
 
+/// [`VertexFrame`] in `f32`, one 16-byte load: the fused stretch pass's eight `f32` lanes.
+#[derive(Debug, Clone, Copy, Default)]
+#[repr(C, align(16))]
+struct VertexFrame32 {
+    q: [f32; 4],
+}
+
 /// Per-frame buffers, kept between solves: fresh multi-megabyte vectors cost a page fault
 /// per 4 KiB on first touch, as much as the arithmetic that fills them.
 #[derive(Default)]
 struct Scratch {
-    /// Per vertex (in the solve's order), #V.
+    /// Per vertex (in the solve's order), #V; `frame32` instead for the fused `f32` pass.
     frame: Vec<VertexFrame>,
+    frame32: Vec<VertexFrame32>,
     /// Per chunk of [`EDGE_CHUNK`] edges its part of `Σ_v w_v g_v`, #B each (xyz, 0).
     partial: Vec<Vec<[f64; 4]>>,
     /// Window sums `g_v` (xyz, 0), one buffer per running chunk, taken and put back: the
@@ -193,6 +201,8 @@ pub struct PoissonTranslation {
     order_key: u64,
     /// The edges' ends as vertex positions, in the solve's order, #E.
     edge_ends: Vec<[u32; 2]>,
+    /// The same relative to the first vertex of their chunk's window (`windows`), #E.
+    edge_local: Vec<[u32; 2]>,
     /// Rest edge vectors `d_e = a^r − b^r`, in the solve's order, `#E`.
     rest_edges: Vec<[f64; 3]>,
     /// Per chunk of [`EDGE_CHUNK`] edges the positions its edges' ends span, `[first, len]`.
@@ -424,6 +434,12 @@ impl PoissonTranslation {
             edges: edges.to_vec(),
             order_key: order_key(&layout.edge_order),
             edge_order: layout.edge_order,
+            edge_local: layout
+                .edge_ends
+                .iter()
+                .enumerate()
+                .map(|(e, ends)| ends.map(|p| p - layout.windows[e / EDGE_CHUNK][0]))
+                .collect(),
             edge_ends: layout.edge_ends,
             rest_edges,
             windows: layout.windows,
@@ -574,9 +590,14 @@ impl PoissonTranslation {
         let mut own = Scratch::default();
         let mut guard = self.scratch.try_lock().ok();
         let scratch = guard.as_deref_mut().unwrap_or(&mut own);
-        let Scratch { frame, partial, windows } = scratch;
-        self.vertex_frame(rotations, frame, vector);
-        let frame = &frame[..];
+        let Scratch { frame, frame32, partial, windows } = scratch;
+        let fused = vector && stretch.is_some();
+        if fused {
+            self.vertex_frame32(rotations, frame32);
+        } else {
+            self.vertex_frame(rotations, frame, vector);
+        }
+        let (frame, frame32) = (&frame[..], &frame32[..]);
 
         // The right-hand side Σ_e (w_a − w_b) r_e + β′ Σ_k w_k (c_k − a_k), with the edge
         // residual r_e = R̃_e s_e − (a_a − a_b), regrouped by vertex: Σ_v w_v g_v with
@@ -598,7 +619,7 @@ impl PoissonTranslation {
                 // SAFETY: the caller checked AVX2 and FMA (`has_avx2`, `has_fma`).
                 unsafe {
                     match stretch {
-                        Some((stretch, beta)) => self.edge_sums_stretch_avx2(chunk, frame, stretch, beta, &mut g),
+                        Some((stretch, beta)) => self.edge_sums_stretch_avx2(chunk, frame32, stretch, beta, &mut g),
                         None => self.edge_sums_avx2(chunk, frame, &target, &mut g),
                     }
                     self.bone_sums_avx2(chunk, &g, acc);
@@ -672,25 +693,85 @@ impl PoissonTranslation {
         }
     }
 
-    /// [`Self::edge_sums`] for the stretched edges of `stretch` (coefficients `beta`), four
-    /// edges a register: each block's `s_e` straight from [`EdgeStretch::block_avx2`] (never
-    /// stored), rotated by [`Self::rotate_add_avx2`]. The last, partial block edge by edge.
+    /// [`Self::edge_sums`] for the stretched edges of `stretch` (coefficients `beta`), eight
+    /// edges a register, in `f32`: each block's `s_e` straight from
+    /// [`EdgeStretch::block_f32_avx2`] (never stored), the two ends' `f32` quaternions
+    /// (`frame`) transposed to `w, x, y, z` registers, the rotation of [`rotate_by_sum`] lane
+    /// by lane with fused multiply-adds and one division, then each `R̃_e s_e` widened to
+    /// `f64` and added to its ends' sums as [`Self::rotate_add_avx2`] does. The last, partial
+    /// block edge by edge in `f64` (from the `f32` quaternions).
     ///
     /// # Safety
     /// The running CPU must support AVX2 and FMA.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn edge_sums_stretch_avx2(&self, chunk: usize, frame: &[VertexFrame], stretch: &EdgeStretch, beta: &[f32], g: &mut [[f64; 4]]) {
+    unsafe fn edge_sums_stretch_avx2(&self, chunk: usize, frame: &[VertexFrame32], stretch: &EdgeStretch, beta: &[f32], g: &mut [[f64; 4]]) {
+        use std::arch::x86_64::*;
         let (edges, lo) = self.chunk(chunk, g.len());
-        assert!(edges.start % 8 == 0 && stretch.n_edges() == self.edge_ends.len() && frame.len() >= self.n_vertices, "edge chunk");
+        assert!(edges.start % 8 == 0 && stretch.n_edges() == self.edge_ends.len() && frame.len() >= lo + g.len(), "edge chunk");
+        // Both the window's quaternions and its sums are indexed from `lo` (`edge_local`).
+        let window = &frame[lo..lo + g.len()];
+        let fp = window.as_ptr() as *const f32;
+        let gp = g.as_mut_ptr() as *mut f64;
+        let zero = _mm256_setzero_ps();
+        let (neg, one, two) = (_mm256_set1_ps(-0.0), _mm256_set1_ps(1.0), _mm256_set1_ps(2.0));
+        // Eight vertices' quaternions as w, x, y, z registers, lane = vertex.
+        let quats = |v: [u32; 8]| -> [__m256; 4] {
+            // SAFETY: every local end lies in the window (by construction, `SolveOrder::new`:
+            // the window spans its chunk's ends), four f32 a 16-byte aligned quaternion.
+            let ld = |i: usize| unsafe { _mm_load_ps(fp.add(4 * v[i] as usize)) };
+            let m = [0, 1, 2, 3].map(|i| _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(ld(i)), ld(i + 4)));
+            let (t0, t1) = (_mm256_unpacklo_ps(m[0], m[1]), _mm256_unpackhi_ps(m[0], m[1]));
+            let (t2, t3) = (_mm256_unpacklo_ps(m[2], m[3]), _mm256_unpackhi_ps(m[2], m[3]));
+            [
+                _mm256_shuffle_ps::<0x44>(t0, t2),
+                _mm256_shuffle_ps::<0xee>(t0, t2),
+                _mm256_shuffle_ps::<0x44>(t1, t3),
+                _mm256_shuffle_ps::<0xee>(t1, t3),
+            ]
+        };
         let mut e = edges.start;
         while e + 8 <= edges.end {
-            // SAFETY: AVX2 and FMA (the caller's contract); edges e..e + 8 exist; the chunk's
-            // edges' ends lie in its window, `g` (asserted by `chunk`), and in `frame`.
-            unsafe {
-                let blocks = stretch.block_avx2(e / 8, beta);
-                self.rotate_add_avx2(e, blocks[0], frame, lo, g);
-                self.rotate_add_avx2(e + 4, blocks[1], frame, lo, g);
+            // SAFETY: AVX2 and FMA (the caller's contract); edges e..e + 8 exist.
+            let v = unsafe { stretch.block_f32_avx2(e / 8, beta) };
+            let ends: &[[u32; 2]; 8] = self.edge_local[e..e + 8].try_into().expect("eight edges");
+            let qa = quats(ends.map(|[a, _]| a));
+            let qb = quats(ends.map(|[_, b]| b));
+            // The sign-aligned sum (`aligned_sum`).
+            let dot = _mm256_fmadd_ps(qa[0], qb[0], _mm256_fmadd_ps(qa[1], qb[1], _mm256_fmadd_ps(qa[2], qb[2], _mm256_mul_ps(qa[3], qb[3]))));
+            let sign = _mm256_and_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(dot, zero), neg);
+            let [w, x, y, z] = [0, 1, 2, 3].map(|c| _mm256_add_ps(qa[c], _mm256_xor_ps(qb[c], sign)));
+            // ((w² − |u|²) v + 2 (u·v) u + 2 w (u × v)) / |q|², as `rotate_by_sum`.
+            let uu = _mm256_fmadd_ps(x, x, _mm256_fmadd_ps(y, y, _mm256_mul_ps(z, z)));
+            let n2 = _mm256_fmadd_ps(w, w, uu);
+            let a = _mm256_fmsub_ps(w, w, uu);
+            let ud = _mm256_mul_ps(two, _mm256_fmadd_ps(x, v[0], _mm256_fmadd_ps(y, v[1], _mm256_mul_ps(z, v[2]))));
+            let w2 = _mm256_add_ps(w, w);
+            let c = [
+                _mm256_fmsub_ps(y, v[2], _mm256_mul_ps(z, v[1])),
+                _mm256_fmsub_ps(z, v[0], _mm256_mul_ps(x, v[2])),
+                _mm256_fmsub_ps(x, v[1], _mm256_mul_ps(y, v[0])),
+            ];
+            let u = [x, y, z];
+            let inv = _mm256_div_ps(one, n2);
+            // An edge no bone influences (|q|² = 0) keeps its `s_e`.
+            let moved = _mm256_cmp_ps::<_CMP_GT_OQ>(n2, zero);
+            let r = [0, 1, 2].map(|k| {
+                let rk = _mm256_fmadd_ps(a, v[k], _mm256_fmadd_ps(ud, u[k], _mm256_mul_ps(w2, c[k])));
+                _mm256_blendv_ps(v[k], _mm256_mul_ps(rk, inv), moved)
+            });
+            for half in 0..2 {
+                let wide = r.map(|rk| _mm256_cvtps_pd(if half == 0 { _mm256_castps256_ps128(rk) } else { _mm256_extractf128_ps::<1>(rk) }));
+                let per_edge = transpose4([wide[0], wide[1], wide[2], _mm256_setzero_pd()]);
+                for (&[a, b], t) in ends[4 * half..4 * half + 4].iter().zip(per_edge) {
+                    // SAFETY: both ends lie in the window (as above), four f64 a vertex.
+                    unsafe {
+                        let pa = gp.add(4 * a as usize);
+                        _mm256_storeu_pd(pa, _mm256_add_pd(_mm256_loadu_pd(pa), t));
+                        let pb = gp.add(4 * b as usize);
+                        _mm256_storeu_pd(pb, _mm256_sub_pd(_mm256_loadu_pd(pb), t));
+                    }
+                }
             }
             e += 8;
         }
@@ -698,9 +779,10 @@ impl PoissonTranslation {
             let mut targets = [Vector3::zeros(); 8];
             let targets = &mut targets[..edges.end - e];
             stretch.edges_into(e, beta, targets);
-            for (ends, d) in self.edge_ends[e..].iter().zip(targets.iter()) {
+            for (ends, d) in self.edge_local[e..].iter().zip(targets.iter()) {
                 let [a, b] = ends.map(|v| v as usize);
-                add_edge(g, a - lo, b - lo, &rotate_by_sum(&frame[a].q, &frame[b].q, d));
+                let (qa, qb) = (window[a].q.map(f64::from), window[b].q.map(f64::from));
+                add_edge(g, a, b, &rotate_by_sum(&qa, &qb, d));
             }
         }
     }
@@ -750,10 +832,9 @@ impl PoissonTranslation {
     ///
     /// # Safety
     /// The running CPU must support AVX2 and FMA; the four edges' ends must lie in `frame`
-    /// and in `lo..lo + g.len()`.
+    /// and in `lo..lo + g.len()`. Always inlined into its (AVX2 + FMA) caller.
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    #[inline]
+    #[inline(always)]
     unsafe fn rotate_add_avx2(&self, e4: usize, v: [std::arch::x86_64::__m256d; 3], frame: &[VertexFrame], lo: usize, g: &mut [[f64; 4]]) {
         use std::arch::x86_64::*;
         let ends: &[[u32; 2]; 4] = self.edge_ends[e4..e4 + 4].try_into().expect("four edges");
@@ -860,6 +941,25 @@ impl PoissonTranslation {
         });
     }
 
+    /// [`Self::vertex_frame`] in `f32` (the vector build; rounded from its `f64` blends).
+    fn vertex_frame32(&self, rotations: &[Matrix3<f64>], frame: &mut Vec<VertexFrame32>) {
+        let quats = unit_quaternions(rotations);
+        assert_eq!(quats.len(), self.n_bones, "one rotation per bone");
+        frame.resize(self.anchor.len(), VertexFrame32::default());
+        frame.par_chunks_mut(FRAME_CHUNK).enumerate().for_each(|(chunk, out)| {
+            #[cfg(target_arch = "x86_64")]
+            if has_avx2() && has_fma() {
+                // SAFETY: AVX2 and FMA checked just above.
+                return unsafe { self.frame_chunk32_avx2(chunk * FRAME_CHUNK, &quats, out) };
+            }
+            let mut wide = vec![VertexFrame::default(); out.len()];
+            self.frame_chunk(chunk * FRAME_CHUNK, &quats, &mut wide);
+            for (o, f) in out.iter_mut().zip(&wide) {
+                o.q = f.q.map(|x| x as f32);
+            }
+        });
+    }
+
     /// [`Self::frame_chunk`] four vertices a register: per slot the four vertices' bone
     /// quaternions transposed to `w, x, y, z` registers, the sign test against the anchors'
     /// and the weighted sum with fused multiply-adds (a rounding difference from the plain
@@ -871,20 +971,57 @@ impl PoissonTranslation {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn frame_chunk_avx2(&self, first: usize, quats: &[[f64; 4]], out: &mut [VertexFrame]) {
+        assert!(first % 4 == 0 && out.len() % 4 == 0 && first + out.len() <= self.anchor.len() && quats.len() == self.n_bones, "frame chunk");
+        for (group, o) in out.chunks_exact_mut(4).enumerate() {
+            // SAFETY: AVX2 and FMA (the caller's contract); the group exists (asserted).
+            let q = unsafe { self.frame_group_avx2(first + 4 * group, quats) };
+            for (f, qv) in o.iter_mut().zip(q) {
+                // SAFETY: a frame is four f64, 32-byte aligned.
+                unsafe { std::arch::x86_64::_mm256_store_pd(f.q.as_mut_ptr(), qv) };
+            }
+        }
+    }
+
+    /// [`Self::frame_chunk_avx2`] rounded to `f32`.
+    ///
+    /// # Safety
+    /// The running CPU must support AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn frame_chunk32_avx2(&self, first: usize, quats: &[[f64; 4]], out: &mut [VertexFrame32]) {
+        use std::arch::x86_64::*;
+        assert!(first % 4 == 0 && out.len() % 4 == 0 && first + out.len() <= self.anchor.len() && quats.len() == self.n_bones, "frame chunk");
+        for (group, o) in out.chunks_exact_mut(4).enumerate() {
+            // SAFETY: AVX2 and FMA (the caller's contract); the group exists (asserted).
+            let q = unsafe { self.frame_group_avx2(first + 4 * group, quats) };
+            for (f, qv) in o.iter_mut().zip(q) {
+                // SAFETY: a frame is four f32, 16-byte aligned.
+                unsafe { _mm_store_ps(f.q.as_mut_ptr(), _mm256_cvtpd_ps(qv)) };
+            }
+        }
+    }
+
+    /// The blended quaternions of the four vertices `p..p + 4` (`p` a multiple of 4, below
+    /// the padded vertex count), one register each.
+    ///
+    /// # Safety
+    /// The running CPU must support AVX2 and FMA; always inlined into its (AVX2 + FMA) caller.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn frame_group_avx2(&self, p: usize, quats: &[[f64; 4]]) -> [std::arch::x86_64::__m256d; 4] {
         use std::arch::x86_64::*;
         let rows = &self.rows;
         let width = rows.width;
-        assert!(first % 4 == 0 && out.len() % 4 == 0 && first + out.len() <= self.anchor.len() && quats.len() == self.n_bones, "frame chunk");
+        let base = p * width;
         let qp = quats.as_ptr() as *const f64;
-        let (zero, neg) = (_mm256_setzero_pd(), _mm256_set1_pd(-0.0));
-        for (group, o) in out.chunks_exact_mut(4).enumerate() {
-            let p = first + 4 * group;
-            let base = p * width;
-            let load = |bones: &[u32]| -> [__m256d; 4] {
-                // SAFETY: every bone index (rows and anchors) is below #B = quats.len()
-                // (checked in `new` and asserted above), four f64 a quaternion.
-                unsafe { transpose4([0, 1, 2, 3].map(|i| _mm256_loadu_pd(qp.add(4 * *bones.get_unchecked(i) as usize)))) }
-            };
+        let load = |bones: &[u32]| -> [__m256d; 4] {
+            // SAFETY: every bone index (rows and anchors) is below #B = quats.len() (checked
+            // in `new` and by the callers), four f64 a quaternion; AVX2 (the caller's contract).
+            unsafe { transpose4([0, 1, 2, 3].map(|i| _mm256_loadu_pd(qp.add(4 * *bones.get_unchecked(i) as usize)))) }
+        };
+        // SAFETY (the intrinsics): AVX2 and FMA, the caller's contract.
+        unsafe {
+            let (zero, neg) = (_mm256_setzero_pd(), _mm256_set1_pd(-0.0));
             let r = load(&self.anchor[p..p + 4]);
             let mut q = [zero; 4];
             for s in 0..width {
@@ -892,16 +1029,12 @@ impl PoissonTranslation {
                 let dot = _mm256_fmadd_pd(qj[0], r[0], _mm256_fmadd_pd(qj[1], r[1], _mm256_fmadd_pd(qj[2], r[2], _mm256_mul_pd(qj[3], r[3]))));
                 let sign = _mm256_and_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(dot, zero), neg);
                 let w: &[f64; 4] = rows.weight[base + 4 * s..base + 4 * s + 4].try_into().expect("four lanes");
-                // SAFETY: four f64.
-                let x = _mm256_xor_pd(unsafe { _mm256_loadu_pd(w.as_ptr()) }, sign);
+                let x = _mm256_xor_pd(_mm256_loadu_pd(w.as_ptr()), sign);
                 for c in 0..4 {
                     q[c] = _mm256_fmadd_pd(x, qj[c], q[c]);
                 }
             }
-            for (f, qv) in o.iter_mut().zip(transpose4(q)) {
-                // SAFETY: a frame is four f64, 32-byte aligned.
-                unsafe { _mm256_store_pd(f.q.as_mut_ptr(), qv) };
-            }
+            transpose4(q)
         }
     }
 
