@@ -287,12 +287,21 @@ impl EdgeStretch {
         // components and `LANES` scales.
         let q = unsafe { self.quantised.as_ptr().add(block * 3 * n * LANES) };
         let mut s = [_mm256_setzero_ps(); 3];
-        for (l, &b) in beta.iter().enumerate() {
-            let b = _mm256_set1_ps(b);
+        let add = |s: &mut [__m256; 3], l: usize, b: __m256| {
             for (k, sk) in s.iter_mut().enumerate() {
                 let v = _mm256_cvtepi16_epi32(unsafe { _mm_loadu_si128(q.add((k * n + l) * LANES) as *const __m128i) });
                 *sk = _mm256_fmadd_ps(_mm256_cvtepi32_ps(v), b, *sk);
             }
+        };
+        // Two examples a step (fewer loop instructions; the same chain in example order).
+        let pairs = beta.chunks_exact(2);
+        let last = pairs.remainder();
+        for (i, b) in pairs.enumerate() {
+            add(&mut s, 2 * i, _mm256_set1_ps(b[0]));
+            add(&mut s, 2 * i + 1, _mm256_set1_ps(b[1]));
+        }
+        if let [b] = last {
+            add(&mut s, n - 1, _mm256_set1_ps(*b));
         }
         let scale = unsafe { _mm256_loadu_ps(self.scale.as_ptr().add(block * LANES)) };
         let rest = unsafe { self.rest32.as_ptr().add(block * 3 * LANES) };

@@ -44,7 +44,8 @@
 use crate::edge_stretch::EdgeStretch;
 use crate::{Error, Result, Vec3};
 use faer::dyn_stack::{MemBuffer, MemStack};
-use faer::sparse::linalg::cholesky::{factorize_symbolic_cholesky, LltRef, SymbolicCholesky};
+use faer::sparse::linalg::cholesky::{factorize_symbolic_cholesky, CholeskySymbolicParams, LltRef, SymbolicCholesky};
+use faer::sparse::linalg::SupernodalThreshold;
 use faer::sparse::{SparseColMat, Triplet};
 use faer::{Mat, Par, Side};
 use nalgebra::{Matrix3, Quaternion, Rotation3, UnitQuaternion, Vector3};
@@ -375,7 +376,10 @@ impl PoissonTranslation {
         };
         type Factor = (SymbolicCholesky<usize>, Vec<f64>);
         let factor = |m: &SparseColMat<usize, f64>| -> Result<std::result::Result<Factor, String>> {
-            let symbolic = factorize_symbolic_cholesky(m.symbolic(), Side::Lower, Default::default(), Default::default())
+            // Supernodal: the per-frame triangular solves then run over dense column blocks
+            // (the hand's factor is dense enough for them to pay), not one column at a time.
+            let params = CholeskySymbolicParams { supernodal_flop_ratio_threshold: SupernodalThreshold::FORCE_SUPERNODAL, ..Default::default() };
+            let symbolic = factorize_symbolic_cholesky(m.symbolic(), Side::Lower, Default::default(), params)
                 .map_err(|e| Error::Numerical(format!("symbolic Cholesky of the translation normal matrix: {e:?}")))?;
             let mut values = vec![0.0; symbolic.len_val()];
             let par = faer::get_global_parallelism();
@@ -635,10 +639,10 @@ impl PoissonTranslation {
                 p.push(g);
             }
         });
-        let mut rhs_rows: Vec<[f64; 3]> = vec![[0.0; 3]; nb];
+        let mut rhs_rows: Vec<[f64; 4]> = vec![[0.0; 4]; nb];
         for p in partial.iter() {
             for (s, a) in rhs_rows.iter_mut().zip(p) {
-                *s = [s[0] + a[0], s[1] + a[1], s[2] + a[2]];
+                *s = [s[0] + a[0], s[1] + a[1], s[2] + a[2], 0.0];
             }
         }
         for (&k, c) in self.controls.iter().zip(controls_pos) {
@@ -646,15 +650,24 @@ impl PoissonTranslation {
             let gk = [c[0] * self.control_weight, c[1] * self.control_weight, c[2] * self.control_weight];
             for (&j, &x) in bs.iter().zip(ws) {
                 let s = &mut rhs_rows[j as usize];
-                *s = [s[0] + x * gk[0], s[1] + x * gk[1], s[2] + x * gk[2]];
+                *s = [s[0] + x * gk[0], s[1] + x * gk[1], s[2] + x * gk[2], 0.0];
             }
         }
-        rhs_rows.par_iter_mut().enumerate().with_min_len(64).for_each(|(j, s)| {
+        // − Σ_k R_k G_jk, the skinned part (the vector build: R_k's columns as registers).
+        let columns: Vec<[[f64; 4]; 3]> = if vector { rotations.iter().map(|r| [0, 1, 2].map(|c| [r[(0, c)], r[(1, c)], r[(2, c)], 0.0])).collect() } else { Vec::new() };
+        rhs_rows.par_chunks_mut(64).enumerate().for_each(|(chunk, rows)| {
+            #[cfg(target_arch = "x86_64")]
+            if vector {
+                // SAFETY: the caller checked AVX2 and FMA.
+                return unsafe { self.coupling_avx2(chunk * 64, &columns, rows) };
+            }
             let c = &self.coupling;
-            for p in c.offsets[j]..c.offsets[j + 1] {
-                let gk = Vector3::from(c.g[p]);
-                let ra = rotations[c.bone[p] as usize] * gk;
-                *s = [s[0] - ra.x, s[1] - ra.y, s[2] - ra.z];
+            for (i, s) in rows.iter_mut().enumerate() {
+                let j = chunk * 64 + i;
+                for p in c.offsets[j]..c.offsets[j + 1] {
+                    let ra = rotations[c.bone[p] as usize] * Vector3::from(c.g[p]);
+                    *s = [s[0] - ra.x, s[1] - ra.y, s[2] - ra.z, 0.0];
+                }
             }
         });
         let mut rhs = Mat::<f64>::from_fn(nb, 3, |j, c| rhs_rows[j][c]);
@@ -668,6 +681,36 @@ impl PoissonTranslation {
         let mut buf = MemBuffer::new(self.llt_symbolic.solve_in_place_scratch::<f64>(3, Par::Seq));
         LltRef::new(&self.llt_symbolic, &self.llt_values).solve_in_place_with_conj(faer::Conj::No, rhs.as_mut(), Par::Seq, MemStack::new(&mut buf));
         Ok((0..nb).map(|j| Vector3::new(rhs[(j, 0)], rhs[(j, 1)], rhs[(j, 2)])).collect())
+    }
+
+    /// `s_j −= Σ_k R_k G_jk` for the bones `first..first + out.len()`, `columns[k]`: `R_k`'s
+    /// columns as (x, y, z, 0); three fused multiply-adds an entry (a rounding difference from
+    /// the plain product).
+    ///
+    /// # Safety
+    /// The running CPU must support AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn coupling_avx2(&self, first: usize, columns: &[[[f64; 4]; 3]], out: &mut [[f64; 4]]) {
+        use std::arch::x86_64::*;
+        let c = &self.coupling;
+        assert!(columns.len() == self.n_bones && first + out.len() <= self.n_bones && c.offsets.len() == self.n_bones + 1, "coupling rows");
+        for (i, s) in out.iter_mut().enumerate() {
+            let j = first + i;
+            let (bones, g) = (&c.bone[c.offsets[j]..c.offsets[j + 1]], &c.g[c.offsets[j]..c.offsets[j + 1]]);
+            // SAFETY: four f64 a row and a column; every coupled bone is below #B (by
+            // construction in `rotation_coupling`).
+            unsafe {
+                let mut acc = _mm256_loadu_pd(s.as_ptr());
+                for (&k, g) in bones.iter().zip(g) {
+                    let col = columns.get_unchecked(k as usize);
+                    for (d, &gd) in g.iter().enumerate() {
+                        acc = _mm256_fnmadd_pd(_mm256_set1_pd(gd), _mm256_loadu_pd(col[d].as_ptr()), acc);
+                    }
+                }
+                _mm256_storeu_pd(s.as_mut_ptr(), acc);
+            }
+        }
     }
 
     /// The edges of chunk `chunk` (the solve's order) and the first vertex of its window.
@@ -903,22 +946,40 @@ impl PoissonTranslation {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn bone_sums_avx2(&self, chunk: usize, g: &[[f64; 4]], acc: &mut [[f64; 4]]) {
-        use std::arch::x86_64::*;
         let (_, lo) = self.chunk(chunk, g.len());
         assert_eq!(acc.len(), self.n_bones, "one accumulator per bone");
         let rows = &self.rows;
         assert!((lo + g.len()).div_ceil(4) * 4 * rows.width <= rows.bone.len(), "window rows");
+        // SAFETY (all three): AVX2 and FMA (the caller's contract), the rows exist (asserted).
+        match rows.width {
+            4 => unsafe { self.bone_sums_width_avx2(lo, 4, g, acc) },
+            8 => unsafe { self.bone_sums_width_avx2(lo, 8, g, acc) },
+            w => unsafe { self.bone_sums_width_avx2(lo, w, g, acc) },
+        }
+    }
+
+    /// [`Self::bone_sums_avx2`] for rows of `width` slots (a constant where inlined).
+    ///
+    /// # Safety
+    /// The running CPU must support AVX2 and FMA; the rows of the window must exist.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn bone_sums_width_avx2(&self, lo: usize, width: usize, g: &[[f64; 4]], acc: &mut [[f64; 4]]) {
+        use std::arch::x86_64::*;
+        let rows = &self.rows;
         let a_ptr = acc.as_mut_ptr() as *mut f64;
+        let (bp, wp) = (rows.bone.as_ptr(), rows.weight.as_ptr());
         for (i, gv) in g.iter().enumerate() {
-            // SAFETY: four f64 a vertex; the rows exist (asserted); every bone index is below
-            // #B (checked in `new`), four f64 a bone.
+            let p = lo + i;
+            let k0 = (p / 4) * 4 * width + p % 4;
+            // SAFETY: four f64 a vertex; the rows exist (the caller's contract); every bone
+            // index is below #B (checked in `new`), four f64 a bone; AVX2 and FMA.
             unsafe {
                 let gv = _mm256_loadu_pd(gv.as_ptr());
-                let k0 = rows.at(lo + i, 0);
-                for s in 0..rows.width {
+                for s in 0..width {
                     let k = k0 + 4 * s;
-                    let p = a_ptr.add(4 * *rows.bone.get_unchecked(k) as usize);
-                    _mm256_storeu_pd(p, _mm256_fmadd_pd(_mm256_set1_pd(*rows.weight.get_unchecked(k)), gv, _mm256_loadu_pd(p)));
+                    let p = a_ptr.add(4 * *bp.add(k) as usize);
+                    _mm256_storeu_pd(p, _mm256_fmadd_pd(_mm256_set1_pd(*wp.add(k)), gv, _mm256_loadu_pd(p)));
                 }
             }
         }
@@ -974,7 +1035,7 @@ impl PoissonTranslation {
         assert!(first % 4 == 0 && out.len() % 4 == 0 && first + out.len() <= self.anchor.len() && quats.len() == self.n_bones, "frame chunk");
         for (group, o) in out.chunks_exact_mut(4).enumerate() {
             // SAFETY: AVX2 and FMA (the caller's contract); the group exists (asserted).
-            let q = unsafe { self.frame_group_avx2(first + 4 * group, quats) };
+            let q = unsafe { self.frame_group_avx2(first + 4 * group, self.rows.width, quats) };
             for (f, qv) in o.iter_mut().zip(q) {
                 // SAFETY: a frame is four f64, 32-byte aligned.
                 unsafe { std::arch::x86_64::_mm256_store_pd(f.q.as_mut_ptr(), qv) };
@@ -991,45 +1052,50 @@ impl PoissonTranslation {
     unsafe fn frame_chunk32_avx2(&self, first: usize, quats: &[[f64; 4]], out: &mut [VertexFrame32]) {
         use std::arch::x86_64::*;
         assert!(first % 4 == 0 && out.len() % 4 == 0 && first + out.len() <= self.anchor.len() && quats.len() == self.n_bones, "frame chunk");
-        for (group, o) in out.chunks_exact_mut(4).enumerate() {
-            // SAFETY: AVX2 and FMA (the caller's contract); the group exists (asserted).
-            let q = unsafe { self.frame_group_avx2(first + 4 * group, quats) };
+        let store = |o: &mut [VertexFrame32], q: [__m256d; 4]| {
             for (f, qv) in o.iter_mut().zip(q) {
-                // SAFETY: a frame is four f32, 16-byte aligned.
+                // SAFETY: a frame is four f32, 16-byte aligned; AVX (the caller's contract).
                 unsafe { _mm_store_ps(f.q.as_mut_ptr(), _mm256_cvtpd_ps(qv)) };
             }
+        };
+        // SAFETY (the groups): AVX2 and FMA (the caller's contract); the groups exist (asserted).
+        match self.rows.width {
+            4 => out.chunks_exact_mut(4).enumerate().for_each(|(i, o)| store(o, unsafe { self.frame_group_avx2(first + 4 * i, 4, quats) })),
+            w => out.chunks_exact_mut(4).enumerate().for_each(|(i, o)| store(o, unsafe { self.frame_group_avx2(first + 4 * i, w, quats) })),
         }
     }
 
     /// The blended quaternions of the four vertices `p..p + 4` (`p` a multiple of 4, below
-    /// the padded vertex count), one register each.
+    /// the padded vertex count), one register each; `width`: the rows' (a constant where
+    /// inlined).
     ///
     /// # Safety
     /// The running CPU must support AVX2 and FMA; always inlined into its (AVX2 + FMA) caller.
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
-    unsafe fn frame_group_avx2(&self, p: usize, quats: &[[f64; 4]]) -> [std::arch::x86_64::__m256d; 4] {
+    unsafe fn frame_group_avx2(&self, p: usize, width: usize, quats: &[[f64; 4]]) -> [std::arch::x86_64::__m256d; 4] {
         use std::arch::x86_64::*;
         let rows = &self.rows;
-        let width = rows.width;
+        debug_assert!(width == rows.width && p % 4 == 0 && (p + 4) * width <= rows.bone.len() && p + 4 <= self.anchor.len());
         let base = p * width;
         let qp = quats.as_ptr() as *const f64;
-        let load = |bones: &[u32]| -> [__m256d; 4] {
-            // SAFETY: every bone index (rows and anchors) is below #B = quats.len() (checked
-            // in `new` and by the callers), four f64 a quaternion; AVX2 (the caller's contract).
-            unsafe { transpose4([0, 1, 2, 3].map(|i| _mm256_loadu_pd(qp.add(4 * *bones.get_unchecked(i) as usize)))) }
+        let load = |bones: *const u32| -> [__m256d; 4] {
+            // SAFETY: four indices (the caller's contract); every bone index (rows and
+            // anchors) is below #B = quats.len() (checked in `new` and by the callers), four
+            // f64 a quaternion; AVX2 (the caller's contract).
+            unsafe { transpose4([0, 1, 2, 3].map(|i| _mm256_loadu_pd(qp.add(4 * *bones.add(i) as usize)))) }
         };
-        // SAFETY (the intrinsics): AVX2 and FMA, the caller's contract.
+        // SAFETY (the intrinsics and the row reads): AVX2 and FMA, and the group's rows, the
+        // caller's contract.
         unsafe {
             let (zero, neg) = (_mm256_setzero_pd(), _mm256_set1_pd(-0.0));
-            let r = load(&self.anchor[p..p + 4]);
+            let r = load(self.anchor.as_ptr().add(p));
             let mut q = [zero; 4];
             for s in 0..width {
-                let qj = load(&rows.bone[base + 4 * s..base + 4 * s + 4]);
+                let qj = load(rows.bone.as_ptr().add(base + 4 * s));
                 let dot = _mm256_fmadd_pd(qj[0], r[0], _mm256_fmadd_pd(qj[1], r[1], _mm256_fmadd_pd(qj[2], r[2], _mm256_mul_pd(qj[3], r[3]))));
                 let sign = _mm256_and_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(dot, zero), neg);
-                let w: &[f64; 4] = rows.weight[base + 4 * s..base + 4 * s + 4].try_into().expect("four lanes");
-                let x = _mm256_xor_pd(_mm256_loadu_pd(w.as_ptr()), sign);
+                let x = _mm256_xor_pd(_mm256_loadu_pd(rows.weight.as_ptr().add(base + 4 * s)), sign);
                 for c in 0..4 {
                     q[c] = _mm256_fmadd_pd(x, qj[c], q[c]);
                 }
