@@ -44,10 +44,10 @@
 use crate::edge_stretch::EdgeStretch;
 use crate::{Error, Result, Vec3};
 use faer::dyn_stack::{MemBuffer, MemStack};
-use faer::sparse::linalg::cholesky::{factorize_symbolic_cholesky, CholeskySymbolicParams, LltRef, SymbolicCholesky};
+use faer::sparse::linalg::cholesky::{factorize_symbolic_cholesky, CholeskySymbolicParams, SymbolicCholesky, SymbolicCholeskyRaw};
 use faer::sparse::linalg::SupernodalThreshold;
 use faer::sparse::{SparseColMat, Triplet};
-use faer::{Mat, Par, Side};
+use faer::{Mat, Side};
 use nalgebra::{Matrix3, Quaternion, Rotation3, UnitQuaternion, Vector3};
 use rayon::prelude::*;
 use std::sync::Mutex;
@@ -202,8 +202,11 @@ pub struct PoissonTranslation {
     order_key: u64,
     /// The edges' ends as vertex positions, in the solve's order, #E.
     edge_ends: Vec<[u32; 2]>,
-    /// The same relative to the first vertex of their chunk's window (`windows`), #E.
-    edge_local: Vec<[u32; 2]>,
+    /// The same relative to the first vertex of their chunk's window (`windows`), times 16
+    /// (the byte offset of an `f32` quaternion; a window sum's is twice it), first ends and
+    /// second ends apart, #E each: the fused pass's addresses, one load an end.
+    local_a: Vec<u32>,
+    local_b: Vec<u32>,
     /// Rest edge vectors `d_e = a^r − b^r`, in the solve's order, `#E`.
     rest_edges: Vec<[f64; 3]>,
     /// Per chunk of [`EDGE_CHUNK`] edges the positions its edges' ends span, `[first, len]`.
@@ -218,11 +221,9 @@ pub struct PoissonTranslation {
     control_weight: f64,
     /// `γ·s`: the weight of the translation prior (0: none), `s` the mean diagonal of `N`.
     prior_scale: f64,
-    /// Cholesky factor of `N`: its pattern and values (low-level faer, so that the
-    /// per-frame solve can run sequentially: for a few thousand bones and 3 right-hand
-    /// sides, parallel triangular solves cost several times the arithmetic).
-    llt_symbolic: SymbolicCholesky<usize>,
-    llt_values: Vec<f64>,
+    /// Cholesky factor of `N` (faer's simplicial factorisation, AMD order), solved per
+    /// frame by our own pass over it ([`TriangularFactor`]).
+    factor: TriangularFactor,
     /// Reused by [`Self::solve`]; a concurrent solve that finds it taken allocates its own.
     scratch: Mutex<Scratch>,
 }
@@ -376,9 +377,9 @@ impl PoissonTranslation {
         };
         type Factor = (SymbolicCholesky<usize>, Vec<f64>);
         let factor = |m: &SparseColMat<usize, f64>| -> Result<std::result::Result<Factor, String>> {
-            // Supernodal: the per-frame triangular solves then run over dense column blocks
-            // (the hand's factor is dense enough for them to pay), not one column at a time.
-            let params = CholeskySymbolicParams { supernodal_flop_ratio_threshold: SupernodalThreshold::FORCE_SUPERNODAL, ..Default::default() };
+            // Simplicial, the layout `TriangularFactor` reads (and faster to solve with three
+            // right-hand sides than the supernodal one: 0.35 against 0.6 ms for the hand).
+            let params = CholeskySymbolicParams { supernodal_flop_ratio_threshold: SupernodalThreshold::FORCE_SIMPLICIAL, ..Default::default() };
             let symbolic = factorize_symbolic_cholesky(m.symbolic(), Side::Lower, Default::default(), params)
                 .map_err(|e| Error::Numerical(format!("symbolic Cholesky of the translation normal matrix: {e:?}")))?;
             let mut values = vec![0.0; symbolic.len_val()];
@@ -398,6 +399,7 @@ impl PoissonTranslation {
             llt = factor(&sparse(eps * mean_diag)?)?;
         }
         let (llt_symbolic, llt_values) = llt.map_err(|e| Error::Numerical(format!("Cholesky of the translation normal matrix: {e}")))?;
+        let factor = TriangularFactor::new(&llt_symbolic, &llt_values);
 
         let rest: Vec<Vector3<f64>> = rest.iter().map(|&q| Vector3::from(q)).collect();
         let layout = SolveOrder::new(nv, edges, &w, &anchor_of, n_bones);
@@ -438,12 +440,8 @@ impl PoissonTranslation {
             edges: edges.to_vec(),
             order_key: order_key(&layout.edge_order),
             edge_order: layout.edge_order,
-            edge_local: layout
-                .edge_ends
-                .iter()
-                .enumerate()
-                .map(|(e, ends)| ends.map(|p| p - layout.windows[e / EDGE_CHUNK][0]))
-                .collect(),
+            local_a: layout.edge_ends.iter().enumerate().map(|(e, ends)| 16 * (ends[0] - layout.windows[e / EDGE_CHUNK][0])).collect(),
+            local_b: layout.edge_ends.iter().enumerate().map(|(e, ends)| 16 * (ends[1] - layout.windows[e / EDGE_CHUNK][0])).collect(),
             edge_ends: layout.edge_ends,
             rest_edges,
             windows: layout.windows,
@@ -451,8 +449,7 @@ impl PoissonTranslation {
             beta,
             control_weight,
             prior_scale,
-            llt_symbolic,
-            llt_values,
+            factor,
             scratch: Mutex::new(Scratch::default()),
         })
     }
@@ -670,17 +667,15 @@ impl PoissonTranslation {
                 }
             }
         });
-        let mut rhs = Mat::<f64>::from_fn(nb, 3, |j, c| rhs_rows[j][c]);
         if let Some(p) = prior {
-            for (j, t) in p.iter().enumerate() {
+            for (s, t) in rhs_rows.iter_mut().zip(p) {
                 for d in 0..3 {
-                    rhs[(j, d)] += self.prior_scale * t[d];
+                    s[d] += self.prior_scale * t[d];
                 }
             }
         }
-        let mut buf = MemBuffer::new(self.llt_symbolic.solve_in_place_scratch::<f64>(3, Par::Seq));
-        LltRef::new(&self.llt_symbolic, &self.llt_values).solve_in_place_with_conj(faer::Conj::No, rhs.as_mut(), Par::Seq, MemStack::new(&mut buf));
-        Ok((0..nb).map(|j| Vector3::new(rhs[(j, 0)], rhs[(j, 1)], rhs[(j, 2)])).collect())
+        let t = self.factor.solve(&rhs_rows, vector);
+        Ok(t.iter().map(|x| Vector3::new(x[0], x[1], x[2])).collect())
     }
 
     /// `s_j −= Σ_k R_k G_jk` for the bones `first..first + out.len()`, `columns[k]`: `R_k`'s
@@ -752,69 +747,56 @@ impl PoissonTranslation {
         use std::arch::x86_64::*;
         let (edges, lo) = self.chunk(chunk, g.len());
         assert!(edges.start % 8 == 0 && stretch.n_edges() == self.edge_ends.len() && frame.len() >= lo + g.len(), "edge chunk");
-        // Both the window's quaternions and its sums are indexed from `lo` (`edge_local`).
+        // Both the window's quaternions and its sums are addressed from `lo` (`local_a`, `local_b`).
         let window = &frame[lo..lo + g.len()];
-        let fp = window.as_ptr() as *const f32;
-        let gp = g.as_mut_ptr() as *mut f64;
+        let fp = window.as_ptr() as *const u8;
+        let gp = g.as_mut_ptr() as *mut u8;
         let zero = _mm256_setzero_ps();
         let (neg, one, two) = (_mm256_set1_ps(-0.0), _mm256_set1_ps(1.0), _mm256_set1_ps(2.0));
-        // Eight vertices' quaternions as w, x, y, z registers, lane = vertex.
-        let quats = |v: [u32; 8]| -> [__m256; 4] {
-            // SAFETY: every local end lies in the window (by construction, `SolveOrder::new`:
-            // the window spans its chunk's ends), four f32 a 16-byte aligned quaternion.
-            let ld = |i: usize| unsafe { _mm_load_ps(fp.add(4 * v[i] as usize)) };
-            let m = [0, 1, 2, 3].map(|i| _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(ld(i)), ld(i + 4)));
-            let (t0, t1) = (_mm256_unpacklo_ps(m[0], m[1]), _mm256_unpackhi_ps(m[0], m[1]));
-            let (t2, t3) = (_mm256_unpacklo_ps(m[2], m[3]), _mm256_unpackhi_ps(m[2], m[3]));
-            [
-                _mm256_shuffle_ps::<0x44>(t0, t2),
-                _mm256_shuffle_ps::<0xee>(t0, t2),
-                _mm256_shuffle_ps::<0x44>(t1, t3),
-                _mm256_shuffle_ps::<0xee>(t1, t3),
-            ]
-        };
         let mut e = edges.start;
         while e + 8 <= edges.end {
             // SAFETY: AVX2 and FMA (the caller's contract); edges e..e + 8 exist.
             let v = unsafe { stretch.block_f32_avx2(e / 8, beta) };
-            let ends: &[[u32; 2]; 8] = self.edge_local[e..e + 8].try_into().expect("eight edges");
-            let qa = quats(ends.map(|[a, _]| a));
-            let qb = quats(ends.map(|[_, b]| b));
-            // The sign-aligned sum (`aligned_sum`).
-            let dot = _mm256_fmadd_ps(qa[0], qb[0], _mm256_fmadd_ps(qa[1], qb[1], _mm256_fmadd_ps(qa[2], qb[2], _mm256_mul_ps(qa[3], qb[3]))));
-            let sign = _mm256_and_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(dot, zero), neg);
-            let [w, x, y, z] = [0, 1, 2, 3].map(|c| _mm256_add_ps(qa[c], _mm256_xor_ps(qb[c], sign)));
-            // ((w² − |u|²) v + 2 (u·v) u + 2 w (u × v)) / |q|², as `rotate_by_sum`.
-            let uu = _mm256_fmadd_ps(x, x, _mm256_fmadd_ps(y, y, _mm256_mul_ps(z, z)));
-            let n2 = _mm256_fmadd_ps(w, w, uu);
-            let a = _mm256_fmsub_ps(w, w, uu);
-            let ud = _mm256_mul_ps(two, _mm256_fmadd_ps(x, v[0], _mm256_fmadd_ps(y, v[1], _mm256_mul_ps(z, v[2]))));
-            let w2 = _mm256_add_ps(w, w);
-            let c = [
-                _mm256_fmsub_ps(y, v[2], _mm256_mul_ps(z, v[1])),
-                _mm256_fmsub_ps(z, v[0], _mm256_mul_ps(x, v[2])),
-                _mm256_fmsub_ps(x, v[1], _mm256_mul_ps(y, v[0])),
-            ];
-            let u = [x, y, z];
-            let inv = _mm256_div_ps(one, n2);
-            // An edge no bone influences (|q|² = 0) keeps its `s_e`.
-            let moved = _mm256_cmp_ps::<_CMP_GT_OQ>(n2, zero);
-            let r = [0, 1, 2].map(|k| {
-                let rk = _mm256_fmadd_ps(a, v[k], _mm256_fmadd_ps(ud, u[k], _mm256_mul_ps(w2, c[k])));
-                _mm256_blendv_ps(v[k], _mm256_mul_ps(rk, inv), moved)
-            });
-            for half in 0..2 {
-                let wide = r.map(|rk| _mm256_cvtps_pd(if half == 0 { _mm256_castps256_ps128(rk) } else { _mm256_extractf128_ps::<1>(rk) }));
-                let per_edge = transpose4([wide[0], wide[1], wide[2], _mm256_setzero_pd()]);
-                for (&[a, b], t) in ends[4 * half..4 * half + 4].iter().zip(per_edge) {
-                    // SAFETY: both ends lie in the window (as above), four f64 a vertex.
-                    unsafe {
-                        let pa = gp.add(4 * a as usize);
-                        _mm256_storeu_pd(pa, _mm256_add_pd(_mm256_loadu_pd(pa), t));
-                        let pb = gp.add(4 * b as usize);
-                        _mm256_storeu_pd(pb, _mm256_sub_pd(_mm256_loadu_pd(pb), t));
-                    }
-                }
+            let (oa, ob): (&[u32; 8], &[u32; 8]) = (self.local_a[e..e + 8].try_into().expect("eight edges"), self.local_b[e..e + 8].try_into().expect("eight edges"));
+            // SAFETY: every local end lies in the window (by construction, `SolveOrder::new`:
+            // the window spans its chunk's ends), 16 bytes (four f32, 16-byte aligned) a
+            // quaternion, 32 (four f64) a sum; AVX2 and FMA (the caller's contract).
+            unsafe {
+                let qa = quats8_avx(fp, oa);
+                let qb = quats8_avx(fp, ob);
+                // The sign-aligned sum (`aligned_sum`).
+                let dot = _mm256_fmadd_ps(qa[0], qb[0], _mm256_fmadd_ps(qa[1], qb[1], _mm256_fmadd_ps(qa[2], qb[2], _mm256_mul_ps(qa[3], qb[3]))));
+                let sign = _mm256_and_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(dot, zero), neg);
+                let w = _mm256_add_ps(qa[0], _mm256_xor_ps(qb[0], sign));
+                let x = _mm256_add_ps(qa[1], _mm256_xor_ps(qb[1], sign));
+                let y = _mm256_add_ps(qa[2], _mm256_xor_ps(qb[2], sign));
+                let z = _mm256_add_ps(qa[3], _mm256_xor_ps(qb[3], sign));
+                // ((w² − |u|²) v + 2 (u·v) u + 2 w (u × v)) / |q|², as `rotate_by_sum`.
+                let [vx, vy, vz] = v;
+                let uu = _mm256_fmadd_ps(x, x, _mm256_fmadd_ps(y, y, _mm256_mul_ps(z, z)));
+                let n2 = _mm256_fmadd_ps(w, w, uu);
+                let a = _mm256_fmsub_ps(w, w, uu);
+                let ud = _mm256_mul_ps(two, _mm256_fmadd_ps(x, vx, _mm256_fmadd_ps(y, vy, _mm256_mul_ps(z, vz))));
+                let w2 = _mm256_add_ps(w, w);
+                let cx = _mm256_fmsub_ps(y, vz, _mm256_mul_ps(z, vy));
+                let cy = _mm256_fmsub_ps(z, vx, _mm256_mul_ps(x, vz));
+                let cz = _mm256_fmsub_ps(x, vy, _mm256_mul_ps(y, vx));
+                let inv = _mm256_div_ps(one, n2);
+                // An edge no bone influences (|q|² = 0) keeps its `s_e`.
+                let moved = _mm256_cmp_ps::<_CMP_GT_OQ>(n2, zero);
+                let rx = _mm256_blendv_ps(vx, _mm256_mul_ps(_mm256_fmadd_ps(a, vx, _mm256_fmadd_ps(ud, x, _mm256_mul_ps(w2, cx))), inv), moved);
+                let ry = _mm256_blendv_ps(vy, _mm256_mul_ps(_mm256_fmadd_ps(a, vy, _mm256_fmadd_ps(ud, y, _mm256_mul_ps(w2, cy))), inv), moved);
+                let rz = _mm256_blendv_ps(vz, _mm256_mul_ps(_mm256_fmadd_ps(a, vz, _mm256_fmadd_ps(ud, z, _mm256_mul_ps(w2, cz))), inv), moved);
+                // Each edge's R̃_e s_e as (x, y, z, 0) in f64, added at `a`, subtracted at `b`.
+                let lo4 = transpose4([_mm256_cvtps_pd(_mm256_castps256_ps128(rx)), _mm256_cvtps_pd(_mm256_castps256_ps128(ry)), _mm256_cvtps_pd(_mm256_castps256_ps128(rz)), _mm256_setzero_pd()]);
+                add_sub4(gp, &oa[..4], &ob[..4], lo4);
+                let hi4 = transpose4([
+                    _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(rx)),
+                    _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(ry)),
+                    _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(rz)),
+                    _mm256_setzero_pd(),
+                ]);
+                add_sub4(gp, &oa[4..], &ob[4..], hi4);
             }
             e += 8;
         }
@@ -822,8 +804,8 @@ impl PoissonTranslation {
             let mut targets = [Vector3::zeros(); 8];
             let targets = &mut targets[..edges.end - e];
             stretch.edges_into(e, beta, targets);
-            for (ends, d) in self.edge_local[e..].iter().zip(targets.iter()) {
-                let [a, b] = ends.map(|v| v as usize);
+            for ((&oa, &ob), d) in self.local_a[e..].iter().zip(&self.local_b[e..]).zip(targets.iter()) {
+                let (a, b) = (oa as usize / 16, ob as usize / 16);
                 let (qa, qb) = (window[a].q.map(f64::from), window[b].q.map(f64::from));
                 add_edge(g, a, b, &rotate_by_sum(&qa, &qb, d));
             }
@@ -1157,6 +1139,131 @@ impl PoissonTranslation {
     }
 }
 
+/// `L` of `P N Pᵀ = L Lᵀ` for the per-frame solve with three right-hand sides, each row's
+/// x, y, z (and a 0) in one register: a forward pass by columns (each column's updates go to
+/// distinct rows), a backward pass by rows of `Lᵀ` (dot products, two accumulators). faer's
+/// own solve takes a column of the right-hand side at a time through generic code.
+#[derive(Debug, Clone, Default)]
+struct TriangularFactor {
+    /// `perm[i]`: the row of `N` at row `i` of `P N Pᵀ`, #B.
+    perm: Vec<u32>,
+    /// `1 / L_jj`, #B.
+    inv_diag: Vec<f64>,
+    /// Column `j`'s entries below the diagonal: `row[offsets[j]..offsets[j + 1]]`, `value[..]`.
+    offsets: Vec<u32>,
+    row: Vec<u32>,
+    value: Vec<f64>,
+}
+
+impl TriangularFactor {
+    /// From faer's simplicial factor (the diagonal first in each column).
+    #[track_caller]
+    fn new(symbolic: &SymbolicCholesky<usize>, values: &[f64]) -> Self {
+        let SymbolicCholeskyRaw::Simplicial(simplicial) = symbolic.raw() else { panic!("the translation solve factorises N simplicially") };
+        let l = simplicial.factor();
+        let (col_ptr, row_idx) = (l.col_ptr(), l.row_idx());
+        let n = symbolic.nrows();
+        let perm: Vec<u32> = match symbolic.perm() {
+            Some(p) => p.arrays().0.iter().map(|&i| i as u32).collect(),
+            None => (0..n as u32).collect(),
+        };
+        let mut out = TriangularFactor { perm, offsets: vec![0], ..Default::default() };
+        for j in 0..n {
+            let (s, e) = (col_ptr[j], col_ptr[j + 1]);
+            assert!(e > s && row_idx[s] == j, "Cholesky factor: the diagonal first in each column");
+            out.inv_diag.push(1.0 / values[s]);
+            for p in s + 1..e {
+                assert!(row_idx[p] > j && row_idx[p] < n, "Cholesky factor: lower triangular");
+                out.row.push(row_idx[p] as u32);
+                out.value.push(values[p]);
+            }
+            out.offsets.push(out.row.len() as u32);
+        }
+        out
+    }
+
+    /// `N⁻¹ b` for the right-hand sides `b` (#B rows of x, y, z, 0); `vector`: the AVX2 + FMA
+    /// build (the caller checked the CPU; fused multiply-adds, a rounding difference).
+    fn solve(&self, b: &[[f64; 4]], vector: bool) -> Vec<[f64; 4]> {
+        let n = self.perm.len();
+        assert_eq!(b.len(), n, "one right-hand side row per bone");
+        let mut x: Vec<[f64; 4]> = self.perm.iter().map(|&i| b[i as usize]).collect();
+        #[cfg(target_arch = "x86_64")]
+        if vector {
+            // SAFETY: the caller checked AVX2 and FMA.
+            unsafe { self.solve_in_place_avx2(&mut x) };
+            return self.unpermuted(&x);
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = vector;
+        for j in 0..n {
+            let xj = x[j].map(|c| c * self.inv_diag[j]);
+            x[j] = xj;
+            for p in self.offsets[j] as usize..self.offsets[j + 1] as usize {
+                let (xi, l) = (&mut x[self.row[p] as usize], self.value[p]);
+                *xi = [xi[0] - l * xj[0], xi[1] - l * xj[1], xi[2] - l * xj[2], 0.0];
+            }
+        }
+        for i in (0..n).rev() {
+            let mut s = x[i];
+            for p in self.offsets[i] as usize..self.offsets[i + 1] as usize {
+                let (xj, l) = (&x[self.row[p] as usize], self.value[p]);
+                s = [s[0] - l * xj[0], s[1] - l * xj[1], s[2] - l * xj[2], 0.0];
+            }
+            x[i] = s.map(|c| c * self.inv_diag[i]);
+        }
+        self.unpermuted(&x)
+    }
+
+    /// Back from the factor's order.
+    fn unpermuted(&self, x: &[[f64; 4]]) -> Vec<[f64; 4]> {
+        let mut out = vec![[0.0; 4]; x.len()];
+        for (xi, &i) in x.iter().zip(&self.perm) {
+            out[i as usize] = *xi;
+        }
+        out
+    }
+
+    /// Both passes of [`Self::solve`] on `x` (the factor's order), a row a register.
+    ///
+    /// # Safety
+    /// The running CPU must support AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn solve_in_place_avx2(&self, x: &mut [[f64; 4]]) {
+        use std::arch::x86_64::*;
+        let n = self.perm.len();
+        assert!(x.len() == n && self.inv_diag.len() == n && self.offsets.len() == n + 1 && self.offsets[n] as usize == self.row.len(), "factor");
+        let xp = x.as_mut_ptr() as *mut f64;
+        // SAFETY (all accesses): rows below n (asserted in `new`), four f64 a row; the
+        // offsets within `row` and `value` (asserted above, increasing by construction).
+        unsafe {
+            for j in 0..n {
+                let xj = _mm256_mul_pd(_mm256_loadu_pd(xp.add(4 * j)), _mm256_set1_pd(*self.inv_diag.get_unchecked(j)));
+                _mm256_storeu_pd(xp.add(4 * j), xj);
+                for p in *self.offsets.get_unchecked(j) as usize..*self.offsets.get_unchecked(j + 1) as usize {
+                    let xi = xp.add(4 * *self.row.get_unchecked(p) as usize);
+                    _mm256_storeu_pd(xi, _mm256_fnmadd_pd(_mm256_set1_pd(*self.value.get_unchecked(p)), xj, _mm256_loadu_pd(xi)));
+                }
+            }
+            for i in (0..n).rev() {
+                let (s, e) = (*self.offsets.get_unchecked(i) as usize, *self.offsets.get_unchecked(i + 1) as usize);
+                let (mut a0, mut a1) = (_mm256_loadu_pd(xp.add(4 * i)), _mm256_setzero_pd());
+                let mut p = s;
+                while p + 2 <= e {
+                    a0 = _mm256_fnmadd_pd(_mm256_set1_pd(*self.value.get_unchecked(p)), _mm256_loadu_pd(xp.add(4 * *self.row.get_unchecked(p) as usize)), a0);
+                    a1 = _mm256_fnmadd_pd(_mm256_set1_pd(*self.value.get_unchecked(p + 1)), _mm256_loadu_pd(xp.add(4 * *self.row.get_unchecked(p + 1) as usize)), a1);
+                    p += 2;
+                }
+                if p < e {
+                    a0 = _mm256_fnmadd_pd(_mm256_set1_pd(*self.value.get_unchecked(p)), _mm256_loadu_pd(xp.add(4 * *self.row.get_unchecked(p) as usize)), a0);
+                }
+                _mm256_storeu_pd(xp.add(4 * i), _mm256_mul_pd(_mm256_add_pd(a0, a1), _mm256_set1_pd(*self.inv_diag.get_unchecked(i))));
+            }
+        }
+    }
+}
+
 /// The solve's order and the per-frame data laid out in it (see [`PoissonTranslation`]).
 struct SolveOrder {
     vertex_position: Vec<u32>,
@@ -1216,6 +1323,50 @@ fn add_edge(g: &mut [[f64; 4]], a: usize, b: usize, r: &Vector3<f64>) {
     *sa = [sa[0] + sb.x, sa[1] + sb.y, sa[2] + sb.z, 0.0];
     let s = &mut g[b];
     *s = [s[0] - r.x, s[1] - r.y, s[2] - r.z, 0.0];
+}
+
+/// The `f32` quaternions at the byte offsets `off` from `fp` (16-byte aligned), transposed
+/// to `w, x, y, z` registers, lane = vertex.
+///
+/// # Safety
+/// The running CPU must support AVX; every offset must address a quaternion. Always inlined
+/// into its (AVX2 + FMA) caller.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn quats8_avx(fp: *const u8, off: &[u32; 8]) -> [std::arch::x86_64::__m256; 4] {
+    use std::arch::x86_64::*;
+    // SAFETY: the caller's contract.
+    unsafe {
+        let ld = |i: usize| _mm_load_ps(fp.add(off[i] as usize) as *const f32);
+        let m0 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(ld(0)), ld(4));
+        let m1 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(ld(1)), ld(5));
+        let m2 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(ld(2)), ld(6));
+        let m3 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(ld(3)), ld(7));
+        let (t0, t1) = (_mm256_unpacklo_ps(m0, m1), _mm256_unpackhi_ps(m0, m1));
+        let (t2, t3) = (_mm256_unpacklo_ps(m2, m3), _mm256_unpackhi_ps(m2, m3));
+        [_mm256_shuffle_ps::<0x44>(t0, t2), _mm256_shuffle_ps::<0xee>(t0, t2), _mm256_shuffle_ps::<0x44>(t1, t3), _mm256_shuffle_ps::<0xee>(t1, t3)]
+    }
+}
+
+/// `t[i]` added to the (x, y, z, 0) sum at byte offset `2·a[i]` from `gp`, subtracted at
+/// `2·b[i]` (the `f32` quaternion offsets of `local_a`, `local_b`), four edges.
+///
+/// # Safety
+/// The running CPU must support AVX; every offset must address a sum. Always inlined into
+/// its (AVX2 + FMA) caller.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn add_sub4(gp: *mut u8, a: &[u32], b: &[u32], t: [std::arch::x86_64::__m256d; 4]) {
+    use std::arch::x86_64::*;
+    for i in 0..4 {
+        // SAFETY: the caller's contract.
+        unsafe {
+            let pa = gp.add(2 * *a.get_unchecked(i) as usize) as *mut f64;
+            _mm256_storeu_pd(pa, _mm256_add_pd(_mm256_loadu_pd(pa), t[i]));
+            let pb = gp.add(2 * *b.get_unchecked(i) as usize) as *mut f64;
+            _mm256_storeu_pd(pb, _mm256_sub_pd(_mm256_loadu_pd(pb), t[i]));
+        }
+    }
 }
 
 /// The 4 × 4 transpose of four registers (rows ↔ lanes).
