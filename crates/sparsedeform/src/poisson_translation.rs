@@ -140,6 +140,25 @@ struct VertexFrame32 {
     q: [f32; 4],
 }
 
+/// Four `f64` on a 32-byte boundary (a sum's x, y, z and 0, a quaternion): the per-frame
+/// buffers of them are read and written a register at a time, and a Vec of `[f64; 4]` from
+/// the allocator sits 16 bytes off, so that every other register would straddle a cache line.
+#[derive(Debug, Clone, Copy, Default)]
+#[repr(C, align(32))]
+struct Aligned4([f64; 4]);
+
+/// `v` as plain rows (the same layout: `repr(C)` of one `[f64; 4]`).
+fn rows_of(v: &[Aligned4]) -> &[[f64; 4]] {
+    // SAFETY: `Aligned4` is `repr(C)` around one `[f64; 4]` (size 32, stricter alignment).
+    unsafe { std::slice::from_raw_parts(v.as_ptr() as *const [f64; 4], v.len()) }
+}
+
+/// [`rows_of`], mutably.
+fn rows_of_mut(v: &mut [Aligned4]) -> &mut [[f64; 4]] {
+    // SAFETY: as `rows_of`; the borrow is exclusive.
+    unsafe { std::slice::from_raw_parts_mut(v.as_mut_ptr() as *mut [f64; 4], v.len()) }
+}
+
 /// Per-frame buffers, kept between solves: fresh multi-megabyte vectors cost a page fault
 /// per 4 KiB on first touch, as much as the arithmetic that fills them.
 #[derive(Default)]
@@ -148,10 +167,10 @@ struct Scratch {
     frame: Vec<VertexFrame>,
     frame32: Vec<VertexFrame32>,
     /// Per chunk of [`EDGE_CHUNK`] edges its part of `Σ_v w_v g_v`, #B each (xyz, 0).
-    partial: Vec<Vec<[f64; 4]>>,
+    partial: Vec<Vec<Aligned4>>,
     /// Window sums `g_v` (xyz, 0), one buffer per running chunk, taken and put back: the
     /// buffers stay in the cache of the thread that used them last.
-    windows: Mutex<Vec<Vec<[f64; 4]>>>,
+    windows: Mutex<Vec<Vec<Aligned4>>>,
 }
 
 /// The LBS weights of the per-frame passes, every row padded to `width` slots (a multiple of
@@ -611,34 +630,38 @@ impl PoissonTranslation {
         let pool = &*windows;
         partial.par_iter_mut().enumerate().for_each(|(chunk, acc)| {
             acc.clear();
-            acc.resize(nb, [0.0; 4]);
-            let mut g = pool.lock().ok().and_then(|mut p| p.pop()).unwrap_or_default();
-            g.clear();
-            g.resize(self.windows[chunk][1] as usize, [0.0; 4]);
+            acc.resize(nb, Aligned4::default());
+            let mut window = pool.lock().ok().and_then(|mut p| p.pop()).unwrap_or_default();
+            window.clear();
+            window.resize(self.windows[chunk][1] as usize, Aligned4::default());
+            let (g, acc) = (rows_of_mut(&mut window), rows_of_mut(acc));
             #[cfg(target_arch = "x86_64")]
             if vector {
                 // SAFETY: the caller checked AVX2 and FMA (`has_avx2`, `has_fma`).
                 unsafe {
                     match stretch {
-                        Some((stretch, beta)) => self.edge_sums_stretch_avx2(chunk, frame32, stretch, beta, &mut g),
-                        None => self.edge_sums_avx2(chunk, frame, &target, &mut g),
+                        Some((stretch, beta)) => self.edge_sums_stretch_avx2(chunk, frame32, stretch, beta, g),
+                        None => self.edge_sums_avx2(chunk, frame, &target, g),
                     }
-                    self.bone_sums_avx2(chunk, &g, acc);
+                    self.bone_sums_avx2(chunk, g, acc);
                 }
-                if let Ok(mut p) = pool.lock() {
-                    p.push(g);
-                }
-                return;
+            } else {
+                self.edge_sums(chunk, frame, &target, g);
+                self.bone_sums(chunk, g, acc);
             }
-            self.edge_sums(chunk, frame, &target, &mut g);
-            self.bone_sums(chunk, &g, acc);
+            #[cfg(not(target_arch = "x86_64"))]
+            {
+                self.edge_sums(chunk, frame, &target, g);
+                self.bone_sums(chunk, g, acc);
+            }
             if let Ok(mut p) = pool.lock() {
-                p.push(g);
+                p.push(window);
             }
         });
-        let mut rhs_rows: Vec<[f64; 4]> = vec![[0.0; 4]; nb];
+        let mut rhs_aligned = vec![Aligned4::default(); nb];
+        let rhs_rows = rows_of_mut(&mut rhs_aligned);
         for p in partial.iter() {
-            for (s, a) in rhs_rows.iter_mut().zip(p) {
+            for (s, a) in rhs_rows.iter_mut().zip(rows_of(p)) {
                 *s = [s[0] + a[0], s[1] + a[1], s[2] + a[2], 0.0];
             }
         }
@@ -969,7 +992,8 @@ impl PoissonTranslation {
 
     /// Per vertex (the solve's order, padded to a multiple of 4) its blended quaternion.
     fn vertex_frame(&self, rotations: &[Matrix3<f64>], frame: &mut Vec<VertexFrame>, vector: bool) {
-        let quats = unit_quaternions(rotations);
+        let aligned = unit_quaternions(rotations);
+        let quats = rows_of(&aligned);
         assert_eq!(quats.len(), self.n_bones, "one rotation per bone");
         frame.resize(self.anchor.len(), VertexFrame::default());
         #[cfg(not(target_arch = "x86_64"))]
@@ -978,25 +1002,26 @@ impl PoissonTranslation {
             #[cfg(target_arch = "x86_64")]
             if vector {
                 // SAFETY: the caller checked AVX2 and FMA.
-                return unsafe { self.frame_chunk_avx2(chunk * FRAME_CHUNK, &quats, out) };
+                return unsafe { self.frame_chunk_avx2(chunk * FRAME_CHUNK, quats, out) };
             }
-            self.frame_chunk(chunk * FRAME_CHUNK, &quats, out)
+            self.frame_chunk(chunk * FRAME_CHUNK, quats, out)
         });
     }
 
     /// [`Self::vertex_frame`] in `f32` (the vector build; rounded from its `f64` blends).
     fn vertex_frame32(&self, rotations: &[Matrix3<f64>], frame: &mut Vec<VertexFrame32>) {
-        let quats = unit_quaternions(rotations);
+        let aligned = unit_quaternions(rotations);
+        let quats = rows_of(&aligned);
         assert_eq!(quats.len(), self.n_bones, "one rotation per bone");
         frame.resize(self.anchor.len(), VertexFrame32::default());
         frame.par_chunks_mut(FRAME_CHUNK).enumerate().for_each(|(chunk, out)| {
             #[cfg(target_arch = "x86_64")]
             if has_avx2() && has_fma() {
                 // SAFETY: AVX2 and FMA checked just above.
-                return unsafe { self.frame_chunk32_avx2(chunk * FRAME_CHUNK, &quats, out) };
+                return unsafe { self.frame_chunk32_avx2(chunk * FRAME_CHUNK, quats, out) };
             }
             let mut wide = vec![VertexFrame::default(); out.len()];
-            self.frame_chunk(chunk * FRAME_CHUNK, &quats, &mut wide);
+            self.frame_chunk(chunk * FRAME_CHUNK, quats, &mut wide);
             for (o, f) in out.iter_mut().zip(&wide) {
                 o.q = f.q.map(|x| x as f32);
             }
@@ -1187,12 +1212,13 @@ impl TriangularFactor {
     fn solve(&self, b: &[[f64; 4]], vector: bool) -> Vec<[f64; 4]> {
         let n = self.perm.len();
         assert_eq!(b.len(), n, "one right-hand side row per bone");
-        let mut x: Vec<[f64; 4]> = self.perm.iter().map(|&i| b[i as usize]).collect();
+        let mut aligned: Vec<Aligned4> = self.perm.iter().map(|&i| Aligned4(b[i as usize])).collect();
+        let x = rows_of_mut(&mut aligned);
         #[cfg(target_arch = "x86_64")]
         if vector {
             // SAFETY: the caller checked AVX2 and FMA.
-            unsafe { self.solve_in_place_avx2(&mut x) };
-            return self.unpermuted(&x);
+            unsafe { self.solve_in_place_avx2(x) };
+            return self.unpermuted(x);
         }
         #[cfg(not(target_arch = "x86_64"))]
         let _ = vector;
@@ -1212,7 +1238,7 @@ impl TriangularFactor {
             }
             x[i] = s.map(|c| c * self.inv_diag[i]);
         }
-        self.unpermuted(&x)
+        self.unpermuted(x)
     }
 
     /// Back from the factor's order.
@@ -1491,12 +1517,12 @@ fn has_fma() -> bool {
 }
 
 /// `[w, i, j, k]` of each rotation's unit quaternion.
-fn unit_quaternions(rotations: &[Matrix3<f64>]) -> Vec<[f64; 4]> {
+fn unit_quaternions(rotations: &[Matrix3<f64>]) -> Vec<Aligned4> {
     rotations
         .iter()
         .map(|r| {
             let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(*r));
-            [q.w, q.i, q.j, q.k]
+            Aligned4([q.w, q.i, q.j, q.k])
         })
         .collect()
 }
