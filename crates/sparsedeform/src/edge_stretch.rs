@@ -16,7 +16,7 @@
 //! and `O(#F·#E)` for the blend.
 
 use crate::model_format::{Reader, Writer};
-use crate::poisson_translation::PoissonTranslation;
+use crate::poisson_translation::{order_key, PoissonTranslation};
 use crate::rbf::{RbfOptions, RbfRegressor};
 use crate::regressor::Regressor;
 use crate::{Error, Result, Vec3};
@@ -27,8 +27,17 @@ use rayon::prelude::*;
 pub struct EdgeStretch {
     /// Full control vector (3K) → blend coefficients over the #F examples.
     blend: RbfRegressor,
+    /// The edge (file and [`PoissonTranslation::edges`] index) at each position of the
+    /// layout below, #E: the translation solve's edge order ([`PoissonTranslation::edge_order`]),
+    /// so that its edge pass streams the blocks in order. Everything below is by position.
+    order: Vec<u32>,
+    /// [`order_key`] of `order`.
+    key: u64,
     /// Rest edge vectors `d_e`, #E.
     rest: Vec<Vector3<f64>>,
+    /// The same in `f32`, in blocks of [`LANES`] edges, component-major (`[(e / LANES)·3·LANES
+    /// + k·LANES + e % LANES]`, padding zero): the fused translation pass's `f32` lanes.
+    rest32: Vec<f32>,
     /// #F.
     n_examples: usize,
     /// `s_e^l − d_e` quantised per edge, in blocks of [`LANES`] edges (lane = edge): edge
@@ -54,7 +63,8 @@ const Q_MAX: f64 = i16::MAX as f64;
 impl EdgeStretch {
     /// Fits from `examples` (#F × #V), their bone rotations `rotations` (#F × #B, the
     /// fitted `example_from_rest` rotations), the control vector of each example
-    /// (`controls_x`, #F × 3K row-major) and the rig's solve (for its edges and `R̃_e`).
+    /// (`controls_x`, #F × 3K row-major) and the rig's solve (for its edges, their order and
+    /// `R̃_e`).
     pub fn fit(examples: &[Vec<Vec3>], rotations: &[Vec<Matrix3<f64>>], controls_x: &[f64], poisson: &PoissonTranslation) -> Result<Self> {
         let n = examples.len();
         if rotations.len() != n || n == 0 {
@@ -79,11 +89,11 @@ impl EdgeStretch {
                 delta[e * n + l] = [v.x, v.y, v.z];
             }
         }
-        Ok(Self::quantise(blend, rest, &delta, n))
+        Ok(Self::quantise(blend, rest, &delta, n, poisson.edge_order()))
     }
 
-    /// The model from its edge-major deltas (`delta[e·n + l]`, #E × #F).
-    fn quantise(blend: RbfRegressor, rest: Vec<Vector3<f64>>, delta: &[[f64; 3]], n: usize) -> Self {
+    /// The model from its edge-major deltas (`delta[e·n + l]`, #E × #F), laid out in `order`.
+    fn quantise(blend: RbfRegressor, rest: Vec<Vector3<f64>>, delta: &[[f64; 3]], n: usize, order: &[u32]) -> Self {
         let ne = rest.len();
         let mut stored = vec![0i16; ne * 3 * n];
         let mut scale = vec![0f32; ne];
@@ -101,16 +111,20 @@ impl EdgeStretch {
                 }
             }
         });
-        Self::from_stored(blend, rest, scale, &stored, n)
+        Self::from_stored(blend, &rest, &scale, &stored, n, order)
     }
 
-    /// The model from the file's quantised deltas (`stored[(3e + k)·n + l]`).
-    fn from_stored(blend: RbfRegressor, rest: Vec<Vector3<f64>>, scale: Vec<f32>, stored: &[i16], n: usize) -> Self {
+    /// The model from the file's rest edges, steps and quantised deltas
+    /// (`stored[(3e + k)·n + l]`, the file's edge order), laid out in `order` (a permutation
+    /// of the #E edges).
+    #[track_caller]
+    fn from_stored(blend: RbfRegressor, rest: &[Vector3<f64>], scale: &[f32], stored: &[i16], n: usize, order: &[u32]) -> Self {
         let ne = rest.len();
+        assert!(order.len() == ne && scale.len() == ne && stored.len() == 3 * ne * n, "edge stretch layout");
         let mut quantised = vec![0i16; ne.div_ceil(LANES) * LANES * 3 * n];
         quantised.par_chunks_mut(3 * n * LANES).enumerate().for_each(|(block, q)| {
             for lane in 0..LANES.min(ne - block * LANES) {
-                let e = block * LANES + lane;
+                let e = order[block * LANES + lane] as usize;
                 for k in 0..3 {
                     for l in 0..n {
                         q[(k * n + l) * LANES + lane] = stored[(3 * e + k) * n + l];
@@ -118,10 +132,40 @@ impl EdgeStretch {
                 }
             }
         });
-        Self { blend, rest, n_examples: n, quantised, scale }
+        let rest: Vec<Vector3<f64>> = order.iter().map(|&e| rest[e as usize]).collect();
+        let mut rest32 = vec![0f32; ne.div_ceil(LANES) * 3 * LANES];
+        for (p, d) in rest.iter().enumerate() {
+            for k in 0..3 {
+                rest32[(p / LANES) * 3 * LANES + k * LANES + p % LANES] = d[k] as f32;
+            }
+        }
+        Self {
+            blend,
+            rest,
+            rest32,
+            scale: order.iter().map(|&e| scale[e as usize]).collect(),
+            n_examples: n,
+            quantised,
+            key: order_key(order),
+            order: order.to_vec(),
+        }
     }
 
-    /// Edge `e`'s quantised component `k` of example `l`.
+    /// The position of each edge (file order) in the layout.
+    fn positions(&self) -> Vec<usize> {
+        let mut position = vec![0usize; self.order.len()];
+        for (p, &e) in self.order.iter().enumerate() {
+            position[e as usize] = p;
+        }
+        position
+    }
+
+    /// The [`order_key`] of the layout's edge order.
+    pub(crate) fn order_key(&self) -> u64 {
+        self.key
+    }
+
+    /// The quantised component `k` of example `l` of the edge at position `e`.
     fn quantised_at(&self, e: usize, k: usize, l: usize) -> i16 {
         self.quantised[(e / LANES) * 3 * self.n_examples * LANES + (k * self.n_examples + l) * LANES + e % LANES]
     }
@@ -136,11 +180,16 @@ impl EdgeStretch {
         self.blend.input_dim()
     }
 
-    /// The predicted rest-frame edges `s_e(c)`, #E, for the full control vector `x` (3K).
+    /// The predicted rest-frame edges `s_e(c)`, #E (the order of [`PoissonTranslation::edges`]),
+    /// for the full control vector `x` (3K).
     pub fn predict(&self, x: &[f64]) -> Vec<Vector3<f64>> {
         let beta = self.coefficients(x);
+        let mut laid_out = vec![Vector3::zeros(); self.rest.len()];
+        laid_out.par_chunks_mut(4096).enumerate().for_each(|(chunk, out)| self.edges_into(chunk * 4096, &beta, out));
         let mut out = vec![Vector3::zeros(); self.rest.len()];
-        out.par_chunks_mut(4096).enumerate().for_each(|(chunk, out)| self.edges_into(chunk * 4096, &beta, out));
+        for (s, &e) in laid_out.iter().zip(&self.order) {
+            out[e as usize] = *s;
+        }
         out
     }
 
@@ -150,7 +199,8 @@ impl EdgeStretch {
         self.blend.predict(x).iter().map(|&b| b as f32).collect()
     }
 
-    /// `s_e = d_e + Σ_l β_l (s_e^l − d_e)` of the edges `first..first + out.len()`, for the
+    /// `s_e = d_e + Σ_l β_l (s_e^l − d_e)` of the edges at positions `first..first + out.len()`
+    /// of the layout (the solve's order), for the
     /// coefficients `beta` of [`Self::coefficients`]. On x86-64 CPUs with AVX2 the same
     /// arithmetic runs in 256-bit registers (the lanes and the order of every sum are fixed
     /// in the code, and nothing is fused, so both paths give bit-identical results).
@@ -217,70 +267,69 @@ impl EdgeStretch {
         }
     }
 
-    /// `s_e` of the eight edges `8·block..8·block + 8` (all of them edges), as
-    /// [`Self::edges_into`] computes them but left in registers, lane = edge: `[half][k]`
-    /// holds component `k` of the edges `8·block + 4·half..8·block + 4·half + 4` (the fused
-    /// translation pass rotates them there). Each lane's sum over the examples is one `f32`
-    /// fused multiply-add chain in example order: a rounding difference from `edges_into`'s
-    /// fixed tree of partial sums (`f32` both; within `1e-6` of the edge's largest stretch).
+    /// `s_e` of the eight edges at positions `8·block..8·block + 8` (all of them edges), as
+    /// [`Self::edges_into`] computes them but in `f32` and left in a register per component,
+    /// lane = edge (the fused translation pass rotates them there): each lane's sum over the
+    /// examples is one `f32` fused multiply-add chain in example order (a rounding difference
+    /// from `edges_into`'s fixed tree of partial sums, `f32` both: within `1e-6` of the edge's
+    /// largest stretch), then `d_e + h_e s` with `d_e` rounded to `f32` (`6e-8` of the edge).
     ///
     /// # Safety
     /// The running CPU must support AVX2 and FMA.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     #[inline]
-    pub(crate) unsafe fn block_avx2(&self, block: usize, beta: &[f32]) -> [[std::arch::x86_64::__m256d; 3]; 2] {
+    pub(crate) unsafe fn block_f32_avx2(&self, block: usize, beta: &[f32]) -> [std::arch::x86_64::__m256; 3] {
         use std::arch::x86_64::*;
-        const { assert!(std::mem::size_of::<Vector3<f64>>() == 24) };
         let n = self.n_examples;
         assert!(beta.len() == n && (block + 1) * LANES <= self.rest.len(), "edge stretch: block out of range");
-        // SAFETY (all loads): the block exists (asserted), `3·n·LANES` values, eight `rest`
-        // vectors of three f64 and eight scales.
+        // SAFETY (all loads): the block exists (asserted): `3·n·LANES` values, `3·LANES` rest
+        // components and `LANES` scales.
         let q = unsafe { self.quantised.as_ptr().add(block * 3 * n * LANES) };
         let mut s = [_mm256_setzero_ps(); 3];
-        for (l, &b) in beta.iter().enumerate() {
-            let b = _mm256_set1_ps(b);
+        let add = |s: &mut [__m256; 3], l: usize, b: __m256| {
             for (k, sk) in s.iter_mut().enumerate() {
                 let v = _mm256_cvtepi16_epi32(unsafe { _mm_loadu_si128(q.add((k * n + l) * LANES) as *const __m128i) });
                 *sk = _mm256_fmadd_ps(_mm256_cvtepi32_ps(v), b, *sk);
             }
+        };
+        // Two examples a step (fewer loop instructions; the same chain in example order).
+        let pairs = beta.chunks_exact(2);
+        let last = pairs.remainder();
+        for (i, b) in pairs.enumerate() {
+            add(&mut s, 2 * i, _mm256_set1_ps(b[0]));
+            add(&mut s, 2 * i + 1, _mm256_set1_ps(b[1]));
         }
-        let mask = _mm256_setr_epi64x(-1, -1, -1, 0);
-        let rest = self.rest.as_ptr() as *const f64;
-        let mut out = [[_mm256_setzero_pd(); 3]; 2];
-        for (half, o) in out.iter_mut().enumerate() {
-            let e = block * LANES + 4 * half;
-            let ld = |j: usize| unsafe { _mm256_maskload_pd(rest.add(3 * (e + j)), mask) };
-            let (a, b, c, d) = (ld(0), ld(1), ld(2), ld(3));
-            let (t0, t1) = (_mm256_unpacklo_pd(a, b), _mm256_unpackhi_pd(a, b));
-            let (t2, t3) = (_mm256_unpacklo_pd(c, d), _mm256_unpackhi_pd(c, d));
-            let r = [_mm256_permute2f128_pd::<0x20>(t0, t2), _mm256_permute2f128_pd::<0x20>(t1, t3), _mm256_permute2f128_pd::<0x31>(t0, t2)];
-            let scale = _mm256_cvtps_pd(unsafe { _mm_loadu_ps(self.scale.as_ptr().add(e)) });
-            for k in 0..3 {
-                let sk = if half == 0 { _mm256_castps256_ps128(s[k]) } else { _mm256_extractf128_ps::<1>(s[k]) };
-                o[k] = _mm256_fmadd_pd(_mm256_cvtps_pd(sk), scale, r[k]);
-            }
+        if let [b] = last {
+            add(&mut s, n - 1, _mm256_set1_ps(*b));
         }
-        out
+        let scale = unsafe { _mm256_loadu_ps(self.scale.as_ptr().add(block * LANES)) };
+        let rest = unsafe { self.rest32.as_ptr().add(block * 3 * LANES) };
+        [0, 1, 2].map(|k| _mm256_fmadd_ps(s[k], scale, unsafe { _mm256_loadu_ps(rest.add(k * LANES)) }))
     }
 
     /// The quantised deltas in the file's order, `(3e + k)·F + l`.
     fn stored(&self) -> Vec<i16> {
         let n = self.n_examples;
-        (0..self.rest.len()).flat_map(|e| (0..3).flat_map(move |k| (0..n).map(move |l| self.quantised_at(e, k, l)))).collect()
+        let position = self.positions();
+        position.iter().flat_map(|&p| (0..3).flat_map(move |k| (0..n).map(move |l| self.quantised_at(p, k, l)))).collect()
     }
 
     pub(crate) fn write(&self, w: &mut Writer) {
         self.blend.write(w);
-        w.f64s(b"ESRE", &self.rest.iter().flat_map(|v| v.data.0[0]).collect::<Vec<_>>());
-        w.f32s(b"ESSC", &self.scale);
+        // The file keeps the edges' own order: it does not depend on the solve's.
+        let position = self.positions();
+        w.f64s(b"ESRE", &position.iter().flat_map(|&p| self.rest[p].data.0[0]).collect::<Vec<_>>());
+        w.f32s(b"ESSC", &position.iter().map(|&p| self.scale[p]).collect::<Vec<_>>());
         // Edge-major, without the blocks: the file does not depend on `LANES`.
         w.i16s(b"ESDQ", &self.stored());
     }
 
-    /// Reads [`Self::write`]'s fields; also the first model files' unquantised `f64` deltas
-    /// (example-major), quantised on reading.
-    pub(crate) fn read(r: &mut Reader, n_edges: usize, n_examples: usize, control_dim: usize) -> Result<Self> {
+    /// Reads [`Self::write`]'s fields for `order.len()` edges, laid out in `order` (the
+    /// solve's [`PoissonTranslation::edge_order`]); also the first model files' unquantised
+    /// `f64` deltas (example-major), quantised on reading.
+    pub(crate) fn read(r: &mut Reader, order: &[u32], n_examples: usize, control_dim: usize) -> Result<Self> {
+        let n_edges = order.len();
         let bad = || Error::Format("model file is inconsistent: edge stretch model".into());
         let blend = RbfRegressor::read(r)?;
         if blend.input_dim() != control_dim || blend.output_dim() != n_examples {
@@ -301,14 +350,14 @@ impl EdgeStretch {
                 let (l, e) = (i / n_edges, i % n_edges);
                 delta[e * n_examples + l] = [c[0], c[1], c[2]];
             }
-            return Ok(Self::quantise(blend, rest, &delta, n_examples));
+            return Ok(Self::quantise(blend, rest, &delta, n_examples, order));
         }
         let scale = r.f32s(b"ESSC")?;
         let stored = r.i16s(b"ESDQ")?;
         if n_examples == 0 || scale.len() != n_edges || scale.iter().any(|h| !(h.is_finite() && *h >= 0.0)) || stored.len() != 3 * n_edges * n_examples {
             return Err(bad());
         }
-        Ok(Self::from_stored(blend, rest, scale, &stored, n_examples))
+        Ok(Self::from_stored(blend, &rest, &scale, &stored, n_examples, order))
     }
 }
 
@@ -385,34 +434,42 @@ mod tests {
         stretch.edges_into(1, &beta, &mut a);
         stretch.edges_into_portable(1, &beta, &mut b);
         assert_eq!(a, b);
-        assert_eq!(stretch.predict(&x)[1..], a[..]);
+        let predicted = stretch.predict(&x);
+        for (p, s) in a.iter().enumerate() {
+            assert_eq!(predicted[stretch.order[p + 1] as usize], *s);
+        }
     }
 
     #[test]
     fn the_register_blocks_match_the_blend() {
-        // `block_avx2` (one f32 fused chain per lane) against `edges_into` (the fixed tree).
+        // `block_f32_avx2` (one f32 fused chain per lane, the rest edge in f32) against
+        // `edges_into` (the fixed tree, the rest edge in f64), far from the origin (a stretch
+        // model sees only edge vectors, so the origin should not matter: it does not).
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
             for n in [1, 5, 11, 17] {
                 let (poisson, examples, rotations, xs) = stretched_grid(n);
+                let far = |p: &Vec<Vec3>| p.iter().map(|q| [q[0] + 400.0, q[1] - 300.0, q[2] + 200.0]).collect::<Vec<_>>();
+                let examples: Vec<Vec<Vec3>> = examples.iter().map(far).collect();
+                let xs: Vec<f64> = xs.chunks_exact(3).flat_map(|q| [q[0] + 400.0, q[1] - 300.0, q[2] + 200.0]).collect();
                 let stretch = EdgeStretch::fit(&examples, &rotations, &xs, &poisson).unwrap();
                 let dim = xs.len() / n;
                 let x: Vec<f64> = (0..dim).map(|i| 0.6 * xs[i] + 0.4 * xs[(n - 1) * dim + i] - 0.02).collect();
                 let beta = stretch.coefficients(&x);
-                let want = stretch.predict(&x);
+                let mut want = vec![Vector3::zeros(); stretch.n_edges()];
+                stretch.edges_into(0, &beta, &mut want);
                 for block in 0..stretch.n_edges() / LANES {
                     // SAFETY: AVX2 and FMA checked above.
-                    let got = unsafe { stretch.block_avx2(block, &beta) };
-                    for (half, v) in got.iter().enumerate() {
-                        for (k, vk) in v.iter().enumerate() {
-                            let mut lanes = [0.0f64; 4];
-                            // SAFETY: four f64 into a four-element array.
-                            unsafe { std::arch::x86_64::_mm256_storeu_pd(lanes.as_mut_ptr(), *vk) };
-                            for (i, g) in lanes.iter().enumerate() {
-                                let e = block * LANES + 4 * half + i;
-                                let tol = 1e-6 * stretch.scale[e] as f64 * Q_MAX * beta.iter().map(|b| b.abs() as f64).sum::<f64>();
-                                assert!((g - want[e][k]).abs() <= tol + 1e-15, "n {n} edge {e} component {k}: {g} vs {}", want[e][k]);
-                            }
+                    let got = unsafe { stretch.block_f32_avx2(block, &beta) };
+                    for (k, vk) in got.iter().enumerate() {
+                        let mut lanes = [0.0f32; 8];
+                        // SAFETY: eight f32 into an eight-element array.
+                        unsafe { std::arch::x86_64::_mm256_storeu_ps(lanes.as_mut_ptr(), *vk) };
+                        for (i, &g) in lanes.iter().enumerate() {
+                            let e = block * LANES + i;
+                            let stretch_size = stretch.scale[e] as f64 * Q_MAX * beta.iter().map(|b| b.abs() as f64).sum::<f64>();
+                            let tol = 1e-6 * stretch_size + 1.2e-7 * (stretch.rest[e].norm() + stretch_size);
+                            assert!((g as f64 - want[e][k]).abs() <= tol, "n {n} edge {e} component {k}: {g} vs {}", want[e][k]);
                         }
                     }
                 }
@@ -461,7 +518,7 @@ mod tests {
         stretch.write(&mut w);
         let bytes = w.finish();
         let mut r = Reader::new(&bytes).unwrap();
-        let back = EdgeStretch::read(&mut r, poisson.edges().len(), 6, xs.len() / 6).unwrap();
+        let back = EdgeStretch::read(&mut r, poisson.edge_order(), 6, xs.len() / 6).unwrap();
         assert_eq!(back.quantised, stretch.quantised);
         assert_eq!(back.scale, stretch.scale);
         let x = &xs[xs.len() / 6..2 * xs.len() / 6];
@@ -471,20 +528,22 @@ mod tests {
         let ne = poisson.edges().len();
         let mut w = Writer::new();
         stretch.blend.write(&mut w);
-        w.f64s(b"ESRE", &stretch.rest.iter().flat_map(|v| v.data.0[0]).collect::<Vec<_>>());
+        let position = stretch.positions();
+        w.f64s(b"ESRE", &position.iter().flat_map(|&p| stretch.rest[p].data.0[0]).collect::<Vec<_>>());
         let legacy: Vec<f64> = (0..6)
-            .flat_map(|l| (0..ne).flat_map(move |e| (0..3).map(move |k| (e, k, l))))
-            .map(|(e, k, l)| stretch.scale[e] as f64 * stretch.quantised_at(e, k, l) as f64)
+            .flat_map(|l| position.iter().flat_map(move |&p| (0..3).map(move |k| (p, k, l))))
+            .map(|(p, k, l)| stretch.scale[p] as f64 * stretch.quantised_at(p, k, l) as f64)
             .collect();
         w.f64s(b"ESDL", &legacy);
         let bytes = w.finish();
-        let old = EdgeStretch::read(&mut Reader::new(&bytes).unwrap(), ne, 6, xs.len() / 6).unwrap();
+        let old = EdgeStretch::read(&mut Reader::new(&bytes).unwrap(), poisson.edge_order(), 6, xs.len() / 6).unwrap();
         for (a, b) in old.predict(x).iter().zip(stretch.predict(x)) {
             assert!((a - b).norm() < 1e-4);
         }
 
         // Wrong counts are format errors, not panics.
         let mut r = Reader::new(&bytes).unwrap();
-        assert!(matches!(EdgeStretch::read(&mut r, ne + 1, 6, xs.len() / 6), Err(Error::Format(_))));
+        let longer: Vec<u32> = (0..ne as u32 + 1).collect();
+        assert!(matches!(EdgeStretch::read(&mut r, &longer, 6, xs.len() / 6), Err(Error::Format(_))));
     }
 }
