@@ -315,6 +315,37 @@ def test_cli_register_writes_examples_errors_and_details(tmp_path):
     assert p.returncode == 1 and "no marker file for scan 'moved'" in p.stderr and not out2.exists()
 
 
+def test_cli_register_options_are_the_python_keywords(tmp_path):
+    # `--option KEY=VALUE` reaches the fit as the keyword does: the CLI's examples are the
+    # Python call's, and differ from the default fit's; bad keys and values are usage errors.
+    v, f = tube(16, 12)
+    fine_v, fine_f = tube(31, 22)
+    sd.save_mesh(tmp_path / "template.obj", v, f)
+    (tmp_path / "markers").mkdir()
+    sd.save_mesh(tmp_path / "bent.ply", bend(fine_v), fine_f)
+    sd.save_markers(tmp_path / "markers" / "bent.csv", *markers_of(bend(v)))
+    fast = dict(stiffness=[10.0, 3.0, 1.0], point_to_plane=0.0, start_shape=False, graph_nodes=0)
+    want = sd.register(tmp_path / "template.obj", [tmp_path / "bent.ply"], tmp_path / "markers", **fast).examples.vertices
+    out = tmp_path / "fast.npz"
+    p = run("register", tmp_path / "template.obj", tmp_path / "bent.ply", "--markers", tmp_path / "markers", "-o", out,
+            "--stiffness", "10,3,1", "--option", "point_to_plane=0", "--option", "start_shape=false",
+            "--option", "graph_nodes=0")
+    assert p.returncode == 0, p.stderr
+    got = sd.load_examples(out).vertices
+    default = sd.register(tmp_path / "template.obj", [tmp_path / "bent.ply"], tmp_path / "markers").examples.vertices
+    assert np.array_equal(got, want) and not np.array_equal(got, default)
+    base = ["register", tmp_path / "template.obj", tmp_path / "bent.ply", "--markers", tmp_path / "markers",
+            "-o", tmp_path / "bad.npz"]
+    for option, message in [("stifness=1", "'stifness' is not a fitting option"), ("start_shape=maybe", "takes true or false"),
+                            ("graph_nodes=1.5", "takes an integer"), ("point_to_plane=nan", "must be finite"),
+                            ("point_to_plane", "expected KEY=VALUE")]:
+        p = run(*base, "--option", option)
+        assert p.returncode == 2 and message in p.stderr and "argument --option" in p.stderr, (option, p.stderr)
+    p = run(*base, "--stiffness", "3,1", "--option", "stiffness=3,1")
+    assert p.returncode == 1 and "give the stiffness once" in p.stderr
+    assert not (tmp_path / "bad.npz").exists()
+
+
 # --------------------------------------------------------------------------------------------
 # Acceptance on the shared data (simulated scans)
 

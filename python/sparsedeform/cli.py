@@ -130,6 +130,40 @@ def _number(low: float, high: float = math.inf, *, low_open: bool = False):
     return parse
 
 
+def _fit_option(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` for one fitting option of :func:`sparsedeform.register`, the value parsed
+    as its default's type: a comma-separated list (``stiffness``, ``graph_data``; may be
+    empty), an integer, ``true``/``false`` for a flag, or a finite number. The ranges are the
+    core's to check."""
+    from .registration import FIT_DEFAULTS
+
+    key, eq, value = (x.strip() for x in text.partition("="))
+    if not eq:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=VALUE")
+    if key not in FIT_DEFAULTS:
+        raise argparse.ArgumentTypeError(f"{key!r} is not a fitting option (known: {', '.join(FIT_DEFAULTS)})")
+    default = FIT_DEFAULTS[key]
+    try:
+        if isinstance(default, bool):
+            flags = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
+            if value.lower() not in flags:
+                raise ValueError
+            return key, flags[value.lower()]
+        if isinstance(default, list):
+            parsed = [float(x) for x in value.split(",") if x.strip()]
+        elif isinstance(default, int):
+            return key, int(value)
+        else:
+            parsed = [float(value)]
+    except ValueError:
+        kind = "true or false" if isinstance(default, bool) else "an integer" if isinstance(default, int) \
+            else "comma-separated numbers" if isinstance(default, list) else "a number"
+        raise argparse.ArgumentTypeError(f"{text!r}: {key} takes {kind}") from None
+    if not all(math.isfinite(x) for x in parsed):
+        raise argparse.ArgumentTypeError(f"{text!r}: {key} must be finite")
+    return key, (parsed if isinstance(default, list) else parsed[0])
+
+
 def _stiffness(text: str) -> list[float]:
     """A comma-separated schedule of finite positive numbers, non-increasing."""
     try:
@@ -400,6 +434,10 @@ def _parser() -> argparse.ArgumentParser:
     rg.add_argument("--scale", action="store_true", help="estimate a uniform scale in the rigid alignment")
     rg.add_argument("--stiffness", type=_stiffness, help="comma-separated stiffness schedule, non-increasing; a value repeated "
                                         "runs more iterations at it (default: the core's, 10,10,10,3,3,3,1,1,1,0.3,0.1,0.03)")
+    rg.add_argument("--option", type=_fit_option, action="append", default=[], metavar="KEY=VALUE",
+                    help="any fitting option of sparsedeform.register (repeatable), e.g. point_to_plane=0, "
+                         "start_shape=false, graph_nodes=0; the earlier, faster fit: --stiffness 10,3,1,0.3,0.1,0.03 "
+                         "--option point_to_plane=0 --option start_shape=false")
     rg.set_defaults(run=_register, command_name="register")
     return p
 
@@ -921,8 +959,10 @@ def _register(args: argparse.Namespace) -> None:
             if _same_file(Path(source), target):
                 raise InputError(f"--details {args.details}: the detail mesh {target} would overwrite the input "
                                  f"{source}; write the detail meshes to another folder")
-    fit = {}
+    fit = dict(args.option)
     if args.stiffness:
+        if "stiffness" in fit:
+            raise InputError("give the stiffness once: --stiffness or --option stiffness=..., not both")
         fit["stiffness"] = args.stiffness
     bar = _register_progress(len(args.scans) + (0 if args.no_template else 1))
     t0 = time.perf_counter()
