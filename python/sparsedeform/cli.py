@@ -131,37 +131,13 @@ def _number(low: float, high: float = math.inf, *, low_open: bool = False):
 
 
 def _fit_option(text: str) -> tuple[str, object]:
-    """``KEY=VALUE`` for one fitting option of :func:`sparsedeform.register`, the value parsed
-    as its default's type: a comma-separated list (``stiffness``, ``graph_data``; may be
-    empty), an integer, ``true``/``false`` for a flag, or a finite number. The ranges are the
-    core's to check."""
-    from .registration import FIT_DEFAULTS
+    """``register --option KEY=VALUE``: :func:`sparsedeform.registration.parse_fit_option`."""
+    from .registration import parse_fit_option
 
-    key, eq, value = (x.strip() for x in text.partition("="))
-    if not eq:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=VALUE")
-    if key not in FIT_DEFAULTS:
-        raise argparse.ArgumentTypeError(f"{key!r} is not a fitting option (known: {', '.join(FIT_DEFAULTS)})")
-    default = FIT_DEFAULTS[key]
     try:
-        if isinstance(default, bool):
-            flags = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
-            if value.lower() not in flags:
-                raise ValueError
-            return key, flags[value.lower()]
-        if isinstance(default, list):
-            parsed = [float(x) for x in value.split(",") if x.strip()]
-        elif isinstance(default, int):
-            return key, int(value)
-        else:
-            parsed = [float(value)]
-    except ValueError:
-        kind = "true or false" if isinstance(default, bool) else "an integer" if isinstance(default, int) \
-            else "comma-separated numbers" if isinstance(default, list) else "a number"
-        raise argparse.ArgumentTypeError(f"{text!r}: {key} takes {kind}") from None
-    if not all(math.isfinite(x) for x in parsed):
-        raise argparse.ArgumentTypeError(f"{text!r}: {key} must be finite")
-    return key, (parsed if isinstance(default, list) else parsed[0])
+        return parse_fit_option(text)
+    except InputError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def _stiffness(text: str) -> list[float]:

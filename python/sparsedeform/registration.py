@@ -39,12 +39,46 @@ __all__ = [
     "check_mesh",
     "suggest_markers",
     "FIT_DEFAULTS",
+    "parse_fit_option",
 ]
 
 #: The core's default fitting options (``stiffness`` schedule, ``marker_weight``, ...).
 FIT_DEFAULTS: dict = dict(_core.fit_defaults())
 
 MARKER_HEADER = "template_vertex,x,y,z"
+
+
+def parse_fit_option(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` for one fitting option of :func:`register` (the command lines'
+    ``--option``), the value parsed as its default's type: a comma-separated list
+    (``stiffness``, ``graph_data``; may be empty), an integer, ``true``/``false`` (or 1/0,
+    yes/no) for a flag, or a finite number. The ranges are the core's to check.
+    :class:`InputError` naming the problem otherwise."""
+    key, eq, value = (x.strip() for x in str(text).partition("="))
+    if not eq:
+        raise InputError(f"{text!r}: expected KEY=VALUE")
+    if key not in FIT_DEFAULTS:
+        raise InputError(f"{key!r} is not a fitting option (known: {', '.join(FIT_DEFAULTS)})")
+    default = FIT_DEFAULTS[key]
+    try:
+        if isinstance(default, bool):
+            flags = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
+            if value.lower() not in flags:
+                raise ValueError
+            return key, flags[value.lower()]
+        if isinstance(default, list):
+            parsed = [float(x) for x in value.split(",") if x.strip()]
+        elif isinstance(default, int):
+            return key, int(value)
+        else:
+            parsed = [float(value)]
+    except ValueError:
+        kind = "true or false" if isinstance(default, bool) else "an integer" if isinstance(default, int) \
+            else "comma-separated numbers" if isinstance(default, list) else "a number"
+        raise InputError(f"{text!r}: {key} takes {kind}") from None
+    if not all(math.isfinite(x) for x in parsed):
+        raise InputError(f"{text!r}: {key} must be finite")
+    return key, (parsed if isinstance(default, list) else parsed[0])
 
 MeshLike = Union[str, os.PathLike, Mesh, tuple]
 

@@ -313,6 +313,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                    help="a fitting option of sparsedeform.register (repeatable), e.g. graph_nodes=0")
     p.add_argument("--json", required=True, help="report to write")
     args = p.parse_args(argv)
+    from .registration import parse_fit_option
     from .report import write_json
 
     fit_options = {}
@@ -322,15 +323,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         except ValueError:
             raise InputError(f"--stiffness {args.stiffness!r}: expected comma-separated numbers") from None
     for item in args.option:
-        key, eq, value = item.partition("=")
-        if not eq:
-            raise InputError(f"--option {item!r}: expected KEY=VALUE")
         try:
-            key = key.strip()
-            fit_options[key] = [float(x) for x in value.split(",") if x.strip()] if key in ("stiffness", "graph_data") \
-                else float(value)
-        except ValueError:
-            raise InputError(f"--option {item!r}: the value is not a number") from None
+            key, value = parse_fit_option(item)
+        except InputError as e:
+            raise InputError(f"--option {e}") from None
+        fit_options[key] = value
     frames = None
     if args.frames:
         try:
