@@ -221,16 +221,22 @@ impl KccaRegressor {
     pub fn kernel_into(&self, x: &[f64], k: &mut [f64]) -> f64 {
         assert_eq!(x.len(), self.dx, "KCCA input has the wrong dimension");
         assert_eq!(k.len(), self.n_samples(), "KCCA kernel buffer has the wrong length");
-        if self.inv_two_sigma2 == 0.0 {
-            k.fill(0.0);
-            return 0.0;
-        }
-        let mut sum = 0.0;
-        for (kv, centre) in k.iter_mut().zip(self.centres.chunks_exact(self.dx)) {
-            *kv = (-squared_distance(x, centre) * self.inv_two_sigma2).exp();
-            sum += *kv;
-        }
-        sum
+        kernel_of(self.inv_two_sigma2, &self.centres, x, k)
+    }
+
+    /// Appends what [`Self::kernel_into`] reads to `buf`, the kernel head
+    /// [`Self::kernel_from_head`] reads: `1 / 2σ²`, then the centres (`n × dx`).
+    pub fn append_kernel_head(&self, buf: &mut Vec<f64>) {
+        buf.push(self.inv_two_sigma2);
+        buf.extend_from_slice(&self.centres);
+    }
+
+    /// [`Self::kernel_into`] from a kernel head of [`Self::append_kernel_head`] (`x`: `dx`,
+    /// `k`: `n`): the same bits.
+    #[inline]
+    pub fn kernel_from_head(head: &[f64], x: &[f64], k: &mut [f64]) -> f64 {
+        assert_eq!(head.len(), 1 + x.len() * k.len(), "KCCA kernel head has the wrong size");
+        kernel_of(head[0], &head[1..], x, k)
     }
 
     /// The linear head of [`Self::predict_into`] given [`Self::kernel_into`]'s output (`k`
@@ -252,11 +258,59 @@ impl KccaRegressor {
         }
     }
 
+    /// Appends the data of [`Self::predict_from_kernel`] to `buf`, the head
+    /// [`Self::predict_from_head`] reads: the offset and the row-sum term (`dy` each), then
+    /// the projection (`n × dy`; none for a constant model, whose row-sum term is zero).
+    pub fn append_head(&self, buf: &mut Vec<f64>) {
+        buf.extend_from_slice(&self.offset);
+        if self.inv_two_sigma2 == 0.0 {
+            buf.extend(std::iter::repeat_n(0.0, self.dy));
+        } else {
+            buf.extend_from_slice(&self.row_sum_term);
+            buf.extend_from_slice(&self.projection);
+        }
+    }
+
+    /// [`Self::predict_from_kernel`] from a head of [`Self::append_head`] (`out`: `dy`), the
+    /// same operations in the same order, so the same bits: many models' heads in one
+    /// contiguous array are read as one stream.
+    #[inline]
+    pub fn predict_from_head(head: &[f64], k: &[f64], k_sum: f64, out: &mut [f64]) {
+        let dy = out.len();
+        let (offset, rest) = head.split_at(dy);
+        let (row_sum_term, projection) = rest.split_at(dy);
+        out.copy_from_slice(offset);
+        for (&kv, p) in k.iter().zip(projection.chunks_exact(dy)) {
+            for (o, &pc) in out.iter_mut().zip(p) {
+                *o += kv * pc;
+            }
+        }
+        for (o, &t) in out.iter_mut().zip(row_sum_term) {
+            *o -= t * k_sum;
+        }
+    }
+
     /// Whether `other` has the same centres and kernel width, so a kernel vector computed
     /// by one is valid for the other.
     pub fn shares_kernel_with(&self, other: &KccaRegressor) -> bool {
         self.dx == other.dx && self.inv_two_sigma2.to_bits() == other.inv_two_sigma2.to_bits() && self.centres == other.centres
     }
+}
+
+/// `k(x, x_i) = exp(−|x − x_i|² · inv_two_sigma2)` for every centre `x_i` (`k.len()` rows of
+/// `centres`, each `x.len()` long) into `k`, and their sum; all zero for a constant model
+/// (`inv_two_sigma2` zero).
+fn kernel_of(inv_two_sigma2: f64, centres: &[f64], x: &[f64], k: &mut [f64]) -> f64 {
+    if inv_two_sigma2 == 0.0 {
+        k.fill(0.0);
+        return 0.0;
+    }
+    let mut sum = 0.0;
+    for (kv, centre) in k.iter_mut().zip(centres.chunks_exact(x.len())) {
+        *kv = (-squared_distance(x, centre) * inv_two_sigma2).exp();
+        sum += *kv;
+    }
+    sum
 }
 
 /// `argmin_G |U G − Y|²` (minimum norm) for the small `n × d` `U`, via its SVD.
@@ -527,5 +581,21 @@ mod tests {
         m.predict_into(&q, &mut b);
         assert_eq!(a.map(f64::to_bits), b.map(f64::to_bits));
         assert!(m.shares_kernel_with(&m.clone()));
+        // The same from the heads, for a fitted and a constant model.
+        let constant = KccaRegressor::fit(&vec![0.5; n * 3], &y, n, KccaOptions::default()).unwrap();
+        assert_eq!(constant.sigma(), 0.0);
+        for m in [&m, &constant] {
+            let (mut kernel_head, mut head) = (Vec::new(), Vec::new());
+            m.append_kernel_head(&mut kernel_head);
+            m.append_head(&mut head);
+            let (mut k, mut k2) = (vec![0.0; n], vec![1.0; n]);
+            let sum = m.kernel_into(&q, &mut k);
+            assert_eq!(KccaRegressor::kernel_from_head(&kernel_head, &q, &mut k2).to_bits(), sum.to_bits());
+            assert_eq!(k.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), k2.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+            let (mut a, mut c) = ([0.0; 4], [0.0; 4]);
+            m.predict_into(&q, &mut a);
+            KccaRegressor::predict_from_head(&head, &k2, sum, &mut c);
+            assert_eq!(a.map(f64::to_bits), c.map(f64::to_bits));
+        }
     }
 }

@@ -243,6 +243,94 @@ struct BoneRig {
     /// Bones sharing one control set also share their neighbouring poses and the kernel
     /// step of every local model; derived from `bones` (see [`kernel_groups`]).
     groups: Vec<Vec<usize>>,
+    /// Every bone's model heads in one array; derived from `bones`.
+    heads: BoneHeads,
+}
+
+/// The linear heads ([`KccaRegressor::append_head`]) of every bone's models in one
+/// contiguous array, group by group of [`kernel_groups`] (the order a frame visits them) and,
+/// within a bone, model by model (the rotation's, then the translation's): a frame then reads
+/// about 1 KB a bone as one stream, not half a dozen small allocations a model and the bone
+/// itself (the rotation stage was bound by those misses). The models keep their own copies
+/// (the model file, training).
+#[derive(Debug, Clone, Default)]
+struct BoneHeads {
+    /// Bone `j`'s model `l` is entry `first[j] + l` (#B + 1, in bone order).
+    first: Vec<usize>,
+    /// Per group: its leader's first model's kernel head
+    /// ([`KccaRegressor::append_kernel_head`]), `data[start..end]`, just before the group's
+    /// heads (the global methods' one kernel step a group).
+    kernels: Vec<(usize, usize)>,
+    entries: Vec<HeadEntry>,
+    data: Vec<f64>,
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct HeadEntry {
+    /// The rotation model's head, `data[start..end]`.
+    rotation: (usize, usize),
+    translation: TranslationHead,
+}
+
+/// A bone's translation model (with a translation prior), for one of its poses.
+#[derive(Debug, Clone, Copy, Default)]
+enum TranslationHead {
+    /// None: the model has no translation prior.
+    #[default]
+    Absent,
+    /// Its head, `data[start..end]`; it has the centres and width of the rotation model
+    /// beside it (as trained: both fit the same inputs), so one kernel vector serves both.
+    Shared(usize, usize),
+    /// A kernel of its own (a file that breaks the above: slower, never wrong).
+    Own,
+}
+
+impl BoneHeads {
+    fn new(bones: &[BoneModel], groups: &[Vec<usize>]) -> Self {
+        let mut first = Vec::with_capacity(bones.len() + 1);
+        first.push(0);
+        for b in bones {
+            first.push(first.last().copied().unwrap_or(0) + b.models.len());
+        }
+        let mut h = BoneHeads { entries: vec![HeadEntry::default(); *first.last().unwrap_or(&0)], first, ..Default::default() };
+        for members in groups {
+            let k = h.data.len();
+            bones[members[0]].models[0].append_kernel_head(&mut h.data);
+            h.kernels.push((k, h.data.len()));
+            for &j in members {
+                let b = &bones[j];
+                let shared = b.t_models.len() == b.models.len() && b.t_models.iter().zip(&b.models).all(|(t, m)| t.shares_kernel_with(m));
+                for (l, m) in b.models.iter().enumerate() {
+                    let r = h.data.len();
+                    m.append_head(&mut h.data);
+                    let rotation = (r, h.data.len());
+                    let translation = if b.t_models.is_empty() {
+                        TranslationHead::Absent
+                    } else if shared {
+                        let t = h.data.len();
+                        b.t_models[l].append_head(&mut h.data);
+                        TranslationHead::Shared(t, h.data.len())
+                    } else {
+                        TranslationHead::Own
+                    };
+                    h.entries[h.first[j] + l] = HeadEntry { rotation, translation };
+                }
+            }
+        }
+        h
+    }
+
+    /// Bone `j`'s model `l`: its rotation head, and its translation's.
+    #[inline]
+    fn get(&self, j: usize, l: usize) -> (&[f64], TranslationHead) {
+        let e = self.entries[self.first[j] + l];
+        (&self.data[e.rotation.0..e.rotation.1], e.translation)
+    }
+
+    #[inline]
+    fn slice(&self, start: usize, end: usize) -> &[f64] {
+        &self.data[start..end]
+    }
 }
 
 /// Everything one bone needs at synthesis time.
@@ -771,8 +859,9 @@ impl Model {
                 None
             };
             let groups = kernel_groups(&bones);
+            let heads = BoneHeads::new(&bones, &groups);
             let lbs = LbsOperator::new(&weights).map_err(|e| Error::Format(format!("model file: skinning weights: {e}")))?;
-            Predictor::Bones(BoneRig { face_bone, weights, lbs, bones, lbs_errors, poisson, stretch, groups })
+            Predictor::Bones(BoneRig { face_bone, weights, lbs, bones, lbs_errors, poisson, stretch, groups, heads })
         } else {
             let regressor = match method {
                 Method::Ridge => VertexRegressor::Ridge(RidgeRegressor::read(&mut r)?),
@@ -1018,8 +1107,31 @@ impl BoneRig {
             None
         };
         let groups = kernel_groups(&models);
+        let heads = BoneHeads::new(&models, &groups);
         let lbs = LbsOperator::new(&weights)?;
-        Ok(BoneRig { face_bone: bones.face_bone, weights, lbs, bones: models, lbs_errors: errors, poisson, stretch, groups })
+        Ok(BoneRig { face_bone: bones.face_bone, weights, lbs, bones: models, lbs_errors: errors, poisson, stretch, groups, heads })
+    }
+
+    /// A global (not pose-local) bone `j`: its one model, predicting the rotation itself,
+    /// from the input `x` and that model's kernel vector `k` (summing to `k_sum`), read from
+    /// [`Self::heads`] (the same bits as the models').
+    fn predict_single(&self, j: usize, x: &[f64], k: &[f64], k_sum: f64) -> (UnitQuaternion<f64>, Option<Vector3<f64>>) {
+        let mut out = [0.0; 4];
+        let mut out_t = [0.0; 3];
+        let (head, t_head) = self.heads.get(j, 0);
+        KccaRegressor::predict_from_head(head, k, k_sum, &mut out);
+        let t = match t_head {
+            TranslationHead::Absent => None,
+            TranslationHead::Shared(a, b) => {
+                KccaRegressor::predict_from_head(self.heads.slice(a, b), k, k_sum, &mut out_t);
+                Some(Vector3::from(out_t))
+            }
+            TranslationHead::Own => {
+                self.bones[j].t_models[0].predict_into(x, &mut out_t);
+                Some(Vector3::from(out_t))
+            }
+        };
+        (from_vec4(out).unwrap_or_else(|_| UnitQuaternion::identity()), t)
     }
 
     /// Every bone's predicted rotation for control positions `c` (#K), #B, and with a
@@ -1030,17 +1142,19 @@ impl BoneRig {
         let per_group: Vec<Vec<(usize, Prediction)>> = self
             .groups
             .par_iter()
-            .map(|members| {
+            .enumerate()
+            .map(|(g, members)| {
                 let leader = &self.bones[members[0]];
                 if !pose_local {
                     // One model per bone, all with the leader's centres: one kernel step.
                     let x: Vec<f64> = leader.inputs.iter().flat_map(|&s| c[s]).collect();
                     let mut k = vec![0.0; leader.models[0].n_samples()];
-                    let k_sum = leader.models[0].kernel_into(&x, &mut k);
-                    return members.iter().map(|&j| (j, self.bones[j].predict_single(&x, &k, k_sum))).collect();
+                    let (a, b) = self.heads.kernels[g];
+                    let k_sum = KccaRegressor::kernel_from_head(self.heads.slice(a, b), &x, &mut k);
+                    return members.iter().map(|&j| (j, self.predict_single(j, &x, &k, k_sum))).collect();
                 }
                 let frame = leader.pose_frame(c, kp);
-                members.iter().map(|&j| (j, self.bones[j].predict_with(&frame))).collect()
+                members.iter().map(|&j| (j, self.bones[j].predict_with(&self.heads, j, &frame))).collect()
             })
             .collect();
         for (j, (q, t)) in per_group.into_iter().flatten() {
@@ -1141,19 +1255,6 @@ impl BoneModel {
         Ok(BoneModel { inputs, example_x, example_q, sigma, models, example_t, t_models })
     }
 
-    /// A global (not pose-local) bone: its one model, predicting the rotation itself, from
-    /// the input `x` and that model's kernel vector `k` (summing to `k_sum`).
-    fn predict_single(&self, x: &[f64], k: &[f64], k_sum: f64) -> (UnitQuaternion<f64>, Option<Vector3<f64>>) {
-        let mut out = [0.0; 4];
-        let mut out_t = [0.0; 3];
-        self.models[0].predict_from_kernel(k, k_sum, &mut out);
-        let t = self.t_models.first().map(|m| {
-            m.predict_into(x, &mut out_t);
-            Vector3::from(out_t)
-        });
-        (from_vec4(out).unwrap_or_else(|_| UnitQuaternion::identity()), t)
-    }
-
     /// The shared part of Eq. (3) for this bone's control set (see [`PoseFrame`]).
     fn pose_frame(&self, c: &[Vec3], kp: usize) -> PoseFrame {
         let x: Vec<f64> = self.inputs.iter().flat_map(|&s| c[s]).collect();
@@ -1182,18 +1283,23 @@ impl BoneModel {
 
     /// Eq. (3): the heat-kernel blend of the `kp` nearest poses' local predictions, each
     /// brought from its pose's frame to the rest frame (`q_l · d_l(c)`).
-    fn predict_with(&self, frame: &PoseFrame) -> (UnitQuaternion<f64>, Option<Vector3<f64>>) {
+    /// `heads`: this bone's (`j`) heads, as [`BoneRig::predict_single`].
+    fn predict_with(&self, heads: &BoneHeads, j: usize, frame: &PoseFrame) -> (UnitQuaternion<f64>, Option<Vector3<f64>>) {
         let mut out = [0.0; 4];
         let mut out_t = [0.0; 3];
         let mut qs = Vec::with_capacity(frame.near.len());
         let mut t_sum = Vector3::zeros();
         for (&l, (k, k_sum)) in frame.near.iter().zip(&frame.kernels) {
-            self.models[l].predict_from_kernel(k, *k_sum, &mut out);
+            let (head, t_head) = heads.get(j, l);
+            KccaRegressor::predict_from_head(head, k, *k_sum, &mut out);
             let local = from_vec4(out).unwrap_or_else(|_| UnitQuaternion::identity());
             qs.push(self.example_q[l] * local);
             if let Some(m) = self.t_models.get(l) {
                 // T_l · T_rel: t = t_l + R_l Δt.
-                m.predict_into(&frame.x, &mut out_t);
+                match t_head {
+                    TranslationHead::Shared(a, b) => KccaRegressor::predict_from_head(heads.slice(a, b), k, *k_sum, &mut out_t),
+                    _ => m.predict_into(&frame.x, &mut out_t),
+                }
                 let w = frame.weights[qs.len() - 1];
                 t_sum += w * (self.example_t[l] + self.example_q[l] * Vector3::from(out_t));
             }
@@ -1361,6 +1467,68 @@ mod tests {
 
     fn gather(v: &[Vec3], controls: &[usize]) -> Vec<Vec3> {
         controls.iter().map(|&c| v[c]).collect()
+    }
+
+    /// Every bone's rotation (and prior translation) straight from its own models: the
+    /// kernel and the head of each, as before [`BoneHeads`] (the reference it must equal).
+    fn predict_from_the_models(rig: &BoneRig, c: &[Vec3], kp: usize, pose_local: bool) -> Vec<(UnitQuaternion<f64>, Option<Vector3<f64>>)> {
+        rig.bones
+            .iter()
+            .map(|b| {
+                let x: Vec<f64> = b.inputs.iter().flat_map(|&s| c[s]).collect();
+                let (near, weights): (Vec<usize>, Vec<f64>) = if pose_local {
+                    let f = b.pose_frame(c, kp);
+                    (f.near, f.weights)
+                } else {
+                    (vec![0], vec![1.0])
+                };
+                let (mut qs, mut t_sum) = (Vec::new(), Vector3::zeros());
+                for (&l, &w) in near.iter().zip(&weights) {
+                    let (mut out, mut out_t) = ([0.0; 4], [0.0; 3]);
+                    let mut k = vec![0.0; b.models[l].n_samples()];
+                    let k_sum = b.models[l].kernel_into(&x, &mut k);
+                    b.models[l].predict_from_kernel(&k, k_sum, &mut out);
+                    let local = from_vec4(out).unwrap_or_else(|_| UnitQuaternion::identity());
+                    if let Some(m) = b.t_models.get(l) {
+                        m.predict_into(&x, &mut out_t);
+                    }
+                    if pose_local {
+                        qs.push(b.example_q[l] * local);
+                        t_sum += w * (b.example_t[l] + b.example_q[l] * Vector3::from(out_t));
+                    } else {
+                        qs.push(local);
+                        t_sum = Vector3::from(out_t);
+                    }
+                }
+                let q = if pose_local { blend(&qs, &weights).unwrap_or(qs[0]) } else { qs[0] };
+                let t = (!b.t_models.is_empty()).then(|| if pose_local { t_sum / weights.iter().sum::<f64>() } else { t_sum });
+                (q, t)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn contiguous_heads_give_the_models_own_predictions_bit_for_bit() {
+        let (ex, f, c) = training_set();
+        for method in [Method::GeometryLocal, Method::Local, Method::Global, Method::GeometryStretch] {
+            for translation_prior in [0.0, 0.5] {
+                let m = Model::fit(&ex, &f, &c, 0, &ModelOptions { translation_prior, ..options(method) }).unwrap();
+                let m = Model::from_bytes(&m.to_bytes()).unwrap();
+                let rig = m.bone_rig().unwrap();
+                assert_eq!(rig.bones.iter().any(|b| !b.t_models.is_empty()), translation_prior > 0.0);
+                for angle in [0.45, -1.0] {
+                    let controls = gather(&bar(21, angle).0, &c);
+                    let (rotations, prior) = rig.predict(&controls, m.kp, method.pose_local());
+                    let reference = predict_from_the_models(rig, &controls, m.kp, method.pose_local());
+                    for (j, (q, t)) in reference.iter().enumerate() {
+                        let r = q.to_rotation_matrix().into_inner();
+                        assert_eq!(rotations[j].as_slice().iter().map(|x| x.to_bits()).collect::<Vec<_>>(), r.as_slice().iter().map(|x| x.to_bits()).collect::<Vec<_>>(), "{method:?} bone {j}");
+                        let got = prior.as_ref().map(|p| p[j]);
+                        assert_eq!(got.map(|v| v.map(f64::to_bits)), t.map(|v| v.map(f64::to_bits)), "{method:?} bone {j} translation");
+                    }
+                }
+            }
+        }
     }
 
     #[test]
