@@ -358,12 +358,12 @@ impl DetailLayer {
     }
 
     /// Bytes a detailed frame reads or writes once each: the per-vertex model data, the
-    /// operators as a frame reads them (the subdivision stencils, the normals' groups of
-    /// [`VertexNormalsOperator::frame_bytes`]), the base (#V × 24), the kept subdivided buffer
+    /// operators as a frame reads them ([`LoopSubdivision::frame_bytes`], the normals' groups
+    /// of [`VertexNormalsOperator::frame_bytes`]), the base (#V × 24), the kept subdivided buffer
     /// and the output (#V_fine × 24 each).
     pub fn frame_bytes(&self) -> usize {
         let nf = self.n_detailed();
-        self.bytes_per_vertex() * nf + self.subdivision.bytes() + self.normals.frame_bytes() + 24 * self.subdivision.n_coarse() + 48 * nf
+        self.bytes_per_vertex() * nf + self.subdivision.frame_bytes() + self.normals.frame_bytes() + 24 * self.subdivision.n_coarse() + 48 * nf
     }
 
     /// The shared per-frame part of `mode`'s displacements: weights over the training

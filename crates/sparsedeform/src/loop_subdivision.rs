@@ -26,6 +26,44 @@ pub struct LoopSubdivision {
     columns: Vec<u32>,
     weights: Vec<f64>,
     fine_faces: Vec<[usize; 3]>,
+    /// The weights as a frame reads them, where they repeat (see [`Patterns`]).
+    patterns: Option<Patterns>,
+}
+
+/// Each row's weights as an index into a few distinct weight sequences: one level of Loop
+/// has one per valence and position of the vertex itself among its sorted columns (and
+/// the edge rule's few orders), so a frame reads 2 bytes a row, not 8 an entry (the
+/// weights were 60% of the operator's bytes), with the same weights in the same order.
+#[derive(Debug, Clone)]
+struct Patterns {
+    /// Row `i`'s weights are `weights[offsets[p]..offsets[p + 1]]`, `p = row[i]`.
+    row: Vec<u16>,
+    offsets: Vec<u32>,
+    weights: Vec<f64>,
+}
+
+impl Patterns {
+    /// `None` where the rows' weights repeat too little to pay (more than 2¹⁶ sequences,
+    /// or more than an eighth of the entries: deeper levels compose many stencils).
+    fn new(offsets: &[u32], weights: &[f64]) -> Option<Self> {
+        let mut index: std::collections::HashMap<Vec<u64>, u16> = std::collections::HashMap::new();
+        let mut p = Patterns { row: Vec::with_capacity(offsets.len().saturating_sub(1)), offsets: vec![0], weights: Vec::new() };
+        for r in offsets.windows(2) {
+            let w = &weights[r[0] as usize..r[1] as usize];
+            let key: Vec<u64> = w.iter().map(|x| x.to_bits()).collect();
+            let next = index.len();
+            let id = *index.entry(key).or_insert_with(|| {
+                p.weights.extend_from_slice(w);
+                p.offsets.push(p.weights.len() as u32);
+                next.min(u16::MAX as usize) as u16
+            });
+            if index.len() > u16::MAX as usize || 8 * p.weights.len() > weights.len() {
+                return None;
+            }
+            p.row.push(id);
+        }
+        Some(p)
+    }
 }
 
 impl LoopSubdivision {
@@ -73,7 +111,8 @@ impl LoopSubdivision {
             }
             offsets.push(columns.len() as u32);
         }
-        Ok(Self { n_coarse: n_vertices, levels, offsets, columns, weights, fine_faces: current_faces })
+        let patterns = Patterns::new(&offsets, &weights);
+        Ok(Self { n_coarse: n_vertices, levels, offsets, columns, weights, fine_faces: current_faces, patterns })
     }
 
     pub fn levels(&self) -> usize {
@@ -108,9 +147,19 @@ impl LoopSubdivision {
         (&self.offsets, &self.columns, &self.weights)
     }
 
-    /// Bytes of the operator's per-frame data (rows, columns, weights).
+    /// Bytes of the operator's data (rows, columns, weights, and their per-frame patterns).
     pub fn bytes(&self) -> usize {
-        4 * (self.offsets.len() + self.columns.len()) + 8 * self.weights.len()
+        let patterns = self.patterns.as_ref().map_or(0, |p| 2 * p.row.len() + 4 * p.offsets.len() + 8 * p.weights.len());
+        4 * (self.offsets.len() + self.columns.len()) + 8 * self.weights.len() + patterns
+    }
+
+    /// Bytes of the operator that one frame reads (on x86-64 with AVX2 and FMA, the
+    /// patterns' rows in place of the offsets and weights where the weights repeat).
+    pub fn frame_bytes(&self) -> usize {
+        match &self.patterns {
+            Some(p) => 2 * p.row.len() + 4 * p.offsets.len() + 8 * p.weights.len() + 4 * self.columns.len(),
+            None => 4 * (self.offsets.len() + self.columns.len()) + 8 * self.weights.len(),
+        }
     }
 
     /// Subdivides one set of coarse positions (#V, unchecked beyond the count): #V_fine.
@@ -149,12 +198,30 @@ impl LoopSubdivision {
         assert_eq!(coarse.len(), self.n_coarse, "coarse vertex count");
         assert!(first + out.len() < self.offsets.len(), "fine rows out of range");
         let o_ptr = out.as_mut_ptr() as *mut f64;
+        // Row `first + i`'s weights, and where its columns start.
+        let row = |i: usize, start: usize| -> (&[f64], usize) {
+            match &self.patterns {
+                // SAFETY: every pattern index and its offsets are in range, by construction
+                // in `Patterns::new`, and a row's pattern is as long as the row.
+                Some(p) => unsafe {
+                    let k = *p.row.get_unchecked(first + i) as usize;
+                    (p.weights.get_unchecked(*p.offsets.get_unchecked(k) as usize..*p.offsets.get_unchecked(k + 1) as usize), start)
+                },
+                // SAFETY: row `first + i` exists (asserted), its entries are within `weights`.
+                None => unsafe {
+                    let r = *self.offsets.get_unchecked(first + i) as usize..*self.offsets.get_unchecked(first + i + 1) as usize;
+                    (self.weights.get_unchecked(r.clone()), r.start)
+                },
+            }
+        };
+        let mut start = self.offsets[first] as usize;
         for i in 0..out.len() {
-            // SAFETY: row `first + i` exists (asserted), its entries are within `columns` and
-            // `weights`, and every column is a coarse vertex, by construction in `new`.
+            let (ws, at) = row(i, start);
+            start = at + ws.len();
+            // SAFETY: the row's entries are within `columns` (its weights are as many), and
+            // every column is a coarse vertex, by construction in `new`.
             unsafe {
-                let r = *self.offsets.get_unchecked(first + i) as usize..*self.offsets.get_unchecked(first + i + 1) as usize;
-                let (cols, ws) = (self.columns.get_unchecked(r.clone()), self.weights.get_unchecked(r));
+                let cols = self.columns.get_unchecked(at..start);
                 let mut s = _mm256_setzero_pd();
                 for (&c, &w) in cols.iter().zip(ws) {
                     s = _mm256_fmadd_pd(_mm256_set1_pd(w), _mm256_maskload_pd(base.add(3 * c as usize), mask), s);
@@ -271,6 +338,28 @@ mod tests {
                 assert!((a[k] - b[k]).abs() <= 4.0 * f64::EPSILON * b[k].abs(), "{a:?} vs {b:?}");
             }
         }
+    }
+
+    #[test]
+    fn weight_patterns_give_the_same_bits_and_fewer_bytes() {
+        // A twice-subdivided octahedron (valences 4 and 6) subdivided once more: its rows'
+        // weights repeat, so a frame reads patterns; they must give the very same bits.
+        let m = octahedron();
+        let fine = LoopSubdivision::new(m.faces(), 6, 2).unwrap();
+        let v: Vec<Vec3> = fine.apply(m.vertices()).iter().enumerate().map(|(i, q)| [q[0] + 1e3, q[1] * 2.0 + (i % 7) as f64 * 1e-3, q[2] - 40.0]).collect();
+        let sub = LoopSubdivision::new(fine.fine_faces(), v.len(), 1).unwrap();
+        let p = sub.patterns.as_ref().expect("one level of Loop repeats its weights");
+        assert!(p.offsets.len() - 1 <= 40, "{} patterns", p.offsets.len() - 1);
+        assert!(sub.frame_bytes() < sub.bytes() / 2);
+        for i in 0..sub.n_fine() {
+            let k = p.row[i] as usize;
+            let want: Vec<f64> = sub.stencil(i).map(|e| e.1).collect();
+            assert_eq!(&p.weights[p.offsets[k] as usize..p.offsets[k + 1] as usize], &want[..]);
+        }
+        let mut plain = sub.clone();
+        plain.patterns = None;
+        let (a, b) = (sub.apply(&v), plain.apply(&v));
+        assert_eq!(a.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>(), b.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>());
     }
 
     #[test]
