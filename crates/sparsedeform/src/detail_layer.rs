@@ -30,7 +30,7 @@ use crate::normal_displacement::{direct_displacements, ray_displacements, Detail
 use crate::normals::VertexNormalsOperator;
 use crate::scalar_kcca::ScalarKcca;
 use crate::taubin_smoothing::TaubinOptions;
-use crate::{Error, Result, Vec3};
+use crate::{Error, Point4, Result, Vec3};
 use rayon::prelude::*;
 use std::time::Instant;
 
@@ -193,9 +193,10 @@ pub struct DetailLayer {
     /// Smoothing of the `Smooth` source (None: separate high-res meshes).
     smoothing: Option<TaubinOptions>,
     stats: ExtractionStats,
-    /// The per-frame subdivided base (#V_fine), reused so that a frame does not page-fault
-    /// fresh megabytes; a concurrent call finds it taken and allocates its own.
-    scratch: std::sync::Mutex<Vec<Vec3>>,
+    /// The per-frame subdivided base (#V_fine), padded (the normals gather one aligned load a
+    /// neighbour), reused so that a frame does not page-fault fresh megabytes; a concurrent
+    /// call finds it taken and allocates its own.
+    scratch: std::sync::Mutex<Vec<Point4>>,
 }
 
 /// A frame's weights over the training examples and the per-vertex gains (None: gain 1).
@@ -360,10 +361,10 @@ impl DetailLayer {
     /// Bytes a detailed frame reads or writes once each: the per-vertex model data, the
     /// operators as a frame reads them ([`LoopSubdivision::frame_bytes`], the normals' groups
     /// of [`VertexNormalsOperator::frame_bytes`]), the base (#V × 24), the kept subdivided buffer
-    /// and the output (#V_fine × 24 each).
+    /// (#V_fine × 32, padded) and the output (#V_fine × 24).
     pub fn frame_bytes(&self) -> usize {
         let nf = self.n_detailed();
-        self.bytes_per_vertex() * nf + self.subdivision.frame_bytes() + self.normals.frame_bytes() + 24 * self.subdivision.n_coarse() + 48 * nf
+        self.bytes_per_vertex() * nf + self.subdivision.frame_bytes() + self.normals.frame_bytes() + 24 * self.subdivision.n_coarse() + 56 * nf
     }
 
     /// The shared per-frame part of `mode`'s displacements: weights over the training
@@ -495,7 +496,7 @@ impl DetailLayer {
         let mut own = Vec::new();
         let mut guard = self.scratch.try_lock().ok();
         let fine = guard.as_deref_mut().unwrap_or(&mut own);
-        fine.resize(self.n_detailed(), [0.0; 3]);
+        fine.resize(self.n_detailed(), Point4::default());
         self.subdivision.apply_into(base, fine);
         times.subdivide = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
@@ -508,7 +509,7 @@ impl DetailLayer {
     /// The detailed vertices `first..first + out.len()` (`first` a multiple of [`CHUNK`]):
     /// their displacements, then each one's fan normal in `fine` and the displacement along
     /// it ([`VertexNormalsOperator::displace_span`]); whether all are finite.
-    fn displace_chunk(&self, first: usize, fine: &[Vec3], w: &[f64], gains: Option<&[f32]>, out: &mut [Vec3]) -> bool {
+    fn displace_chunk(&self, first: usize, fine: &[Point4], w: &[f64], gains: Option<&[f32]>, out: &mut [Vec3]) -> bool {
         let mut h = [0.0f64; CHUNK];
         let h = &mut h[..out.len()];
         self.chunk_displacements(first, w, gains, h);

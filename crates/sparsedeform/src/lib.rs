@@ -56,3 +56,41 @@ pub use mesh::TriMesh;
 
 /// A point or vector in 3D, in `f64`.
 pub type Vec3 = [f64; 3];
+
+/// A point padded to 32 bytes and aligned to them (`x, y, z, 0`), for buffers that a frame
+/// gathers from: each point is one aligned 256-bit load, never split across cache lines.
+#[repr(C, align(32))]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Point4(pub [f64; 4]);
+
+/// The layouts of points that the per-frame gathers read ([`Vec3`], [`Point4`]).
+pub trait Position: Copy + Send + Sync {
+    /// Whether the point is padded to four `f64` (its fourth is zero).
+    const PADDED: bool;
+    fn xyz(&self) -> Vec3;
+    fn from_xyz(v: Vec3) -> Self;
+}
+
+impl Position for Vec3 {
+    const PADDED: bool = false;
+    #[inline]
+    fn xyz(&self) -> Vec3 {
+        *self
+    }
+    #[inline]
+    fn from_xyz(v: Vec3) -> Self {
+        v
+    }
+}
+
+impl Position for Point4 {
+    const PADDED: bool = true;
+    #[inline]
+    fn xyz(&self) -> Vec3 {
+        [self.0[0], self.0[1], self.0[2]]
+    }
+    #[inline]
+    fn from_xyz(v: Vec3) -> Self {
+        Point4([v[0], v[1], v[2], 0.0])
+    }
+}

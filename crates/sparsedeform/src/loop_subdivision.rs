@@ -6,7 +6,7 @@
 //! frame costs one sparse product.
 
 use crate::mesh::{sorted_edge, validate_faces};
-use crate::{Result, Vec3};
+use crate::{Position, Result, Vec3};
 use rayon::prelude::*;
 
 /// `levels` rounds of Loop subdivision of a fixed topology.
@@ -170,9 +170,10 @@ impl LoopSubdivision {
         out
     }
 
-    /// [`Self::apply`] into `out` (#V_fine), e.g. a buffer kept between frames.
+    /// [`Self::apply`] into `out` (#V_fine), e.g. a buffer kept between frames; `out` may
+    /// be padded ([`crate::Point4`], the same bits).
     #[track_caller]
-    pub fn apply_into(&self, coarse: &[Vec3], out: &mut [Vec3]) {
+    pub fn apply_into<P: Position>(&self, coarse: &[Vec3], out: &mut [P]) {
         assert_eq!(coarse.len(), self.n_coarse, "coarse vertex count");
         assert_eq!(out.len(), self.n_fine(), "fine vertex count");
         out.par_chunks_mut(4096).enumerate().for_each(|(chunk, out)| {
@@ -189,7 +190,7 @@ impl LoopSubdivision {
     /// The running CPU must support AVX2.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn rows_into_avx2(&self, first: usize, coarse: &[Vec3], out: &mut [Vec3]) {
+    unsafe fn rows_into_avx2<P: Position>(&self, first: usize, coarse: &[Vec3], out: &mut [P]) {
         use std::arch::x86_64::*;
         // Each point's xyz in one register (no read past a point: the last ends the buffer),
         // the weighted sum in fused multiply-adds (a rounding difference from `rows_into`).
@@ -226,14 +227,19 @@ impl LoopSubdivision {
                 for (&c, &w) in cols.iter().zip(ws) {
                     s = _mm256_fmadd_pd(_mm256_set1_pd(w), _mm256_maskload_pd(base.add(3 * c as usize), mask), s);
                 }
-                _mm_storeu_pd(o_ptr.add(3 * i), _mm256_castpd256_pd128(s));
-                _mm_store_sd(o_ptr.add(3 * i + 2), _mm256_extractf128_pd::<1>(s));
+                if P::PADDED {
+                    // The fourth lane: weights times the masked-out zero, 0.
+                    _mm256_store_pd(o_ptr.add(4 * i), s);
+                } else {
+                    _mm_storeu_pd(o_ptr.add(3 * i), _mm256_castpd256_pd128(s));
+                    _mm_store_sd(o_ptr.add(3 * i + 2), _mm256_extractf128_pd::<1>(s));
+                }
             }
         }
     }
 
     /// Rows `first..first + out.len()` of the product.
-    fn rows_into(&self, first: usize, coarse: &[Vec3], out: &mut [Vec3]) {
+    fn rows_into<P: Position>(&self, first: usize, coarse: &[Vec3], out: &mut [P]) {
         for (i, q) in out.iter_mut().enumerate() {
             let r = self.offsets[first + i] as usize..self.offsets[first + i + 1] as usize;
             let mut s = [0.0; 3];
@@ -243,7 +249,7 @@ impl LoopSubdivision {
                 s[1] += w * p[1];
                 s[2] += w * p[2];
             }
-            *q = s;
+            *q = P::from_xyz(s);
         }
     }
 }
@@ -360,6 +366,10 @@ mod tests {
         plain.patterns = None;
         let (a, b) = (sub.apply(&v), plain.apply(&v));
         assert_eq!(a.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>(), b.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>());
+        // Padded output: the same bits, a zero fourth coordinate.
+        let mut padded = vec![crate::Point4([f64::NAN; 4]); sub.n_fine()];
+        sub.apply_into(&v, &mut padded);
+        assert!(padded.iter().zip(&a).all(|(p, q)| p.0[..3].iter().zip(q).all(|(x, y)| x.to_bits() == y.to_bits()) && p.0[3] == 0.0));
     }
 
     #[test]

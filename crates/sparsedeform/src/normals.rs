@@ -1,7 +1,7 @@
 //! Vertex normals of a triangle mesh.
 
 use crate::mesh::p;
-use crate::{TriMesh, Vec3};
+use crate::{Position, TriMesh, Vec3};
 use nalgebra::Vector3;
 
 /// How face normals are weighted when summed at a vertex.
@@ -219,12 +219,12 @@ impl VertexNormalsOperator {
     /// The unit normal of vertex `i` of `vertices` (#V, unchecked beyond the indexing);
     /// zero where its faces cancel out.
     #[inline]
-    pub fn normal_at(&self, i: usize, vertices: &[Vec3]) -> Vec3 {
-        let p = vertices[i];
+    pub fn normal_at<P: Position>(&self, i: usize, vertices: &[P]) -> Vec3 {
+        let p = vertices[i].xyz();
         let mut s = [0.0f64; 3];
         let mut prev = [0.0f64; 3];
         for &e in &self.fans[self.offsets[i] as usize..self.offsets[i + 1] as usize] {
-            let q = vertices[(e & !FAN_START) as usize];
+            let q = vertices[(e & !FAN_START) as usize].xyz();
             let d = [q[0] - p[0], q[1] - p[1], q[2] - p[2]];
             if e & FAN_START == 0 {
                 s[0] += prev[1] * d[2] - prev[2] * d[1];
@@ -247,14 +247,15 @@ impl VertexNormalsOperator {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     #[inline]
-    pub(crate) unsafe fn normal_at_avx2(&self, i: usize, vertices: &[Vec3]) -> Vec3 {
+    pub(crate) unsafe fn normal_at_avx2<P: Position>(&self, i: usize, vertices: &[P]) -> Vec3 {
         use std::arch::x86_64::*;
         debug_assert_eq!(vertices.len(), self.n_vertices());
-        // xyz lanes, no read past a vertex (the last one ends the buffer).
+        // xyz lanes, no read past a vertex (the last one ends the buffer), or the padded
+        // point whole (its fourth lane zero).
         let mask = _mm256_setr_epi64x(-1, -1, -1, 0);
         let base = vertices.as_ptr() as *const f64;
         // SAFETY (all loads): `i` and every fan entry are below `vertices.len()`.
-        let load = |j: usize| unsafe { _mm256_maskload_pd(base.add(3 * j), mask) };
+        let load = |j: usize| unsafe { if P::PADDED { _mm256_load_pd(base.add(4 * j)) } else { _mm256_maskload_pd(base.add(3 * j), mask) } };
         let p = load(i);
         let mut s = _mm256_setzero_pd();
         let (mut prev_yzx, mut prev_zxy) = (s, s);
@@ -290,8 +291,10 @@ impl VertexNormalsOperator {
     /// That rounds differently from the plain build (`p + h (s / |s|)`, the bits of the
     /// straightforward per-vertex code): both are `f64`, within a few units in the last place
     /// of the normal and of `p` (tested far from the origin).
+    ///
+    /// `vertices` may be padded ([`crate::Point4`]): the same bits, one aligned load a point.
     #[track_caller]
-    pub fn displace_span(&self, span: usize, vertices: &[Vec3], h: &[f64], out: &mut [Vec3]) -> bool {
+    pub fn displace_span<P: Position>(&self, span: usize, vertices: &[P], h: &[f64], out: &mut [Vec3]) -> bool {
         assert_eq!(vertices.len(), self.n_vertices(), "normals: vertex count");
         let first = span * SPAN;
         assert!(first < self.n_vertices(), "normals: span {span} past the vertices");
@@ -307,12 +310,12 @@ impl VertexNormalsOperator {
     }
 
     /// [`Self::displace_span`], one vertex at a time in order.
-    fn displace_span_portable(&self, first: usize, vertices: &[Vec3], h: &[f64], out: &mut [Vec3]) -> bool {
+    fn displace_span_portable<P: Position>(&self, first: usize, vertices: &[P], h: &[f64], out: &mut [Vec3]) -> bool {
         // Stays 0 unless a coordinate is infinite or NaN (`x · 0` is then NaN): no branch per vertex.
         let mut not_finite = 0.0f64;
         for (k, (o, &d)) in out.iter_mut().zip(h).enumerate() {
             let nrm = self.normal_at(first + k, vertices);
-            let p = vertices[first + k];
+            let p = vertices[first + k].xyz();
             *o = [p[0] + d * nrm[0], p[1] + d * nrm[1], p[2] + d * nrm[2]];
             not_finite += (o[0] * 0.0) + (o[1] * 0.0) + (o[2] * 0.0);
         }
@@ -326,15 +329,16 @@ impl VertexNormalsOperator {
     /// entries, `out` and `h` the span's length.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn displace_span_avx2(&self, span: usize, vertices: &[Vec3], h: &[f64], out: &mut [Vec3]) -> bool {
+    unsafe fn displace_span_avx2<P: Position>(&self, span: usize, vertices: &[P], h: &[f64], out: &mut [Vec3]) -> bool {
         use std::arch::x86_64::*;
         let first = span * SPAN;
         let g = &self.groups;
-        // xyz lanes, no read past a vertex (the last one ends the buffer).
+        // xyz lanes, no read past a vertex (the last one ends the buffer), or a padded point.
         let mask = _mm256_setr_epi64x(-1, -1, -1, 0);
         let base = vertices.as_ptr() as *const f64;
-        // SAFETY (all loads): every vertex and fan entry of a group is below `vertices.len()`.
-        let load = |j: u32| unsafe { _mm256_maskload_pd(base.add(3 * j as usize), mask) };
+        // SAFETY (all loads): every vertex and fan entry of a group is below `vertices.len()`;
+        // a padded point is 32-byte aligned.
+        let load = |j: u32| unsafe { if P::PADDED { _mm256_load_pd(base.add(4 * j as usize)) } else { _mm256_maskload_pd(base.add(3 * j as usize), mask) } };
         // Four vertices' x, y, z, lane = vertex.
         let soa = |v: &[u32]| {
             let (a, b, c, d) = (load(v[0]), load(v[1]), load(v[2]), load(v[3]));
@@ -393,7 +397,7 @@ impl VertexNormalsOperator {
             let i = i as usize;
             // SAFETY: AVX2 is there (the caller's contract), `vertices` has the operator's size.
             let nrm = unsafe { self.normal_at_avx2(i, vertices) };
-            let (p, d) = (vertices[i], h[i - first]);
+            let (p, d) = (vertices[i].xyz(), h[i - first]);
             let o = &mut out[i - first];
             *o = [p[0] + d * nrm[0], p[1] + d * nrm[1], p[2] + d * nrm[2]];
             not_finite += (o[0] * 0.0) + (o[1] * 0.0) + (o[2] * 0.0) + d * 0.0;
@@ -404,7 +408,7 @@ impl VertexNormalsOperator {
     /// Normals of `vertices` (#V) into `out` (#V), in parallel.
     /// A vertex whose faces cancel out gets a zero normal.
     #[track_caller]
-    pub fn compute_into(&self, vertices: &[Vec3], out: &mut [Vec3]) {
+    pub fn compute_into<P: Position>(&self, vertices: &[P], out: &mut [Vec3]) {
         use rayon::prelude::*;
         assert_eq!(vertices.len(), self.n_vertices(), "normals: vertex count");
         assert_eq!(out.len(), self.n_vertices(), "normals: output length");
@@ -413,7 +417,7 @@ impl VertexNormalsOperator {
 
     /// Normals of `vertices` (#V), a new vector.
     #[track_caller]
-    pub fn compute(&self, vertices: &[Vec3]) -> Vec<Vec3> {
+    pub fn compute<P: Position>(&self, vertices: &[P]) -> Vec<Vec3> {
         let mut out = vec![[0.0; 3]; vertices.len()];
         self.compute_into(vertices, &mut out);
         out
@@ -653,6 +657,13 @@ mod tests {
                     assert!((a[k] - b[k]).abs() <= 1e-13 * side, "vertex {}: {a:?} vs {b:?}", r.start + i);
                 }
             }
+            // The padded layout: the same bits as the plain one, in either build.
+            let padded: Vec<crate::Point4> = v.iter().map(|&q| crate::Position::from_xyz(q)).collect();
+            let (mut got4, mut want4) = (vec![[f64::NAN; 3]; r.len()], vec![[f64::NAN; 3]; r.len()]);
+            assert!(op.displace_span(span, &padded, &h[r.clone()], &mut got4));
+            assert!(op.displace_span_portable(r.start, &padded, &h[r.clone()], &mut want4));
+            assert_eq!(got4.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>(), got.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>());
+            assert_eq!(want4.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>(), want.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>());
             let mut bad = h[r.clone()].to_vec();
             bad[r.len() / 2] = f64::NAN;
             assert!(!op.displace_span(span, v, &bad, &mut got));
