@@ -86,17 +86,22 @@ pub const SPAN: usize = 4096;
 const LANES: usize = 4;
 
 /// The fans of each span of [`SPAN`] vertices as groups of [`LANES`] vertices that have one
-/// fan each, of one length (lane = vertex: most vertices of a Loop mesh have valence 6, so
-/// seven entries), and the span's other vertices (several fans, or too few of a length to
-/// fill a group), taken one at a time. Built from the fans, kept in memory, not in the model.
+/// fan each, of one length and all closed or all open (lane = vertex: most vertices of a Loop
+/// mesh have valence 6, so seven entries), and the span's other vertices (several fans, or
+/// too few of a kind to fill a group), taken one at a time. A closed fan ends on its first
+/// neighbour again: its group keeps that entry once, and the pass closes the fan with the
+/// first difference it already holds (the same operations, one gather fewer). Built from
+/// the fans, kept in memory, not in the model.
 #[derive(Debug, Clone, Default)]
 struct FanGroups {
     /// Span `s`'s groups are `span_groups[s]..span_groups[s + 1]` (#spans + 1).
     span_groups: Vec<u32>,
     /// Group `g` is `words[group_offsets[g]..group_offsets[g + 1]]` (#G + 1): its [`LANES`]
-    /// vertices, then for each fan position `t` (`t = 0` the fan's first) their neighbours `t`.
+    /// vertices, then for each fan position `t` (`t = 0` the fan's first) their neighbours `t`
+    /// (without the last, the first again, where `closed[g]`).
     group_offsets: Vec<usize>,
     words: Vec<u32>,
+    closed: Vec<bool>,
     /// Span `s`'s other vertices are `rest[span_rest[s]..span_rest[s + 1]]` (#spans + 1).
     span_rest: Vec<u32>,
     rest: Vec<u32>,
@@ -112,22 +117,27 @@ fn fan_groups(offsets: &[u32], fans: &[u32]) -> FanGroups {
         for i in first..(first + SPAN).min(n) {
             let f = &fans[offsets[i] as usize..offsets[i + 1] as usize];
             if f.len() >= 2 && f[1..].iter().all(|&e| e & FAN_START == 0) {
-                if by_len.len() <= f.len() {
-                    by_len.resize(f.len() + 1, Vec::new());
+                // Keyed by length and closedness (`2 · len + closed`).
+                let closed = f.len() >= 3 && f[f.len() - 1] == f[0] & !FAN_START;
+                let key = 2 * f.len() + closed as usize;
+                if by_len.len() <= key {
+                    by_len.resize(key + 1, Vec::new());
                 }
-                by_len[f.len()].push(i as u32);
+                by_len[key].push(i as u32);
             } else {
                 g.rest.push(i as u32);
             }
         }
-        for (len, vs) in by_len.iter_mut().enumerate() {
+        for (key, vs) in by_len.iter_mut().enumerate() {
+            let (len, closed) = (key / 2, key % 2 == 1);
             let mut quads = vs.chunks_exact(LANES);
             for q in &mut quads {
                 g.words.extend_from_slice(q);
-                for t in 0..len {
+                for t in 0..len - closed as usize {
                     g.words.extend(q.iter().map(|&i| fans[offsets[i as usize] as usize + t] & !FAN_START));
                 }
                 g.group_offsets.push(g.words.len());
+                g.closed.push(closed);
             }
             g.rest.extend_from_slice(quads.remainder());
             vs.clear();
@@ -204,7 +214,7 @@ impl VertexNormalsOperator {
     /// regrouped for [`Self::displace_span`]).
     pub fn bytes(&self) -> usize {
         let g = &self.groups;
-        4 * (self.offsets.len() + self.fans.len() + g.span_groups.len() + g.words.len() + g.span_rest.len() + g.rest.len()) + 8 * g.group_offsets.len()
+        4 * (self.offsets.len() + self.fans.len() + g.span_groups.len() + g.words.len() + g.span_rest.len() + g.rest.len()) + 8 * g.group_offsets.len() + g.closed.len()
     }
 
     /// Bytes of the operator that one frame of [`Self::displace_span`]'s vector build reads:
@@ -213,7 +223,7 @@ impl VertexNormalsOperator {
     pub fn frame_bytes(&self) -> usize {
         let g = &self.groups;
         let rest: usize = g.rest.iter().map(|&i| (self.offsets[i as usize + 1] - self.offsets[i as usize]) as usize + 2).sum();
-        4 * (g.span_groups.len() + g.words.len() + g.span_rest.len() + g.rest.len() + rest) + 8 * g.group_offsets.len()
+        4 * (g.span_groups.len() + g.words.len() + g.span_rest.len() + g.rest.len() + rest) + 8 * g.group_offsets.len() + g.closed.len()
     }
 
     /// The unit normal of vertex `i` of `vertices` (#V, unchecked beyond the indexing);
@@ -355,16 +365,25 @@ impl VertexNormalsOperator {
             let (vs, rows) = words.split_at(LANES);
             let p = soa(vs);
             let q = soa(&rows[..LANES]);
-            let mut prev = [_mm256_sub_pd(q[0], p[0]), _mm256_sub_pd(q[1], p[1]), _mm256_sub_pd(q[2], p[2])];
+            let d0 = [_mm256_sub_pd(q[0], p[0]), _mm256_sub_pd(q[1], p[1]), _mm256_sub_pd(q[2], p[2])];
+            let mut prev = d0;
             let mut s = [zero; 3];
-            for row in rows[LANES..].chunks_exact(LANES) {
-                let q = soa(row);
-                let d = [_mm256_sub_pd(q[0], p[0]), _mm256_sub_pd(q[1], p[1]), _mm256_sub_pd(q[2], p[2])];
-                // s += prev × d.
+            // s += prev × d.
+            let cross_add = |s: &mut [__m256d; 3], prev: &[__m256d; 3], d: &[__m256d; 3]| {
                 s[0] = _mm256_fnmadd_pd(prev[2], d[1], _mm256_fmadd_pd(prev[1], d[2], s[0]));
                 s[1] = _mm256_fnmadd_pd(prev[0], d[2], _mm256_fmadd_pd(prev[2], d[0], s[1]));
                 s[2] = _mm256_fnmadd_pd(prev[1], d[0], _mm256_fmadd_pd(prev[0], d[1], s[2]));
+            };
+            for row in rows[LANES..].chunks_exact(LANES) {
+                let q = soa(row);
+                let d = [_mm256_sub_pd(q[0], p[0]), _mm256_sub_pd(q[1], p[1]), _mm256_sub_pd(q[2], p[2])];
+                cross_add(&mut s, &prev, &d);
                 prev = d;
+            }
+            // SAFETY: one flag a group, by construction.
+            if unsafe { *g.closed.get_unchecked(gi) } {
+                // The fan's last neighbour is its first: the same difference, not gathered again.
+                cross_add(&mut s, &prev, &d0);
             }
             let len2 = _mm256_fmadd_pd(s[0], s[0], _mm256_fmadd_pd(s[1], s[1], _mm256_mul_pd(s[2], s[2])));
             let k = [vs[0] as usize - first, vs[1] as usize - first, vs[2] as usize - first, vs[3] as usize - first];
@@ -681,18 +700,26 @@ mod tests {
             let op = VertexNormalsOperator::new(f, v.len()).unwrap();
             let g = &op.groups;
             let mut seen = vec![0u32; v.len()];
+            let mut closed = 0;
             for gi in 0..g.group_offsets.len() - 1 {
                 let w = &g.words[g.group_offsets[gi]..g.group_offsets[gi + 1]];
                 for (k, &i) in w[..LANES].iter().enumerate() {
                     seen[i as usize] += 1;
-                    // The group's neighbours are the vertex's fan, in order.
+                    // The group's neighbours are the vertex's fan, in order (a closed fan
+                    // without its last entry, the first again).
                     let fan: Vec<u32> = op.fans[op.offsets[i as usize] as usize..op.offsets[i as usize + 1] as usize].iter().map(|&e| e & !FAN_START).collect();
-                    let col: Vec<u32> = w[LANES..].chunks_exact(LANES).map(|row| row[k]).collect();
+                    let mut col: Vec<u32> = w[LANES..].chunks_exact(LANES).map(|row| row[k]).collect();
+                    if g.closed[gi] {
+                        col.push(col[0]);
+                        closed += 1;
+                    }
                     assert_eq!(fan, col, "vertex {i}");
                 }
             }
             g.rest.iter().for_each(|&i| seen[i as usize] += 1);
             assert!(seen.iter().all(|&c| c == 1));
+            // Most vertices are interior, their fans closed, in groups.
+            assert!(closed > v.len() / 2, "{closed} of {} vertices in closed groups", v.len());
             four_vertex_pass_matches_the_plain_pass(&op, &v);
         }
     }
