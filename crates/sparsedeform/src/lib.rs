@@ -63,8 +63,10 @@ pub type Vec3 = [f64; 3];
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Point4(pub [f64; 4]);
 
-/// The layouts of points that the per-frame gathers read ([`Vec3`], [`Point4`]).
-pub trait Position: Copy + Send + Sync {
+/// The layouts of points that the per-frame gathers read ([`Vec3`], [`Point4`]); sealed:
+/// the vector passes load a padded point with an aligned 256-bit load, which only
+/// [`Point4`]'s alignment makes sound.
+pub trait Position: sealed::Sealed + Copy + Send + Sync {
     /// Whether the point is padded to four `f64` (its fourth is zero).
     const PADDED: bool;
     fn xyz(&self) -> Vec3;
@@ -93,4 +95,10 @@ impl Position for Point4 {
     fn from_xyz(v: Vec3) -> Self {
         Point4([v[0], v[1], v[2], 0.0])
     }
+}
+
+mod sealed {
+    pub trait Sealed {}
+    impl Sealed for super::Vec3 {}
+    impl Sealed for super::Point4 {}
 }
