@@ -574,9 +574,12 @@ impl Model {
             None => None,
             Some((mode, layer)) => {
                 let x: Vec<f64> = c.iter().flatten().copied().collect();
-                let length = self.rest_length();
-                let bone_x: Option<Vec<f64>> =
-                    (mode == DetailMode::Cascaded).then(|| pose_from_rest.iter().flat_map(|t| bone_feature(&t.rotation, &t.translation, length)).collect());
+                // The bone features (and the rest mesh's size they are scaled by: a pass over
+                // every rest vertex) only for the mode that reads them.
+                let bone_x: Option<Vec<f64>> = (mode == DetailMode::Cascaded).then(|| {
+                    let length = self.rest_length();
+                    pose_from_rest.iter().flat_map(|t| bone_feature(&t.rotation, &t.translation, length)).collect()
+                });
                 layer.blend_weights(mode, &x, bone_x.as_deref())?.map(|weights| DetailWeights { mode, weights })
             }
         };
