@@ -244,18 +244,11 @@ impl KccaRegressor {
     #[track_caller]
     pub fn predict_from_kernel(&self, k: &[f64], k_sum: f64, out: &mut [f64]) {
         assert_eq!(out.len(), self.dy, "KCCA output buffer has the wrong dimension");
-        out.copy_from_slice(&self.offset);
         if self.inv_two_sigma2 == 0.0 {
+            out.copy_from_slice(&self.offset);
             return;
         }
-        for (&kv, p) in k.iter().zip(self.projection.chunks_exact(self.dy)) {
-            for (o, &pc) in out.iter_mut().zip(p) {
-                *o += kv * pc;
-            }
-        }
-        for (o, &t) in out.iter_mut().zip(&self.row_sum_term) {
-            *o -= t * k_sum;
-        }
+        linear_head(&self.offset, &self.row_sum_term, &self.projection, k, k_sum, out);
     }
 
     /// Appends the data of [`Self::predict_from_kernel`] to `buf`, the head
@@ -276,18 +269,9 @@ impl KccaRegressor {
     /// contiguous array are read as one stream.
     #[inline]
     pub fn predict_from_head(head: &[f64], k: &[f64], k_sum: f64, out: &mut [f64]) {
-        let dy = out.len();
-        let (offset, rest) = head.split_at(dy);
-        let (row_sum_term, projection) = rest.split_at(dy);
-        out.copy_from_slice(offset);
-        for (&kv, p) in k.iter().zip(projection.chunks_exact(dy)) {
-            for (o, &pc) in out.iter_mut().zip(p) {
-                *o += kv * pc;
-            }
-        }
-        for (o, &t) in out.iter_mut().zip(row_sum_term) {
-            *o -= t * k_sum;
-        }
+        let (offset, rest) = head.split_at(out.len());
+        let (row_sum_term, projection) = rest.split_at(out.len());
+        linear_head(offset, row_sum_term, projection, k, k_sum, out);
     }
 
     /// Whether `other` has the same centres and kernel width, so a kernel vector computed
@@ -311,6 +295,22 @@ fn kernel_of(inv_two_sigma2: f64, centres: &[f64], x: &[f64], k: &mut [f64]) -> 
         sum += *kv;
     }
     sum
+}
+
+/// `out = offset + Σ_i k_i P_i − k_sum · row_sum_term` (`P_i`: row `i` of `projection`,
+/// `out.len()` long), in that order: the linear head of [`KccaRegressor::predict_from_kernel`]
+/// and [`KccaRegressor::predict_from_head`].
+#[inline]
+fn linear_head(offset: &[f64], row_sum_term: &[f64], projection: &[f64], k: &[f64], k_sum: f64, out: &mut [f64]) {
+    out.copy_from_slice(offset);
+    for (&kv, p) in k.iter().zip(projection.chunks_exact(out.len())) {
+        for (o, &pc) in out.iter_mut().zip(p) {
+            *o += kv * pc;
+        }
+    }
+    for (o, &t) in out.iter_mut().zip(row_sum_term) {
+        *o -= t * k_sum;
+    }
 }
 
 /// `argmin_G |U G − Y|²` (minimum norm) for the small `n × d` `U`, via its SVD.

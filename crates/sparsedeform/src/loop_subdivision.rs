@@ -51,11 +51,12 @@ impl Patterns {
         for r in offsets.windows(2) {
             let w = &weights[r[0] as usize..r[1] as usize];
             let key: Vec<u64> = w.iter().map(|x| x.to_bits()).collect();
-            let next = index.len();
+            // Below 2¹⁶: the loop returns as soon as there are more sequences.
+            let next = index.len() as u16;
             let id = *index.entry(key).or_insert_with(|| {
                 p.weights.extend_from_slice(w);
                 p.offsets.push(p.weights.len() as u32);
-                next.min(u16::MAX as usize) as u16
+                next
             });
             if index.len() > u16::MAX as usize || 8 * p.weights.len() > weights.len() {
                 return None;

@@ -259,7 +259,7 @@ struct BoneHeads {
     first: Vec<usize>,
     /// Per group: its leader's first model's kernel head
     /// ([`KccaRegressor::append_kernel_head`]), `data[start..end]`, just before the group's
-    /// heads (the global methods' one kernel step a group).
+    /// heads (the global methods' one kernel step a group; empty for the pose-local ones).
     kernels: Vec<(usize, usize)>,
     entries: Vec<HeadEntry>,
     data: Vec<f64>,
@@ -286,7 +286,8 @@ enum TranslationHead {
 }
 
 impl BoneHeads {
-    fn new(bones: &[BoneModel], groups: &[Vec<usize>]) -> Self {
+    /// `pose_local`: the method's models are per pose (no group-wide kernel head kept).
+    fn new(bones: &[BoneModel], groups: &[Vec<usize>], pose_local: bool) -> Self {
         let mut first = Vec::with_capacity(bones.len() + 1);
         first.push(0);
         for b in bones {
@@ -294,9 +295,11 @@ impl BoneHeads {
         }
         let mut h = BoneHeads { entries: vec![HeadEntry::default(); *first.last().unwrap_or(&0)], first, ..Default::default() };
         for members in groups {
-            let k = h.data.len();
-            bones[members[0]].models[0].append_kernel_head(&mut h.data);
-            h.kernels.push((k, h.data.len()));
+            if !pose_local {
+                let k = h.data.len();
+                bones[members[0]].models[0].append_kernel_head(&mut h.data);
+                h.kernels.push((k, h.data.len()));
+            }
             for &j in members {
                 let b = &bones[j];
                 let shared = b.t_models.len() == b.models.len() && b.t_models.iter().zip(&b.models).all(|(t, m)| t.shares_kernel_with(m));
@@ -862,7 +865,7 @@ impl Model {
                 None
             };
             let groups = kernel_groups(&bones);
-            let heads = BoneHeads::new(&bones, &groups);
+            let heads = BoneHeads::new(&bones, &groups, method.pose_local());
             let lbs = LbsOperator::new(&weights).map_err(|e| Error::Format(format!("model file: skinning weights: {e}")))?;
             Predictor::Bones(BoneRig { face_bone, weights, lbs, bones, lbs_errors, poisson, stretch, groups, heads })
         } else {
@@ -1110,7 +1113,7 @@ impl BoneRig {
             None
         };
         let groups = kernel_groups(&models);
-        let heads = BoneHeads::new(&models, &groups);
+        let heads = BoneHeads::new(&models, &groups, options.method.pose_local());
         let lbs = LbsOperator::new(&weights)?;
         Ok(BoneRig { face_bone: bones.face_bone, weights, lbs, bones: models, lbs_errors: errors, poisson, stretch, groups, heads })
     }
