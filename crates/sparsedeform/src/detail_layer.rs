@@ -30,7 +30,7 @@ use crate::normal_displacement::{direct_displacements, ray_displacements, Detail
 use crate::normals::VertexNormalsOperator;
 use crate::scalar_kcca::ScalarKcca;
 use crate::taubin_smoothing::TaubinOptions;
-use crate::{Error, Point4, Result, Vec3};
+use crate::{Error, Point4f, Result, Vec3};
 use rayon::prelude::*;
 use std::time::Instant;
 
@@ -193,10 +193,25 @@ pub struct DetailLayer {
     /// Smoothing of the `Smooth` source (None: separate high-res meshes).
     smoothing: Option<TaubinOptions>,
     stats: ExtractionStats,
-    /// The per-frame subdivided base (#V_fine), padded (the normals gather one aligned load a
-    /// neighbour), reused so that a frame does not page-fault fresh megabytes; a concurrent
-    /// call finds it taken and allocates its own.
-    scratch: std::sync::Mutex<Vec<Point4>>,
+    /// The per-frame subdivided base (#V_fine) in `f32` relative to the base's bounding-box
+    /// centre, padded (the normals gather one aligned load a neighbour, at half the bytes of
+    /// `f64`), reused so that a frame does not page-fault fresh megabytes; a concurrent call
+    /// finds it taken and allocates its own.
+    scratch: std::sync::Mutex<Vec<Point4f>>,
+}
+
+/// The centre of `points`' bounding box (the origin of a frame's `f32` buffer), skipping
+/// non-finite coordinates (a non-finite base is reported by the frame's finiteness check).
+/// Written as comparisons that compile to vector minima and maxima: this runs every frame.
+fn box_centre(points: &[Vec3]) -> Vec3 {
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for q in points {
+        for k in 0..3 {
+            lo[k] = if q[k] < lo[k] { q[k] } else { lo[k] };
+            hi[k] = if q[k] > hi[k] { q[k] } else { hi[k] };
+        }
+    }
+    std::array::from_fn(|k| if lo[k] <= hi[k] && (hi[k] - lo[k]).is_finite() { 0.5 * lo[k] + 0.5 * hi[k] } else { 0.0 })
 }
 
 /// A frame's weights over the training examples and the per-vertex gains (None: gain 1).
@@ -361,10 +376,10 @@ impl DetailLayer {
     /// Bytes a detailed frame reads or writes once each: the per-vertex model data, the
     /// operators as a frame reads them ([`LoopSubdivision::frame_bytes`], the normals' groups
     /// of [`VertexNormalsOperator::frame_bytes`]), the base (#V × 24), the kept subdivided buffer
-    /// (#V_fine × 32, padded) and the output (#V_fine × 24).
+    /// (#V_fine × 16, [`Point4f`]) and the output (#V_fine × 24).
     pub fn frame_bytes(&self) -> usize {
         let nf = self.n_detailed();
-        self.bytes_per_vertex() * nf + self.subdivision.frame_bytes() + self.normals.frame_bytes() + 24 * self.subdivision.n_coarse() + 56 * nf
+        self.bytes_per_vertex() * nf + self.subdivision.frame_bytes() + self.normals.frame_bytes() + 24 * self.subdivision.n_coarse() + (16 + 24) * nf
     }
 
     /// The shared per-frame part of `mode`'s displacements: weights over the training
@@ -485,7 +500,7 @@ impl DetailLayer {
         let mut times = DetailTimes::default();
         let t0 = Instant::now();
         let Some((w, gains)) = weights else {
-            self.subdivision.apply_into(base, out);
+            self.subdivision.apply_into(base, [0.0; 3], out);
             times.subdivide = t0.elapsed().as_secs_f64();
             let finite = out.par_iter().all(|q| q.iter().all(|x| x.is_finite()));
             return Ok((times, finite));
@@ -493,15 +508,20 @@ impl DetailLayer {
         // The subdivided base goes to a buffer kept between frames (a fresh one would cost a
         // page fault per 4 KiB); the detailed mesh is then written once, by one pass that
         // takes each vertex's normal from its neighbours in that buffer and displaces it.
+        // The buffer is `f32` relative to the base's bounding-box centre: the subdivided
+        // points lie in that box (each is a convex combination of base vertices), so each
+        // coordinate is within 2^-25 of the box's side of its `f64` value (the error budget
+        // is in `docs/performance.md`, fifth round).
+        let origin = box_centre(base);
         let mut own = Vec::new();
         let mut guard = self.scratch.try_lock().ok();
         let fine = guard.as_deref_mut().unwrap_or(&mut own);
-        fine.resize(self.n_detailed(), Point4::default());
-        self.subdivision.apply_into(base, fine);
+        fine.resize(self.n_detailed(), Point4f::default());
+        self.subdivision.apply_into(base, origin, fine);
         times.subdivide = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
         let fine = &fine[..];
-        let finite = out.par_chunks_mut(CHUNK).enumerate().map(|(c, out)| self.displace_chunk(c * CHUNK, fine, w, gains, out)).reduce(|| true, |a, b| a && b);
+        let finite = out.par_chunks_mut(CHUNK).enumerate().map(|(c, out)| self.displace_chunk(c * CHUNK, fine, origin, w, gains, out)).reduce(|| true, |a, b| a && b);
         times.normals_and_displace = t1.elapsed().as_secs_f64();
         Ok((times, finite))
     }
@@ -509,11 +529,11 @@ impl DetailLayer {
     /// The detailed vertices `first..first + out.len()` (`first` a multiple of [`CHUNK`]):
     /// their displacements, then each one's fan normal in `fine` and the displacement along
     /// it ([`VertexNormalsOperator::displace_span`]); whether all are finite.
-    fn displace_chunk(&self, first: usize, fine: &[Point4], w: &[f64], gains: Option<&[f32]>, out: &mut [Vec3]) -> bool {
+    fn displace_chunk(&self, first: usize, fine: &[Point4f], origin: Vec3, w: &[f64], gains: Option<&[f32]>, out: &mut [Vec3]) -> bool {
         let mut h = [0.0f64; CHUNK];
         let h = &mut h[..out.len()];
         self.chunk_displacements(first, w, gains, h);
-        self.normals.displace_span(first / CHUNK, fine, h, out)
+        self.normals.displace_span(first / CHUNK, fine, origin, h, out)
     }
 
     /// The displacements of the detailed vertices `first..first + h.len()` (`first` a multiple
@@ -837,9 +857,12 @@ mod tests {
             for mode in [DetailMode::Predicted, DetailMode::Static, DetailMode::None] {
                 let (got, _) = layer.synthesize(&base, mode, &[0.3], None).unwrap();
                 assert_eq!(got.len(), want.len());
+                // Without displacement, exact; with it, each position comes from the frame's
+                // `f32` buffer relative to the box centre: within 2^-25 of the side (2 here).
+                let tol = if mode == DetailMode::None { 1e-15 } else { 2f64.powi(-25) * 2.0 * (1.0 + 1e-9) };
                 for (a, b) in got.iter().zip(&want) {
                     for k in 0..3 {
-                        assert!((a[k] - b[k]).abs() < 1e-15, "levels {levels} {}: {a:?} vs {b:?}", mode.name());
+                        assert!((a[k] - b[k]).abs() <= tol, "levels {levels} {}: {a:?} vs {b:?}", mode.name());
                     }
                 }
             }
@@ -956,11 +979,17 @@ mod tests {
                     assert!((b[i] - want).abs() <= 1e-14 * (1.0 + want.abs()), "vertex {i} (plain): {} vs {want}", b[i]);
                 }
             }
+            // The frame's buffer is `f32` relative to the box centre (300 units away from the
+            // coordinates' origin): each position within 2^-25 of the side, each normal's
+            // direction within a few 2^-24 · side / (shortest edge) (a difference of two
+            // rounded points over the edge), times the displacement; 16 for the fan's shape.
+            let shortest = sub.fine_faces().iter().flat_map(|t| (0..3).map(move |k| (t[k], t[(k + 1) % 3]))).map(|(a, b)| (0..3).map(|k| (fine[a][k] - fine[b][k]).powi(2)).sum::<f64>().sqrt()).fold(f64::INFINITY, f64::min);
             let (got, _) = layer.synthesize(&posed, DetailMode::Predicted, &[x], None).unwrap();
             for i in 0..fine.len() {
+                let tol = 2f64.powi(-24) * side * (1.0 + 16.0 * h[i].abs() / shortest);
                 for k in 0..3 {
                     let want = fine[i][k] + h[i] * nrm[i][k];
-                    assert!((got[i][k] - want).abs() < 1e-12 * side, "vertex {i}: {:?} vs {want}", got[i]);
+                    assert!((got[i][k] - want).abs() <= tol, "vertex {i}: {:?} vs {want}", got[i]);
                 }
             }
         }

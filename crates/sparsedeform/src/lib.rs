@@ -57,19 +57,24 @@ pub use mesh::TriMesh;
 /// A point or vector in 3D, in `f64`.
 pub type Vec3 = [f64; 3];
 
-/// A point padded to 32 bytes and aligned to them (`x, y, z, 0`), for buffers that a frame
-/// gathers from: each point is one aligned 256-bit load, never split across cache lines.
-#[repr(C, align(32))]
+/// A point of a per-frame buffer in `f32`, padded to 16 bytes and aligned to them
+/// (`x, y, z, 0`): its offset from the buffer's origin (a point near the mesh, e.g. the
+/// centre of the mesh's bounding box), so that `f32` keeps 2^-24 of the mesh's size
+/// however far the mesh is from the coordinates' origin. Each point is one aligned 128-bit
+/// load, never split across cache lines, at half the bytes of `f64`.
+#[repr(C, align(16))]
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct Point4(pub [f64; 4]);
+pub struct Point4f(pub [f32; 4]);
 
-/// The layouts of points that the per-frame gathers read ([`Vec3`], [`Point4`]); sealed:
-/// the vector passes load a padded point with an aligned 256-bit load, which only
-/// [`Point4`]'s alignment makes sound.
+/// The layouts of points that the per-frame gathers read ([`Vec3`], [`Point4f`]); sealed:
+/// the vector passes load a padded point with an aligned 128-bit load, which only
+/// [`Point4f`]'s alignment makes sound.
 pub trait Position: sealed::Sealed + Copy + Send + Sync {
-    /// Whether the point is padded to four `f64` (its fourth is zero).
+    /// Whether the point is [`Point4f`] (four `f32`, the fourth zero).
     const PADDED: bool;
+    /// The coordinates, relative to the buffer's origin.
     fn xyz(&self) -> Vec3;
+    /// The point at `v`, relative to the buffer's origin (rounded to `f32` where padded).
     fn from_xyz(v: Vec3) -> Self;
 }
 
@@ -85,20 +90,20 @@ impl Position for Vec3 {
     }
 }
 
-impl Position for Point4 {
+impl Position for Point4f {
     const PADDED: bool = true;
     #[inline]
     fn xyz(&self) -> Vec3 {
-        [self.0[0], self.0[1], self.0[2]]
+        [self.0[0] as f64, self.0[1] as f64, self.0[2] as f64]
     }
     #[inline]
     fn from_xyz(v: Vec3) -> Self {
-        Point4([v[0], v[1], v[2], 0.0])
+        Point4f([v[0] as f32, v[1] as f32, v[2] as f32, 0.0])
     }
 }
 
 mod sealed {
     pub trait Sealed {}
     impl Sealed for super::Vec3 {}
-    impl Sealed for super::Point4 {}
+    impl Sealed for super::Point4f {}
 }

@@ -167,23 +167,25 @@ impl LoopSubdivision {
     #[track_caller]
     pub fn apply(&self, coarse: &[Vec3]) -> Vec<Vec3> {
         let mut out = vec![[0.0; 3]; self.n_fine()];
-        self.apply_into(coarse, &mut out);
+        self.apply_into(coarse, [0.0; 3], &mut out);
         out
     }
 
-    /// [`Self::apply`] into `out` (#V_fine), e.g. a buffer kept between frames; `out` may
-    /// be padded ([`crate::Point4`], the same bits).
+    /// [`Self::apply`] into `out` (#V_fine), e.g. a buffer kept between frames, relative to
+    /// `origin` (each row's `f64` sum minus `origin`; `[0; 3]` gives the bits of
+    /// [`Self::apply`]). `out` may be [`crate::Point4f`]: the same sums minus `origin`,
+    /// rounded to `f32`.
     #[track_caller]
-    pub fn apply_into<P: Position>(&self, coarse: &[Vec3], out: &mut [P]) {
+    pub fn apply_into<P: Position>(&self, coarse: &[Vec3], origin: Vec3, out: &mut [P]) {
         assert_eq!(coarse.len(), self.n_coarse, "coarse vertex count");
         assert_eq!(out.len(), self.n_fine(), "fine vertex count");
         out.par_chunks_mut(4096).enumerate().for_each(|(chunk, out)| {
             #[cfg(target_arch = "x86_64")]
             if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
                 // SAFETY: the running CPU supports AVX2 and FMA, checked just above.
-                return unsafe { self.rows_into_avx2(chunk * 4096, coarse, out) };
+                return unsafe { self.rows_into_avx2(chunk * 4096, coarse, origin, out) };
             }
-            self.rows_into(chunk * 4096, coarse, out)
+            self.rows_into(chunk * 4096, coarse, origin, out)
         });
     }
 
@@ -191,7 +193,7 @@ impl LoopSubdivision {
     /// The running CPU must support AVX2.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn rows_into_avx2<P: Position>(&self, first: usize, coarse: &[Vec3], out: &mut [P]) {
+    unsafe fn rows_into_avx2<P: Position>(&self, first: usize, coarse: &[Vec3], origin: Vec3, out: &mut [P]) {
         use std::arch::x86_64::*;
         // Each point's xyz in one register (no read past a point: the last ends the buffer),
         // the weighted sum in fused multiply-adds (a rounding difference from `rows_into`).
@@ -200,6 +202,8 @@ impl LoopSubdivision {
         assert_eq!(coarse.len(), self.n_coarse, "coarse vertex count");
         assert!(first + out.len() < self.offsets.len(), "fine rows out of range");
         let o_ptr = out.as_mut_ptr() as *mut f64;
+        let o32 = out.as_mut_ptr() as *mut f32;
+        let orig = _mm256_setr_pd(origin[0], origin[1], origin[2], 0.0);
         // Row `first + i`'s weights, and where its columns start.
         let row = |i: usize, start: usize| -> (&[f64], usize) {
             match &self.patterns {
@@ -228,9 +232,11 @@ impl LoopSubdivision {
                 for (&c, &w) in cols.iter().zip(ws) {
                     s = _mm256_fmadd_pd(_mm256_set1_pd(w), _mm256_maskload_pd(base.add(3 * c as usize), mask), s);
                 }
+                let s = _mm256_sub_pd(s, orig);
                 if P::PADDED {
-                    // The fourth lane: weights times the masked-out zero, 0.
-                    _mm256_store_pd(o_ptr.add(4 * i), s);
+                    // The fourth lane: weights times the masked-out zero, 0. SAFETY: a
+                    // `Point4f` is four f32, 16-byte aligned.
+                    _mm_store_ps(o32.add(4 * i), _mm256_cvtpd_ps(s));
                 } else {
                     _mm_storeu_pd(o_ptr.add(3 * i), _mm256_castpd256_pd128(s));
                     _mm_store_sd(o_ptr.add(3 * i + 2), _mm256_extractf128_pd::<1>(s));
@@ -240,7 +246,7 @@ impl LoopSubdivision {
     }
 
     /// Rows `first..first + out.len()` of the product.
-    fn rows_into<P: Position>(&self, first: usize, coarse: &[Vec3], out: &mut [P]) {
+    fn rows_into<P: Position>(&self, first: usize, coarse: &[Vec3], origin: Vec3, out: &mut [P]) {
         for (i, q) in out.iter_mut().enumerate() {
             let r = self.offsets[first + i] as usize..self.offsets[first + i + 1] as usize;
             let mut s = [0.0; 3];
@@ -250,7 +256,7 @@ impl LoopSubdivision {
                 s[1] += w * p[1];
                 s[2] += w * p[2];
             }
-            *q = P::from_xyz(s);
+            *q = P::from_xyz([s[0] - origin[0], s[1] - origin[1], s[2] - origin[2]]);
         }
     }
 }
@@ -339,7 +345,7 @@ mod tests {
         let coarse: Vec<Vec3> = m.vertices().iter().enumerate().map(|(i, q)| [q[0] * 3.0 + 1e4, q[1] - 2e3 + i as f64 * 0.1, q[2] * 0.7 + 5e2]).collect();
         let got = sub.apply(&coarse);
         let mut plain = vec![[0.0; 3]; sub.n_fine()];
-        sub.rows_into(0, &coarse, &mut plain);
+        sub.rows_into(0, &coarse, [0.0; 3], &mut plain);
         for (a, b) in got.iter().zip(&plain) {
             for k in 0..3 {
                 assert!((a[k] - b[k]).abs() <= 4.0 * f64::EPSILON * b[k].abs(), "{a:?} vs {b:?}");
@@ -367,10 +373,12 @@ mod tests {
         plain.patterns = None;
         let (a, b) = (sub.apply(&v), plain.apply(&v));
         assert_eq!(a.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>(), b.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>());
-        // Padded output: the same bits, a zero fourth coordinate.
-        let mut padded = vec![crate::Point4([f64::NAN; 4]); sub.n_fine()];
-        sub.apply_into(&v, &mut padded);
-        assert!(padded.iter().zip(&a).all(|(p, q)| p.0[..3].iter().zip(q).all(|(x, y)| x.to_bits() == y.to_bits()) && p.0[3] == 0.0));
+        // Padded output relative to an origin near the mesh: the same sums minus the origin,
+        // rounded to f32 (to the bit), a zero fourth coordinate.
+        let origin = [1e3 + 0.25, 0.5, -40.0];
+        let mut padded = vec![crate::Point4f([f32::NAN; 4]); sub.n_fine()];
+        sub.apply_into(&v, origin, &mut padded);
+        assert!(padded.iter().zip(&a).all(|(p, q)| (0..3).all(|k| p.0[k].to_bits() == ((q[k] - origin[k]) as f32).to_bits()) && p.0[3] == 0.0));
     }
 
     #[test]

@@ -1891,13 +1891,15 @@ mod tests {
                 let g = mean[i] + w.iter().enumerate().map(|(f, wf)| wf * targets[f * nf + i]).sum::<f64>();
                 assert!((g - h[i]).abs() <= 1e-12 * scale, "{} vertex {i}: {g} vs {}", mode.name(), h[i]);
             }
-            // With identity bones the engine rig draws exactly the synthesis of those bones.
+            // With identity bones the engine rig draws the synthesis of those bones: the same
+            // displacements along the same normals, to the synthesis's `f32` buffer (within
+            // 2^-25 of the bbox's side a position, plus the normals' rounding).
             let rig = m.blend_shape_rig(mode, None).unwrap();
             let still = RigFrame { pose_from_rest: vec![RigidTransform::identity(); m.n_bones()], detail: frame.detail.clone() };
             let engine = rig.pose(&still).unwrap();
             let (_, exact) = m.apply_rig_frame_detailed(&still).unwrap();
             let d = engine.iter().zip(&exact).map(|(a, b)| (0..3).map(|k| (a[k] - b[k]).abs()).fold(0.0, f64::max)).fold(0.0, f64::max);
-            assert!(d < 1e-12, "{}: {d}", mode.name());
+            assert!(d < 1e-7 * length, "{}: {d} of {length}", mode.name());
             // The posed rig approximates the synthesis; both differ from the rest.
             let (_, truth) = m.apply_rig_frame_detailed(&frame).unwrap();
             let posed = rig.pose(&frame).unwrap();

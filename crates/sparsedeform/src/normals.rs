@@ -261,11 +261,13 @@ impl VertexNormalsOperator {
         use std::arch::x86_64::*;
         debug_assert_eq!(vertices.len(), self.n_vertices());
         // xyz lanes, no read past a vertex (the last one ends the buffer), or the padded
-        // point whole (its fourth lane zero).
+        // point whole (its fourth lane zero), widened to f64.
         let mask = _mm256_setr_epi64x(-1, -1, -1, 0);
         let base = vertices.as_ptr() as *const f64;
-        // SAFETY (all loads): `i` and every fan entry are below `vertices.len()`.
-        let load = |j: usize| unsafe { if P::PADDED { _mm256_load_pd(base.add(4 * j)) } else { _mm256_maskload_pd(base.add(3 * j), mask) } };
+        let base32 = vertices.as_ptr() as *const f32;
+        // SAFETY (all loads): `i` and every fan entry are below `vertices.len()`; a padded
+        // point is 16-byte aligned.
+        let load = |j: usize| unsafe { if P::PADDED { _mm256_cvtps_pd(_mm_load_ps(base32.add(4 * j))) } else { _mm256_maskload_pd(base.add(3 * j), mask) } };
         let p = load(i);
         let mut s = _mm256_setzero_pd();
         let (mut prev_yzx, mut prev_zxy) = (s, s);
@@ -290,9 +292,10 @@ impl VertexNormalsOperator {
     }
 
     /// The vertices of span `span` (`i ∈ first..first + out.len()`, `first = span · SPAN`)
-    /// displaced along their unit normals in `vertices` (#V): `out[i − first] = p_i + h[i −
-    /// first] · n_i` with `n_i` of [`Self::normal_at`] (a vertex whose faces cancel out stays
-    /// at `p_i`); `out` and `h` as long as the span. Whether every coordinate written (and
+    /// displaced along their unit normals in `vertices` (#V, relative to `origin`):
+    /// `out[i − first] = origin + p_i + h[i − first] · n_i` with `n_i` of [`Self::normal_at`]
+    /// (a vertex whose faces cancel out stays at `origin + p_i`); `out` and `h` as long as
+    /// the span. Whether every coordinate written (and
     /// every `h`) is finite. This is the detail layer's per-frame pass (Eq. 4).
     ///
     /// On x86-64 CPUs with AVX2 and FMA, four vertices at a time ([`FanGroups`]): the
@@ -302,9 +305,10 @@ impl VertexNormalsOperator {
     /// straightforward per-vertex code): both are `f64`, within a few units in the last place
     /// of the normal and of `p` (tested far from the origin).
     ///
-    /// `vertices` may be padded ([`crate::Point4`]): the same bits, one aligned load a point.
+    /// `vertices` may be [`crate::Point4f`]: one aligned load a point, widened to `f64`, and
+    /// the same operations.
     #[track_caller]
-    pub fn displace_span<P: Position>(&self, span: usize, vertices: &[P], h: &[f64], out: &mut [Vec3]) -> bool {
+    pub fn displace_span<P: Position>(&self, span: usize, vertices: &[P], origin: Vec3, h: &[f64], out: &mut [Vec3]) -> bool {
         assert_eq!(vertices.len(), self.n_vertices(), "normals: vertex count");
         let first = span * SPAN;
         assert!(first < self.n_vertices(), "normals: span {span} past the vertices");
@@ -314,18 +318,19 @@ impl VertexNormalsOperator {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
             // SAFETY: AVX2 and FMA checked just above; the lengths checked above.
-            return unsafe { self.displace_span_avx2(span, vertices, h, out) };
+            return unsafe { self.displace_span_avx2(span, vertices, origin, h, out) };
         }
-        self.displace_span_portable(first, vertices, h, out)
+        self.displace_span_portable(first, vertices, origin, h, out)
     }
 
     /// [`Self::displace_span`], one vertex at a time in order.
-    fn displace_span_portable<P: Position>(&self, first: usize, vertices: &[P], h: &[f64], out: &mut [Vec3]) -> bool {
+    fn displace_span_portable<P: Position>(&self, first: usize, vertices: &[P], origin: Vec3, h: &[f64], out: &mut [Vec3]) -> bool {
         // Stays 0 unless a coordinate is infinite or NaN (`x · 0` is then NaN): no branch per vertex.
         let mut not_finite = 0.0f64;
         for (k, (o, &d)) in out.iter_mut().zip(h).enumerate() {
             let nrm = self.normal_at(first + k, vertices);
-            let p = vertices[first + k].xyz();
+            let q = vertices[first + k].xyz();
+            let p = [origin[0] + q[0], origin[1] + q[1], origin[2] + q[2]];
             *o = [p[0] + d * nrm[0], p[1] + d * nrm[1], p[2] + d * nrm[2]];
             not_finite += (o[0] * 0.0) + (o[1] * 0.0) + (o[2] * 0.0);
         }
@@ -339,16 +344,18 @@ impl VertexNormalsOperator {
     /// entries, `out` and `h` the span's length.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn displace_span_avx2<P: Position>(&self, span: usize, vertices: &[P], h: &[f64], out: &mut [Vec3]) -> bool {
+    unsafe fn displace_span_avx2<P: Position>(&self, span: usize, vertices: &[P], origin: Vec3, h: &[f64], out: &mut [Vec3]) -> bool {
         use std::arch::x86_64::*;
         let first = span * SPAN;
         let g = &self.groups;
         // xyz lanes, no read past a vertex (the last one ends the buffer), or a padded point.
         let mask = _mm256_setr_epi64x(-1, -1, -1, 0);
         let base = vertices.as_ptr() as *const f64;
+        let base32 = vertices.as_ptr() as *const f32;
         // SAFETY (all loads): every vertex and fan entry of a group is below `vertices.len()`;
-        // a padded point is 32-byte aligned.
-        let load = |j: u32| unsafe { if P::PADDED { _mm256_load_pd(base.add(4 * j as usize)) } else { _mm256_maskload_pd(base.add(3 * j as usize), mask) } };
+        // a padded point is 16-byte aligned.
+        let load = |j: u32| unsafe { if P::PADDED { _mm256_cvtps_pd(_mm_load_ps(base32.add(4 * j as usize))) } else { _mm256_maskload_pd(base.add(3 * j as usize), mask) } };
+        let (ox, oy, oz) = (_mm256_set1_pd(origin[0]), _mm256_set1_pd(origin[1]), _mm256_set1_pd(origin[2]));
         // Four vertices' x, y, z, lane = vertex.
         let soa = |v: &[u32]| {
             let (a, b, c, d) = (load(v[0]), load(v[1]), load(v[2]), load(v[3]));
@@ -391,7 +398,7 @@ impl VertexNormalsOperator {
             let hv = unsafe { _mm256_setr_pd(*h.get_unchecked(k[0]), *h.get_unchecked(k[1]), *h.get_unchecked(k[2]), *h.get_unchecked(k[3])) };
             // h / |s|, and 0 where the faces cancel out (`h` still enters the finiteness check).
             let f = _mm256_and_pd(_mm256_div_pd(hv, _mm256_sqrt_pd(len2)), _mm256_cmp_pd::<_CMP_GT_OQ>(len2, zero));
-            let o = [_mm256_fmadd_pd(f, s[0], p[0]), _mm256_fmadd_pd(f, s[1], p[1]), _mm256_fmadd_pd(f, s[2], p[2])];
+            let o = [_mm256_fmadd_pd(f, s[0], _mm256_add_pd(ox, p[0])), _mm256_fmadd_pd(f, s[1], _mm256_add_pd(oy, p[1])), _mm256_fmadd_pd(f, s[2], _mm256_add_pd(oz, p[2]))];
             bad = _mm256_fmadd_pd(o[0], zero, _mm256_fmadd_pd(o[1], zero, _mm256_fmadd_pd(o[2], zero, _mm256_fmadd_pd(hv, zero, bad))));
             // Back to xyz per vertex: (x, y) pairs from the interleaved x and y, z lane by lane.
             let (xy02, xy13) = (_mm256_unpacklo_pd(o[0], o[1]), _mm256_unpackhi_pd(o[0], o[1]));
@@ -416,7 +423,8 @@ impl VertexNormalsOperator {
             let i = i as usize;
             // SAFETY: AVX2 is there (the caller's contract), `vertices` has the operator's size.
             let nrm = unsafe { self.normal_at_avx2(i, vertices) };
-            let (p, d) = (vertices[i].xyz(), h[i - first]);
+            let (q, d) = (vertices[i].xyz(), h[i - first]);
+            let p = [origin[0] + q[0], origin[1] + q[1], origin[2] + q[2]];
             let o = &mut out[i - first];
             *o = [p[0] + d * nrm[0], p[1] + d * nrm[1], p[2] + d * nrm[2]];
             not_finite += (o[0] * 0.0) + (o[1] * 0.0) + (o[2] * 0.0) + d * 0.0;
@@ -669,24 +677,32 @@ mod tests {
             let r = span * SPAN..((span + 1) * SPAN).min(v.len());
             let mut got = vec![[f64::NAN; 3]; r.len()];
             let mut want = got.clone();
-            assert!(op.displace_span(span, v, &h[r.clone()], &mut got));
-            assert!(op.displace_span_portable(r.start, v, &h[r.clone()], &mut want));
+            assert!(op.displace_span(span, v, [0.0; 3], &h[r.clone()], &mut got));
+            assert!(op.displace_span_portable(r.start, v, [0.0; 3], &h[r.clone()], &mut want));
             for (i, (a, b)) in got.iter().zip(&want).enumerate() {
                 for k in 0..3 {
                     assert!((a[k] - b[k]).abs() <= 1e-13 * side, "vertex {}: {a:?} vs {b:?}", r.start + i);
                 }
             }
-            // The padded layout: the same bits as the plain one, in either build.
-            let padded: Vec<crate::Point4> = v.iter().map(|&q| crate::Position::from_xyz(q)).collect();
+            // The f32 layout relative to the bbox centre (the mesh is 100 units out): the two
+            // builds agree as on f64 points, and both stay within the detail layer's budget
+            // (1e-6 of the bbox) of the f64 pass.
+            let origin = [0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), 0.5 * (lo[2] + hi[2])];
+            let padded: Vec<crate::Point4f> = v.iter().map(|&q| crate::Position::from_xyz([q[0] - origin[0], q[1] - origin[1], q[2] - origin[2]])).collect();
             let (mut got4, mut want4) = (vec![[f64::NAN; 3]; r.len()], vec![[f64::NAN; 3]; r.len()]);
-            assert!(op.displace_span(span, &padded, &h[r.clone()], &mut got4));
-            assert!(op.displace_span_portable(r.start, &padded, &h[r.clone()], &mut want4));
-            assert_eq!(got4.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>(), got.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>());
-            assert_eq!(want4.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>(), want.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>());
+            assert!(op.displace_span(span, &padded, origin, &h[r.clone()], &mut got4));
+            assert!(op.displace_span_portable(r.start, &padded, origin, &h[r.clone()], &mut want4));
+            for (i, ((a, b), c)) in got4.iter().zip(&want4).zip(&want).enumerate() {
+                for k in 0..3 {
+                    assert!((a[k] - b[k]).abs() <= 1e-13 * side, "f32 points, vertex {}: {a:?} vs {b:?}", r.start + i);
+                    assert!((a[k] - c[k]).abs() <= 1e-6 * side, "f32 against f64, vertex {}: {a:?} vs {c:?}", r.start + i);
+                }
+            }
             let mut bad = h[r.clone()].to_vec();
             bad[r.len() / 2] = f64::NAN;
-            assert!(!op.displace_span(span, v, &bad, &mut got));
-            assert!(!op.displace_span_portable(r.start, v, &bad, &mut want));
+            assert!(!op.displace_span(span, v, [0.0; 3], &bad, &mut got));
+            assert!(!op.displace_span_portable(r.start, v, [0.0; 3], &bad, &mut want));
+            assert!(!op.displace_span(span, &padded, origin, &bad, &mut got4));
         }
     }
 
