@@ -305,8 +305,9 @@ impl VertexNormalsOperator {
     /// straightforward per-vertex code): both are `f64`, within a few units in the last place
     /// of the normal and of `p` (tested far from the origin).
     ///
-    /// `vertices` may be [`crate::Point4f`]: one aligned load a point, widened to `f64`, and
-    /// the same operations.
+    /// `vertices` may be [`crate::Point4f`]: one aligned load a point. Two consecutive groups
+    /// of one shape then go eight fans a register, their differences and cross products in
+    /// `f32` (the points are `f32` already), the rest as above in `f64`.
     #[track_caller]
     pub fn displace_span<P: Position>(&self, span: usize, vertices: &[P], origin: Vec3, h: &[f64], out: &mut [Vec3]) -> bool {
         assert_eq!(vertices.len(), self.n_vertices(), "normals: vertex count");
@@ -355,7 +356,7 @@ impl VertexNormalsOperator {
         // SAFETY (all loads): every vertex and fan entry of a group is below `vertices.len()`;
         // a padded point is 16-byte aligned.
         let load = |j: u32| unsafe { if P::PADDED { _mm256_cvtps_pd(_mm_load_ps(base32.add(4 * j as usize))) } else { _mm256_maskload_pd(base.add(3 * j as usize), mask) } };
-        let (ox, oy, oz) = (_mm256_set1_pd(origin[0]), _mm256_set1_pd(origin[1]), _mm256_set1_pd(origin[2]));
+        let orig = [_mm256_set1_pd(origin[0]), _mm256_set1_pd(origin[1]), _mm256_set1_pd(origin[2])];
         // Four vertices' x, y, z, lane = vertex.
         let soa = |v: &[u32]| {
             let (a, b, c, d) = (load(v[0]), load(v[1]), load(v[2]), load(v[3]));
@@ -366,9 +367,22 @@ impl VertexNormalsOperator {
         let zero = _mm256_setzero_pd();
         let mut bad = zero;
         let o_ptr = out.as_mut_ptr() as *mut f64;
-        for gi in g.span_groups[span] as usize..g.span_groups[span + 1] as usize {
+        let (g_end, mut gi) = (g.span_groups[span + 1] as usize, g.span_groups[span] as usize);
+        while gi < g_end {
             // SAFETY: the group offsets are within `words`, by construction.
             let words = unsafe { g.words.get_unchecked(g.group_offsets[gi]..g.group_offsets[gi + 1]) };
+            let closed = unsafe { *g.closed.get_unchecked(gi) };
+            if P::PADDED && gi + 1 < g_end && g.closed[gi + 1] == closed && g.group_offsets[gi + 2] - g.group_offsets[gi + 1] == words.len() {
+                // Two groups of one shape (a span's groups are sorted by it): eight fans in
+                // `f32` lanes.
+                let next = unsafe { g.words.get_unchecked(g.group_offsets[gi + 1]..g.group_offsets[gi + 2]) };
+                // SAFETY: AVX2 and FMA (the caller's contract); both groups' entries are below
+                // `vertices.len()` and their vertices in this span.
+                bad = unsafe { displace_pair_f32(base32, words, next, closed, first, h, &orig, o_ptr, bad) };
+                gi += 2;
+                continue;
+            }
+            gi += 1;
             let (vs, rows) = words.split_at(LANES);
             let p = soa(vs);
             let q = soa(&rows[..LANES]);
@@ -387,33 +401,12 @@ impl VertexNormalsOperator {
                 cross_add(&mut s, &prev, &d);
                 prev = d;
             }
-            // SAFETY: one flag a group, by construction.
-            if unsafe { *g.closed.get_unchecked(gi) } {
+            if closed {
                 // The fan's last neighbour is its first: the same difference, not gathered again.
                 cross_add(&mut s, &prev, &d0);
             }
-            let len2 = _mm256_fmadd_pd(s[0], s[0], _mm256_fmadd_pd(s[1], s[1], _mm256_mul_pd(s[2], s[2])));
-            let k = [vs[0] as usize - first, vs[1] as usize - first, vs[2] as usize - first, vs[3] as usize - first];
-            // SAFETY: a group's vertices lie in its span, so `k` indexes `h` and `out`.
-            let hv = unsafe { _mm256_setr_pd(*h.get_unchecked(k[0]), *h.get_unchecked(k[1]), *h.get_unchecked(k[2]), *h.get_unchecked(k[3])) };
-            // h / |s|, and 0 where the faces cancel out (`h` still enters the finiteness check).
-            let f = _mm256_and_pd(_mm256_div_pd(hv, _mm256_sqrt_pd(len2)), _mm256_cmp_pd::<_CMP_GT_OQ>(len2, zero));
-            let o = [_mm256_fmadd_pd(f, s[0], _mm256_add_pd(ox, p[0])), _mm256_fmadd_pd(f, s[1], _mm256_add_pd(oy, p[1])), _mm256_fmadd_pd(f, s[2], _mm256_add_pd(oz, p[2]))];
-            bad = _mm256_fmadd_pd(o[0], zero, _mm256_fmadd_pd(o[1], zero, _mm256_fmadd_pd(o[2], zero, _mm256_fmadd_pd(hv, zero, bad))));
-            // Back to xyz per vertex: (x, y) pairs from the interleaved x and y, z lane by lane.
-            let (xy02, xy13) = (_mm256_unpacklo_pd(o[0], o[1]), _mm256_unpackhi_pd(o[0], o[1]));
-            let (z01, z23) = (_mm256_castpd256_pd128(o[2]), _mm256_extractf128_pd::<1>(o[2]));
-            // SAFETY: `k` indexes `out`, three f64 a vertex.
-            unsafe {
-                _mm_storeu_pd(o_ptr.add(3 * k[0]), _mm256_castpd256_pd128(xy02));
-                _mm_storeu_pd(o_ptr.add(3 * k[1]), _mm256_castpd256_pd128(xy13));
-                _mm_storeu_pd(o_ptr.add(3 * k[2]), _mm256_extractf128_pd::<1>(xy02));
-                _mm_storeu_pd(o_ptr.add(3 * k[3]), _mm256_extractf128_pd::<1>(xy13));
-                _mm_store_sd(o_ptr.add(3 * k[0] + 2), z01);
-                _mm_storeh_pd(o_ptr.add(3 * k[1] + 2), z01);
-                _mm_store_sd(o_ptr.add(3 * k[2] + 2), z23);
-                _mm_storeh_pd(o_ptr.add(3 * k[3] + 2), z23);
-            }
+            // SAFETY: the group's vertices lie in this span, so they index `h` and `out`.
+            bad = unsafe { displace_four(vs, first, &s, &p, h, &orig, o_ptr, bad) };
         }
         let mut lanes = [0.0f64; 4];
         // SAFETY: four f64 into a four-element array.
@@ -448,6 +441,103 @@ impl VertexNormalsOperator {
         let mut out = vec![[0.0; 3]; vertices.len()];
         self.compute_into(vertices, &mut out);
         out
+    }
+}
+
+/// Four vertices `vs` of one span (from `first`) displaced: `out = origin + p + (h / |s|) s`,
+/// `s` their fans' area-weighted normals and `p` their positions (x, y, z registers, lane =
+/// vertex), stored into `o_ptr` (the span's output, three `f64` a vertex); `bad` gathers a
+/// non-finite output or `h` (as `x · 0`).
+///
+/// # Safety
+/// AVX2 and FMA; `vs` are four vertices of the span (indexing `h` and the output).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+unsafe fn displace_four(vs: &[u32], first: usize, s: &[std::arch::x86_64::__m256d; 3], p: &[std::arch::x86_64::__m256d; 3], h: &[f64], orig: &[std::arch::x86_64::__m256d; 3], o_ptr: *mut f64, bad: std::arch::x86_64::__m256d) -> std::arch::x86_64::__m256d {
+    use std::arch::x86_64::*;
+    let zero = _mm256_setzero_pd();
+    let len2 = _mm256_fmadd_pd(s[0], s[0], _mm256_fmadd_pd(s[1], s[1], _mm256_mul_pd(s[2], s[2])));
+    let k = [vs[0] as usize - first, vs[1] as usize - first, vs[2] as usize - first, vs[3] as usize - first];
+    // SAFETY: a group's vertices lie in its span, so `k` indexes `h` and `out`.
+    let hv = unsafe { _mm256_setr_pd(*h.get_unchecked(k[0]), *h.get_unchecked(k[1]), *h.get_unchecked(k[2]), *h.get_unchecked(k[3])) };
+    // h / |s|, and 0 where the faces cancel out (`h` still enters the finiteness check).
+    let f = _mm256_and_pd(_mm256_div_pd(hv, _mm256_sqrt_pd(len2)), _mm256_cmp_pd::<_CMP_GT_OQ>(len2, zero));
+    let o = [_mm256_fmadd_pd(f, s[0], _mm256_add_pd(orig[0], p[0])), _mm256_fmadd_pd(f, s[1], _mm256_add_pd(orig[1], p[1])), _mm256_fmadd_pd(f, s[2], _mm256_add_pd(orig[2], p[2]))];
+    let bad = _mm256_fmadd_pd(o[0], zero, _mm256_fmadd_pd(o[1], zero, _mm256_fmadd_pd(o[2], zero, _mm256_fmadd_pd(hv, zero, bad))));
+    // Back to xyz per vertex: (x, y) pairs from the interleaved x and y, z lane by lane.
+    let (xy02, xy13) = (_mm256_unpacklo_pd(o[0], o[1]), _mm256_unpackhi_pd(o[0], o[1]));
+    let (z01, z23) = (_mm256_castpd256_pd128(o[2]), _mm256_extractf128_pd::<1>(o[2]));
+    // SAFETY: `k` indexes `out`, three f64 a vertex.
+    unsafe {
+        _mm_storeu_pd(o_ptr.add(3 * k[0]), _mm256_castpd256_pd128(xy02));
+        _mm_storeu_pd(o_ptr.add(3 * k[1]), _mm256_castpd256_pd128(xy13));
+        _mm_storeu_pd(o_ptr.add(3 * k[2]), _mm256_extractf128_pd::<1>(xy02));
+        _mm_storeu_pd(o_ptr.add(3 * k[3]), _mm256_extractf128_pd::<1>(xy13));
+        _mm_store_sd(o_ptr.add(3 * k[0] + 2), z01);
+        _mm_storeh_pd(o_ptr.add(3 * k[1] + 2), z01);
+        _mm_store_sd(o_ptr.add(3 * k[2] + 2), z23);
+        _mm_storeh_pd(o_ptr.add(3 * k[3] + 2), z23);
+    }
+    bad
+}
+
+/// Two groups of one shape (`a` and `b`: their words, `closed` for both) over a [`Point4f`]
+/// buffer at `base32`, eight fans a register: the differences and cross products in `f32`
+/// (lanes 0–3 `a`'s vertices, 4–7 `b`'s), then each group's normal length, displacement and
+/// output in `f64` ([`displace_four`]). The points are `f32` already; the `f32` arithmetic
+/// adds a few 2^-24 of each cross product to the normal's direction (the budget in
+/// `docs/performance.md`, fifth round).
+///
+/// # Safety
+/// AVX2 and FMA; every entry of `a` and `b` indexes the buffer (16-byte aligned points), and
+/// their vertices lie in the span from `first` (indexing `h` and the output).
+///
+/// [`Point4f`]: crate::Point4f
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn displace_pair_f32(base32: *const f32, a: &[u32], b: &[u32], closed: bool, first: usize, h: &[f64], orig: &[std::arch::x86_64::__m256d; 3], o_ptr: *mut f64, bad: std::arch::x86_64::__m256d) -> std::arch::x86_64::__m256d {
+    use std::arch::x86_64::*;
+    // SAFETY (all loads): the caller's contract.
+    let load = |j: u32| unsafe { _mm_load_ps(base32.add(4 * j as usize)) };
+    // Eight points' x, y, z: `a`'s four in the low halves, `b`'s in the high ones.
+    let soa = |u: &[u32], v: &[u32]| {
+        let r0 = _mm256_set_m128(load(v[0]), load(u[0]));
+        let r1 = _mm256_set_m128(load(v[1]), load(u[1]));
+        let r2 = _mm256_set_m128(load(v[2]), load(u[2]));
+        let r3 = _mm256_set_m128(load(v[3]), load(u[3]));
+        let (t0, t1) = (_mm256_unpacklo_ps(r0, r1), _mm256_unpackhi_ps(r0, r1));
+        let (t2, t3) = (_mm256_unpacklo_ps(r2, r3), _mm256_unpackhi_ps(r2, r3));
+        [_mm256_shuffle_ps::<0x44>(t0, t2), _mm256_shuffle_ps::<0xEE>(t0, t2), _mm256_shuffle_ps::<0x44>(t1, t3)]
+    };
+    let sub = |q: &[__m256; 3], p: &[__m256; 3]| [_mm256_sub_ps(q[0], p[0]), _mm256_sub_ps(q[1], p[1]), _mm256_sub_ps(q[2], p[2])];
+    let cross_add = |s: &mut [__m256; 3], prev: &[__m256; 3], d: &[__m256; 3]| {
+        s[0] = _mm256_fnmadd_ps(prev[2], d[1], _mm256_fmadd_ps(prev[1], d[2], s[0]));
+        s[1] = _mm256_fnmadd_ps(prev[0], d[2], _mm256_fmadd_ps(prev[2], d[0], s[1]));
+        s[2] = _mm256_fnmadd_ps(prev[1], d[0], _mm256_fmadd_ps(prev[0], d[1], s[2]));
+    };
+    let (va, ra) = a.split_at(LANES);
+    let (vb, rb) = b.split_at(LANES);
+    let p = soa(va, vb);
+    let d0 = sub(&soa(&ra[..LANES], &rb[..LANES]), &p);
+    let mut prev = d0;
+    let mut s = [_mm256_setzero_ps(); 3];
+    for (u, v) in ra[LANES..].chunks_exact(LANES).zip(rb[LANES..].chunks_exact(LANES)) {
+        let d = sub(&soa(u, v), &p);
+        cross_add(&mut s, &prev, &d);
+        prev = d;
+    }
+    if closed {
+        cross_add(&mut s, &prev, &d0);
+    }
+    let lo = |x: __m256| _mm256_cvtps_pd(_mm256_castps256_ps128(x));
+    let hi = |x: __m256| _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(x));
+    // SAFETY: both groups' vertices lie in the span (the caller's contract).
+    unsafe {
+        let bad = displace_four(va, first, &[lo(s[0]), lo(s[1]), lo(s[2])], &[lo(p[0]), lo(p[1]), lo(p[2])], h, orig, o_ptr, bad);
+        displace_four(vb, first, &[hi(s[0]), hi(s[1]), hi(s[2])], &[hi(p[0]), hi(p[1]), hi(p[2])], h, orig, o_ptr, bad)
     }
 }
 
@@ -673,6 +763,8 @@ mod tests {
         let (lo, hi) = crate::mesh::bounding_box(v);
         let side = (0..3).map(|k| hi[k] - lo[k]).fold(0.0, f64::max);
         let h: Vec<f64> = (0..v.len()).map(|i| 0.02 * side * (((i * 7919) % 13) as f64 / 6.0 - 1.0)).collect();
+        let dist = |a: usize, b: usize| (0..3).map(|k| (v[a][k] - v[b][k]).powi(2)).sum::<f64>().sqrt();
+        let shortest = (0..v.len()).flat_map(|i| op.fans[op.offsets[i] as usize..op.offsets[i + 1] as usize].iter().map(move |&e| (i, (e & !FAN_START) as usize))).map(|(i, j)| dist(i, j)).filter(|&d| d > 0.0).fold(f64::INFINITY, f64::min);
         for span in 0..v.len().div_ceil(SPAN) {
             let r = span * SPAN..((span + 1) * SPAN).min(v.len());
             let mut got = vec![[f64::NAN; 3]; r.len()];
@@ -684,18 +776,21 @@ mod tests {
                     assert!((a[k] - b[k]).abs() <= 1e-13 * side, "vertex {}: {a:?} vs {b:?}", r.start + i);
                 }
             }
-            // The f32 layout relative to the bbox centre (the mesh is 100 units out): the two
-            // builds agree as on f64 points, and both stay within the detail layer's budget
-            // (1e-6 of the bbox) of the f64 pass.
+            // The f32 layout relative to the bbox centre (the mesh is 100 units out): both
+            // builds within the detail layer's budget of the f64 pass: 2^-25 of the side a
+            // position, and the normal's direction a few 2^-24 · side / (shortest edge) (the
+            // rounded points; the vector build's f32 cross products add a few 2^-24 more),
+            // times the displacement; 16 for the fans' shapes.
             let origin = [0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), 0.5 * (lo[2] + hi[2])];
             let padded: Vec<crate::Point4f> = v.iter().map(|&q| crate::Position::from_xyz([q[0] - origin[0], q[1] - origin[1], q[2] - origin[2]])).collect();
             let (mut got4, mut want4) = (vec![[f64::NAN; 3]; r.len()], vec![[f64::NAN; 3]; r.len()]);
             assert!(op.displace_span(span, &padded, origin, &h[r.clone()], &mut got4));
             assert!(op.displace_span_portable(r.start, &padded, origin, &h[r.clone()], &mut want4));
             for (i, ((a, b), c)) in got4.iter().zip(&want4).zip(&want).enumerate() {
+                let tol = 2f64.powi(-24) * side * (1.0 + 16.0 * h[r.start + i].abs() / shortest);
                 for k in 0..3 {
-                    assert!((a[k] - b[k]).abs() <= 1e-13 * side, "f32 points, vertex {}: {a:?} vs {b:?}", r.start + i);
-                    assert!((a[k] - c[k]).abs() <= 1e-6 * side, "f32 against f64, vertex {}: {a:?} vs {c:?}", r.start + i);
+                    assert!((a[k] - c[k]).abs() <= tol, "f32 points, vertex {}: {a:?} vs {c:?}", r.start + i);
+                    assert!((b[k] - c[k]).abs() <= tol, "f32 points (plain), vertex {}: {b:?} vs {c:?}", r.start + i);
                 }
             }
             let mut bad = h[r.clone()].to_vec();
