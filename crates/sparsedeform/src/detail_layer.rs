@@ -537,9 +537,11 @@ impl DetailLayer {
     }
 
     /// The displacements of the detailed vertices `first..first + h.len()` (`first` a multiple
-    /// of [`BLOCK`]), a block of [`BLOCK`] at a time. On x86-64 CPUs with AVX2 and FMA in
-    /// 256-bit registers with fused multiply-adds (a rounding difference from the plain build,
-    /// which gives the bits of [`Self::displacement`]).
+    /// of [`BLOCK`]), a block of [`BLOCK`] at a time. On x86-64 CPUs with AVX2 and FMA the
+    /// block's sum over the examples goes eight vertices a register in `f32` (the weights
+    /// rounded to `f32`: within (F + 2) · 2^-24 of Σ |q w| steps, at most 0.03 · Σ |w| of a
+    /// step against the half step of the quantisation), then `mean + gain · step · s` in
+    /// `f64`; the plain build gives the bits of [`Self::displacement`].
     fn chunk_displacements(&self, first: usize, w: &[f64], gains: Option<&[f32]>, h: &mut [f64]) {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
@@ -586,14 +588,13 @@ impl DetailLayer {
         for (b, h) in h.chunks_mut(BLOCK).enumerate() {
             let i0 = first + b * BLOCK;
             let q = self.quantised.as_ptr().add(i0 * n);
-            let (mut s0, mut s1) = (_mm256_setzero_pd(), _mm256_setzero_pd());
+            let mut s8 = _mm256_setzero_ps();
             for (f, &wf) in w.iter().enumerate().take(n) {
                 // SAFETY: block `i0 / BLOCK` of the quantised values exists (asserted above).
-                let v = _mm256_cvtepi16_epi32(unsafe { _mm_loadu_si128(q.add(f * BLOCK) as *const __m128i) });
-                let wf = _mm256_set1_pd(wf);
-                s0 = _mm256_fmadd_pd(_mm256_cvtepi32_pd(_mm256_castsi256_si128(v)), wf, s0);
-                s1 = _mm256_fmadd_pd(_mm256_cvtepi32_pd(_mm256_extracti128_si256::<1>(v)), wf, s1);
+                let v = _mm256_cvtepi32_ps(_mm256_cvtepi16_epi32(unsafe { _mm_loadu_si128(q.add(f * BLOCK) as *const __m128i) }));
+                s8 = _mm256_fmadd_ps(v, _mm256_set1_ps(wf as f32), s8);
             }
+            let (s0, s1) = (_mm256_cvtps_pd(_mm256_castps256_ps128(s8)), _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(s8)));
             if h.len() == BLOCK {
                 // d = mean + (gain · step) · s, eight vertices of `f32` data at once.
                 // SAFETY: vertices i0..i0 + 8 exist (a full block), eight f64 into `h`.
@@ -975,7 +976,12 @@ mod tests {
                             (layer.step[i] as f64).mul_add(s, layer.mean[i] as f64)
                         }
                     };
-                    assert!((a[i] - want).abs() <= 1e-14 * (1.0 + want.abs()), "vertex {i}: {} vs {want}", a[i]);
+                    // The vector build sums the examples in `f32` (the weights rounded to it):
+                    // within (F + 2) · 2^-24 of Σ |q w| steps.
+                    let g = gains.map_or(1.0, |g| g[i] as f64);
+                    let mass: f64 = (0..n).map(|f| (layer.quantised[(i / BLOCK) * BLOCK * n + f * BLOCK + i % BLOCK] as f64 * w[f]).abs()).sum();
+                    let tol = 1e-14 * (1.0 + want.abs()) + (n + 2) as f64 * 2f64.powi(-24) * mass * (g * layer.step[i] as f64).abs();
+                    assert!((a[i] - want).abs() <= tol, "vertex {i}: {} vs {want}", a[i]);
                     assert!((b[i] - want).abs() <= 1e-14 * (1.0 + want.abs()), "vertex {i} (plain): {} vs {want}", b[i]);
                 }
             }
