@@ -202,7 +202,6 @@ pub struct DetailLayer {
 
 /// The centre of `points`' bounding box (the origin of a frame's `f32` buffer), skipping
 /// non-finite coordinates (a non-finite base is reported by the frame's finiteness check).
-/// Written as comparisons that compile to vector minima and maxima: this runs every frame.
 fn box_centre(points: &[Vec3]) -> Vec3 {
     let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
     for q in points {
@@ -937,6 +936,20 @@ mod tests {
             assert!(h[i] >= lo - 1e-9 && h[i] <= hi + 1e-9, "vertex {i}: {} not in [{lo}, {hi}]", h[i]);
         }
         assert_eq!(layer.bytes_per_vertex(), 22);
+    }
+
+    #[test]
+    fn box_centre_is_the_bounding_box_centre_and_skips_non_finite_values() {
+        for n in [1usize, 3, 4, 5, 11, 12, 13, 50] {
+            let mut p: Vec<Vec3> = (0..n).map(|i| [(i as f64 * 1.7).sin() * 3.0 + 100.0, (i as f64 * 0.3).cos() - 7.0, i as f64 * 0.25]).collect();
+            let (lo, hi) = bounding_box(&p);
+            let want: Vec3 = std::array::from_fn(|k| 0.5 * lo[k] + 0.5 * hi[k]);
+            assert_eq!(box_centre(&p), want, "{n} points");
+            p[n / 2] = [f64::NAN, f64::INFINITY, f64::NAN];
+            let c = box_centre(&p);
+            assert!(c.iter().all(|x| x.is_finite()), "{n} points, one not finite: {c:?}");
+        }
+        assert_eq!(box_centre(&[]), [0.0; 3]);
     }
 
     #[test]
