@@ -30,7 +30,7 @@ use crate::normal_displacement::{direct_displacements, ray_displacements, Detail
 use crate::normals::VertexNormalsOperator;
 use crate::scalar_kcca::ScalarKcca;
 use crate::taubin_smoothing::TaubinOptions;
-use crate::{Error, Point4f, Result, Vec3};
+use crate::{BufferFrame, Error, Point4f, Result, Vec3};
 use rayon::prelude::*;
 use std::time::Instant;
 
@@ -193,24 +193,11 @@ pub struct DetailLayer {
     /// Smoothing of the `Smooth` source (None: separate high-res meshes).
     smoothing: Option<TaubinOptions>,
     stats: ExtractionStats,
-    /// The per-frame subdivided base (#V_fine) in `f32` relative to the base's bounding-box
-    /// centre, padded (the normals gather one aligned load a neighbour, at half the bytes of
+    /// The per-frame subdivided base (#V_fine) in `f32` in the base's bounding-box frame
+    /// ([`BufferFrame::of_points`]), padded (the normals gather one aligned load a neighbour, at half the bytes of
     /// `f64`), reused so that a frame does not page-fault fresh megabytes; a concurrent call
     /// finds it taken and allocates its own.
     scratch: std::sync::Mutex<Vec<Point4f>>,
-}
-
-/// The centre of `points`' bounding box (the origin of a frame's `f32` buffer), skipping
-/// non-finite coordinates (a non-finite base is reported by the frame's finiteness check).
-fn box_centre(points: &[Vec3]) -> Vec3 {
-    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-    for q in points {
-        for k in 0..3 {
-            lo[k] = if q[k] < lo[k] { q[k] } else { lo[k] };
-            hi[k] = if q[k] > hi[k] { q[k] } else { hi[k] };
-        }
-    }
-    std::array::from_fn(|k| if lo[k] <= hi[k] && (hi[k] - lo[k]).is_finite() { 0.5 * lo[k] + 0.5 * hi[k] } else { 0.0 })
 }
 
 /// A frame's weights over the training examples and the per-vertex gains (None: gain 1).
@@ -499,7 +486,7 @@ impl DetailLayer {
         let mut times = DetailTimes::default();
         let t0 = Instant::now();
         let Some((w, gains)) = weights else {
-            self.subdivision.apply_into(base, [0.0; 3], out);
+            self.subdivision.apply_into(base, BufferFrame::IDENTITY, out);
             times.subdivide = t0.elapsed().as_secs_f64();
             let finite = out.par_iter().all(|q| q.iter().all(|x| x.is_finite()));
             return Ok((times, finite));
@@ -507,20 +494,21 @@ impl DetailLayer {
         // The subdivided base goes to a buffer kept between frames (a fresh one would cost a
         // page fault per 4 KiB); the detailed mesh is then written once, by one pass that
         // takes each vertex's normal from its neighbours in that buffer and displaces it.
-        // The buffer is `f32` relative to the base's bounding-box centre: the subdivided
-        // points lie in that box (each is a convex combination of base vertices), so each
-        // coordinate is within 2^-25 of the box's side of its `f64` value (the error budget
-        // is in `docs/performance.md`, fifth round).
-        let origin = box_centre(base);
+        // The buffer is `f32` in the base's bounding-box frame (its centre, a power of two
+        // near its side): the subdivided points lie in that box (each is a convex
+        // combination of base vertices), so each coordinate is within 2^-25 of the box's
+        // side, up to the power of two, of its `f64` value (the error budget is in
+        // `docs/performance.md`, fifth round).
+        let frame = BufferFrame::of_points(base);
         let mut own = Vec::new();
         let mut guard = self.scratch.try_lock().ok();
         let fine = guard.as_deref_mut().unwrap_or(&mut own);
         fine.resize(self.n_detailed(), Point4f::default());
-        self.subdivision.apply_into(base, origin, fine);
+        self.subdivision.apply_into(base, frame, fine);
         times.subdivide = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
         let fine = &fine[..];
-        let finite = out.par_chunks_mut(CHUNK).enumerate().map(|(c, out)| self.displace_chunk(c * CHUNK, fine, origin, w, gains, out)).reduce(|| true, |a, b| a && b);
+        let finite = out.par_chunks_mut(CHUNK).enumerate().map(|(c, out)| self.displace_chunk(c * CHUNK, fine, frame, w, gains, out)).reduce(|| true, |a, b| a && b);
         times.normals_and_displace = t1.elapsed().as_secs_f64();
         Ok((times, finite))
     }
@@ -528,11 +516,11 @@ impl DetailLayer {
     /// The detailed vertices `first..first + out.len()` (`first` a multiple of [`CHUNK`]):
     /// their displacements, then each one's fan normal in `fine` and the displacement along
     /// it ([`VertexNormalsOperator::displace_span`]); whether all are finite.
-    fn displace_chunk(&self, first: usize, fine: &[Point4f], origin: Vec3, w: &[f64], gains: Option<&[f32]>, out: &mut [Vec3]) -> bool {
+    fn displace_chunk(&self, first: usize, fine: &[Point4f], frame: BufferFrame, w: &[f64], gains: Option<&[f32]>, out: &mut [Vec3]) -> bool {
         let mut h = [0.0f64; CHUNK];
         let h = &mut h[..out.len()];
         self.chunk_displacements(first, w, gains, h);
-        self.normals.displace_span(first / CHUNK, fine, origin, h, out)
+        self.normals.displace_span(first / CHUNK, fine, frame, h, out)
     }
 
     /// The displacements of the detailed vertices `first..first + h.len()` (`first` a multiple
@@ -936,20 +924,6 @@ mod tests {
             assert!(h[i] >= lo - 1e-9 && h[i] <= hi + 1e-9, "vertex {i}: {} not in [{lo}, {hi}]", h[i]);
         }
         assert_eq!(layer.bytes_per_vertex(), 22);
-    }
-
-    #[test]
-    fn box_centre_is_the_bounding_box_centre_and_skips_non_finite_values() {
-        for n in [1usize, 3, 4, 5, 11, 12, 13, 50] {
-            let mut p: Vec<Vec3> = (0..n).map(|i| [(i as f64 * 1.7).sin() * 3.0 + 100.0, (i as f64 * 0.3).cos() - 7.0, i as f64 * 0.25]).collect();
-            let (lo, hi) = bounding_box(&p);
-            let want: Vec3 = std::array::from_fn(|k| 0.5 * lo[k] + 0.5 * hi[k]);
-            assert_eq!(box_centre(&p), want, "{n} points");
-            p[n / 2] = [f64::NAN, f64::INFINITY, f64::NAN];
-            let c = box_centre(&p);
-            assert!(c.iter().all(|x| x.is_finite()), "{n} points, one not finite: {c:?}");
-        }
-        assert_eq!(box_centre(&[]), [0.0; 3]);
     }
 
     #[test]

@@ -58,13 +58,52 @@ pub use mesh::TriMesh;
 pub type Vec3 = [f64; 3];
 
 /// A point of a per-frame buffer in `f32`, padded to 16 bytes and aligned to them
-/// (`x, y, z, 0`): its offset from the buffer's origin (a point near the mesh, e.g. the
-/// centre of the mesh's bounding box), so that `f32` keeps 2^-24 of the mesh's size
-/// however far the mesh is from the coordinates' origin. Each point is one aligned 128-bit
-/// load, never split across cache lines, at half the bytes of `f64`.
+/// (`x, y, z, 0`): its offset from the buffer's origin in units of its scale
+/// ([`BufferFrame`]: the centre and size of the mesh's bounding box), so that `f32` keeps
+/// 2^-24 of the mesh's size however large or small the mesh is and however far from the
+/// coordinates' origin. Each point is one aligned 128-bit load, never split across cache
+/// lines, at half the bytes of `f64`.
 #[repr(C, align(16))]
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Point4f(pub [f32; 4]);
+
+/// Where the points of a [`Point4f`] buffer are: point `q` stands for `origin + scale · q`.
+/// `scale` is a power of two, so that scaling is exact: the buffer holds offsets of about
+/// unit size whatever the mesh's size and place (no `f32` underflow or overflow in their
+/// cross products), and each is within 2^-24 of the scale of its `f64` value.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BufferFrame {
+    pub origin: Vec3,
+    pub scale: f64,
+}
+
+impl BufferFrame {
+    /// The points as they are (`origin` 0, `scale` 1): a plain `f64` buffer.
+    pub const IDENTITY: BufferFrame = BufferFrame { origin: [0.0; 3], scale: 1.0 };
+
+    /// The frame of `points`' bounding box (non-finite coordinates skipped): its centre, and
+    /// the power of two nearest its largest side (1 where the box is empty or degenerate).
+    pub fn of_points(points: &[Vec3]) -> Self {
+        let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+        for q in points {
+            for k in 0..3 {
+                lo[k] = if q[k] < lo[k] { q[k] } else { lo[k] };
+                hi[k] = if q[k] > hi[k] { q[k] } else { hi[k] };
+            }
+        }
+        let ok = |k: usize| lo[k] <= hi[k] && (hi[k] - lo[k]).is_finite();
+        let origin = std::array::from_fn(|k| if ok(k) { 0.5 * lo[k] + 0.5 * hi[k] } else { 0.0 });
+        let side = (0..3).filter(|&k| ok(k)).map(|k| hi[k] - lo[k]).fold(0.0, f64::max);
+        let scale = if side > 0.0 && side.is_finite() {
+            // 2^e with e = round(log2 side), built from its bits (exact), within the normal range.
+            let e = (side.log2().round() as i64).clamp(-1000, 1000);
+            f64::from_bits(((e + 1023) as u64) << 52)
+        } else {
+            1.0
+        };
+        BufferFrame { origin, scale }
+    }
+}
 
 /// The layouts of points that the per-frame gathers read ([`Vec3`], [`Point4f`]); sealed:
 /// the vector passes load a padded point with an aligned 128-bit load, which only
@@ -72,9 +111,9 @@ pub struct Point4f(pub [f32; 4]);
 pub trait Position: sealed::Sealed + Copy + Send + Sync {
     /// Whether the point is [`Point4f`] (four `f32`, the fourth zero).
     const PADDED: bool;
-    /// The coordinates, relative to the buffer's origin.
+    /// The coordinates, in the buffer's frame ([`BufferFrame`]).
     fn xyz(&self) -> Vec3;
-    /// The point at `v`, relative to the buffer's origin (rounded to `f32` where padded).
+    /// The point at `v`, in the buffer's frame (rounded to `f32` where padded).
     fn from_xyz(v: Vec3) -> Self;
 }
 
@@ -106,4 +145,33 @@ mod sealed {
     pub trait Sealed {}
     impl Sealed for super::Vec3 {}
     impl Sealed for super::Point4f {}
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn buffer_frame_is_the_box_centre_and_a_power_of_two_near_its_side() {
+        for n in [1usize, 2, 3, 12, 50] {
+            for size in [1e-30, 1.0, 3.0, 1e30] {
+                let mut p: Vec<Vec3> = (0..n).map(|i| [((i as f64 * 1.7).sin() * 3.0 + 100.0) * size, ((i as f64 * 0.3).cos() - 7.0) * size, i as f64 * 0.25 * size]).collect();
+                let (lo, hi) = mesh::bounding_box(&p);
+                let f = BufferFrame::of_points(&p);
+                assert_eq!(f.origin, std::array::from_fn(|k| 0.5 * lo[k] + 0.5 * hi[k]), "{n} points of size {size}");
+                let side = (0..3).map(|k| hi[k] - lo[k]).fold(0.0, f64::max);
+                assert_eq!(f.scale.to_bits() & ((1u64 << 52) - 1), 0, "a power of two: {}", f.scale);
+                if side > 0.0 {
+                    assert!(f.scale >= side / 2f64.sqrt() * (1.0 - 1e-12) && f.scale <= side * 2f64.sqrt() * (1.0 + 1e-12), "scale {} for side {side}", f.scale);
+                } else {
+                    assert_eq!(f.scale, 1.0);
+                }
+                // A non-finite coordinate is skipped, never made the origin or the scale.
+                p[n / 2] = [f64::NAN, f64::INFINITY, f64::NAN];
+                let f = BufferFrame::of_points(&p);
+                assert!(f.origin.iter().all(|x| x.is_finite()) && f.scale.is_finite() && f.scale > 0.0, "{f:?}");
+            }
+        }
+        assert_eq!(BufferFrame::of_points(&[]), BufferFrame::IDENTITY);
+    }
 }

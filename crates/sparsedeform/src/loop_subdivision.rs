@@ -6,7 +6,7 @@
 //! frame costs one sparse product.
 
 use crate::mesh::{sorted_edge, validate_faces};
-use crate::{Position, Result, Vec3};
+use crate::{BufferFrame, Position, Result, Vec3};
 use rayon::prelude::*;
 
 /// `levels` rounds of Loop subdivision of a fixed topology.
@@ -167,25 +167,25 @@ impl LoopSubdivision {
     #[track_caller]
     pub fn apply(&self, coarse: &[Vec3]) -> Vec<Vec3> {
         let mut out = vec![[0.0; 3]; self.n_fine()];
-        self.apply_into(coarse, [0.0; 3], &mut out);
+        self.apply_into(coarse, BufferFrame::IDENTITY, &mut out);
         out
     }
 
-    /// [`Self::apply`] into `out` (#V_fine), e.g. a buffer kept between frames, relative to
-    /// `origin` (each row's `f64` sum minus `origin`; `[0; 3]` gives the bits of
-    /// [`Self::apply`]). `out` may be [`crate::Point4f`]: the same sums minus `origin`,
-    /// rounded to `f32`.
+    /// [`Self::apply`] into `out` (#V_fine), e.g. a buffer kept between frames, in `frame`
+    /// (each row's `f64` sum minus `frame.origin`, over `frame.scale`, exact for a power of
+    /// two; [`BufferFrame::IDENTITY`] gives the bits of [`Self::apply`]). `out` may be
+    /// [`crate::Point4f`]: the same values rounded to `f32`.
     #[track_caller]
-    pub fn apply_into<P: Position>(&self, coarse: &[Vec3], origin: Vec3, out: &mut [P]) {
+    pub fn apply_into<P: Position>(&self, coarse: &[Vec3], frame: BufferFrame, out: &mut [P]) {
         assert_eq!(coarse.len(), self.n_coarse, "coarse vertex count");
         assert_eq!(out.len(), self.n_fine(), "fine vertex count");
         out.par_chunks_mut(4096).enumerate().for_each(|(chunk, out)| {
             #[cfg(target_arch = "x86_64")]
             if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
                 // SAFETY: the running CPU supports AVX2 and FMA, checked just above.
-                return unsafe { self.rows_into_avx2(chunk * 4096, coarse, origin, out) };
+                return unsafe { self.rows_into_avx2(chunk * 4096, coarse, frame, out) };
             }
-            self.rows_into(chunk * 4096, coarse, origin, out)
+            self.rows_into(chunk * 4096, coarse, frame, out)
         });
     }
 
@@ -193,7 +193,7 @@ impl LoopSubdivision {
     /// The running CPU must support AVX2.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn rows_into_avx2<P: Position>(&self, first: usize, coarse: &[Vec3], origin: Vec3, out: &mut [P]) {
+    unsafe fn rows_into_avx2<P: Position>(&self, first: usize, coarse: &[Vec3], frame: BufferFrame, out: &mut [P]) {
         use std::arch::x86_64::*;
         // Each point's xyz in one register (no read past a point: the last ends the buffer),
         // the weighted sum in fused multiply-adds (a rounding difference from `rows_into`).
@@ -203,7 +203,8 @@ impl LoopSubdivision {
         assert!(first + out.len() < self.offsets.len(), "fine rows out of range");
         let o_ptr = out.as_mut_ptr() as *mut f64;
         let o32 = out.as_mut_ptr() as *mut f32;
-        let orig = _mm256_setr_pd(origin[0], origin[1], origin[2], 0.0);
+        let orig = _mm256_setr_pd(frame.origin[0], frame.origin[1], frame.origin[2], 0.0);
+        let inv_scale = _mm256_set1_pd(1.0 / frame.scale);
         // Row `first + i`'s weights, and where its columns start.
         let row = |i: usize, start: usize| -> (&[f64], usize) {
             match &self.patterns {
@@ -232,7 +233,7 @@ impl LoopSubdivision {
                 for (&c, &w) in cols.iter().zip(ws) {
                     s = _mm256_fmadd_pd(_mm256_set1_pd(w), _mm256_maskload_pd(base.add(3 * c as usize), mask), s);
                 }
-                let s = _mm256_sub_pd(s, orig);
+                let s = _mm256_mul_pd(_mm256_sub_pd(s, orig), inv_scale);
                 if P::PADDED {
                     // The fourth lane: weights times the masked-out zero, 0. SAFETY: a
                     // `Point4f` is four f32, 16-byte aligned.
@@ -246,7 +247,8 @@ impl LoopSubdivision {
     }
 
     /// Rows `first..first + out.len()` of the product.
-    fn rows_into<P: Position>(&self, first: usize, coarse: &[Vec3], origin: Vec3, out: &mut [P]) {
+    fn rows_into<P: Position>(&self, first: usize, coarse: &[Vec3], frame: BufferFrame, out: &mut [P]) {
+        let (o, inv) = (frame.origin, 1.0 / frame.scale);
         for (i, q) in out.iter_mut().enumerate() {
             let r = self.offsets[first + i] as usize..self.offsets[first + i + 1] as usize;
             let mut s = [0.0; 3];
@@ -256,7 +258,7 @@ impl LoopSubdivision {
                 s[1] += w * p[1];
                 s[2] += w * p[2];
             }
-            *q = P::from_xyz([s[0] - origin[0], s[1] - origin[1], s[2] - origin[2]]);
+            *q = P::from_xyz([(s[0] - o[0]) * inv, (s[1] - o[1]) * inv, (s[2] - o[2]) * inv]);
         }
     }
 }
@@ -345,7 +347,7 @@ mod tests {
         let coarse: Vec<Vec3> = m.vertices().iter().enumerate().map(|(i, q)| [q[0] * 3.0 + 1e4, q[1] - 2e3 + i as f64 * 0.1, q[2] * 0.7 + 5e2]).collect();
         let got = sub.apply(&coarse);
         let mut plain = vec![[0.0; 3]; sub.n_fine()];
-        sub.rows_into(0, &coarse, [0.0; 3], &mut plain);
+        sub.rows_into(0, &coarse, BufferFrame::IDENTITY, &mut plain);
         for (a, b) in got.iter().zip(&plain) {
             for k in 0..3 {
                 assert!((a[k] - b[k]).abs() <= 4.0 * f64::EPSILON * b[k].abs(), "{a:?} vs {b:?}");
@@ -373,12 +375,12 @@ mod tests {
         plain.patterns = None;
         let (a, b) = (sub.apply(&v), plain.apply(&v));
         assert_eq!(a.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>(), b.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>());
-        // Padded output relative to an origin near the mesh: the same sums minus the origin,
-        // rounded to f32 (to the bit), a zero fourth coordinate.
-        let origin = [1e3 + 0.25, 0.5, -40.0];
+        // Padded output in a frame near the mesh: the same sums minus the origin, over the
+        // scale, rounded to f32 (to the bit), a zero fourth coordinate.
+        let frame = BufferFrame { origin: [1e3 + 0.25, 0.5, -40.0], scale: 0.25 };
         let mut padded = vec![crate::Point4f([f32::NAN; 4]); sub.n_fine()];
-        sub.apply_into(&v, origin, &mut padded);
-        assert!(padded.iter().zip(&a).all(|(p, q)| (0..3).all(|k| p.0[k].to_bits() == ((q[k] - origin[k]) as f32).to_bits()) && p.0[3] == 0.0));
+        sub.apply_into(&v, frame, &mut padded);
+        assert!(padded.iter().zip(&a).all(|(p, q)| (0..3).all(|k| p.0[k].to_bits() == (((q[k] - frame.origin[k]) * 4.0) as f32).to_bits()) && p.0[3] == 0.0));
     }
 
     #[test]

@@ -1,7 +1,7 @@
 //! Vertex normals of a triangle mesh.
 
 use crate::mesh::p;
-use crate::{Position, TriMesh, Vec3};
+use crate::{BufferFrame, Position, TriMesh, Vec3};
 use nalgebra::Vector3;
 
 /// How face normals are weighted when summed at a vertex.
@@ -292,10 +292,10 @@ impl VertexNormalsOperator {
     }
 
     /// The vertices of span `span` (`i ∈ first..first + out.len()`, `first = span · SPAN`)
-    /// displaced along their unit normals in `vertices` (#V, relative to `origin`):
-    /// `out[i − first] = origin + p_i + h[i − first] · n_i` with `n_i` of [`Self::normal_at`]
-    /// (a vertex whose faces cancel out stays at `origin + p_i`); `out` and `h` as long as
-    /// the span. Whether every coordinate written (and
+    /// displaced along their unit normals in `vertices` (#V, in `frame`):
+    /// `out[i − first] = o + s p_i + h[i − first] · n_i` (`o`, `s`: the frame's origin and
+    /// scale) with `n_i` of [`Self::normal_at`] (a vertex whose faces cancel out stays at
+    /// `o + s p_i`); `out` and `h` as long as the span. Whether every coordinate written (and
     /// every `h`) is finite. This is the detail layer's per-frame pass (Eq. 4).
     ///
     /// On x86-64 CPUs with AVX2 and FMA, four vertices at a time ([`FanGroups`]): the
@@ -309,7 +309,7 @@ impl VertexNormalsOperator {
     /// of one shape then go eight fans a register, their differences and cross products in
     /// `f32` (the points are `f32` already), the rest as above in `f64`.
     #[track_caller]
-    pub fn displace_span<P: Position>(&self, span: usize, vertices: &[P], origin: Vec3, h: &[f64], out: &mut [Vec3]) -> bool {
+    pub fn displace_span<P: Position>(&self, span: usize, vertices: &[P], frame: BufferFrame, h: &[f64], out: &mut [Vec3]) -> bool {
         assert_eq!(vertices.len(), self.n_vertices(), "normals: vertex count");
         let first = span * SPAN;
         assert!(first < self.n_vertices(), "normals: span {span} past the vertices");
@@ -319,19 +319,20 @@ impl VertexNormalsOperator {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
             // SAFETY: AVX2 and FMA checked just above; the lengths checked above.
-            return unsafe { self.displace_span_avx2(span, vertices, origin, h, out) };
+            return unsafe { self.displace_span_avx2(span, vertices, frame, h, out) };
         }
-        self.displace_span_portable(first, vertices, origin, h, out)
+        self.displace_span_portable(first, vertices, frame, h, out)
     }
 
     /// [`Self::displace_span`], one vertex at a time in order.
-    fn displace_span_portable<P: Position>(&self, first: usize, vertices: &[P], origin: Vec3, h: &[f64], out: &mut [Vec3]) -> bool {
+    fn displace_span_portable<P: Position>(&self, first: usize, vertices: &[P], frame: BufferFrame, h: &[f64], out: &mut [Vec3]) -> bool {
+        let (origin, scale) = (frame.origin, frame.scale);
         // Stays 0 unless a coordinate is infinite or NaN (`x · 0` is then NaN): no branch per vertex.
         let mut not_finite = 0.0f64;
         for (k, (o, &d)) in out.iter_mut().zip(h).enumerate() {
             let nrm = self.normal_at(first + k, vertices);
             let q = vertices[first + k].xyz();
-            let p = [origin[0] + q[0], origin[1] + q[1], origin[2] + q[2]];
+            let p = [scale.mul_add(q[0], origin[0]), scale.mul_add(q[1], origin[1]), scale.mul_add(q[2], origin[2])];
             *o = [p[0] + d * nrm[0], p[1] + d * nrm[1], p[2] + d * nrm[2]];
             not_finite += (o[0] * 0.0) + (o[1] * 0.0) + (o[2] * 0.0);
         }
@@ -345,7 +346,8 @@ impl VertexNormalsOperator {
     /// entries, `out` and `h` the span's length.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn displace_span_avx2<P: Position>(&self, span: usize, vertices: &[P], origin: Vec3, h: &[f64], out: &mut [Vec3]) -> bool {
+    unsafe fn displace_span_avx2<P: Position>(&self, span: usize, vertices: &[P], frame: BufferFrame, h: &[f64], out: &mut [Vec3]) -> bool {
+        let (origin, scale) = (frame.origin, frame.scale);
         use std::arch::x86_64::*;
         let first = span * SPAN;
         let g = &self.groups;
@@ -356,7 +358,7 @@ impl VertexNormalsOperator {
         // SAFETY (all loads): every vertex and fan entry of a group is below `vertices.len()`;
         // a padded point is 16-byte aligned.
         let load = |j: u32| unsafe { if P::PADDED { _mm256_cvtps_pd(_mm_load_ps(base32.add(4 * j as usize))) } else { _mm256_maskload_pd(base.add(3 * j as usize), mask) } };
-        let orig = [_mm256_set1_pd(origin[0]), _mm256_set1_pd(origin[1]), _mm256_set1_pd(origin[2])];
+        let orig = [_mm256_set1_pd(origin[0]), _mm256_set1_pd(origin[1]), _mm256_set1_pd(origin[2]), _mm256_set1_pd(scale)];
         // Four vertices' x, y, z, lane = vertex.
         let soa = |v: &[u32]| {
             let (a, b, c, d) = (load(v[0]), load(v[1]), load(v[2]), load(v[3]));
@@ -417,7 +419,7 @@ impl VertexNormalsOperator {
             // SAFETY: AVX2 is there (the caller's contract), `vertices` has the operator's size.
             let nrm = unsafe { self.normal_at_avx2(i, vertices) };
             let (q, d) = (vertices[i].xyz(), h[i - first]);
-            let p = [origin[0] + q[0], origin[1] + q[1], origin[2] + q[2]];
+            let p = [scale.mul_add(q[0], origin[0]), scale.mul_add(q[1], origin[1]), scale.mul_add(q[2], origin[2])];
             let o = &mut out[i - first];
             *o = [p[0] + d * nrm[0], p[1] + d * nrm[1], p[2] + d * nrm[2]];
             not_finite += (o[0] * 0.0) + (o[1] * 0.0) + (o[2] * 0.0) + d * 0.0;
@@ -444,9 +446,10 @@ impl VertexNormalsOperator {
     }
 }
 
-/// Four vertices `vs` of one span (from `first`) displaced: `out = origin + p + (h / |s|) s`,
-/// `s` their fans' area-weighted normals and `p` their positions (x, y, z registers, lane =
-/// vertex), stored into `o_ptr` (the span's output, three `f64` a vertex); `bad` gathers a
+/// Four vertices `vs` of one span (from `first`) displaced: `out = o + c p + (h / |s|) s`,
+/// `s` their fans' area-weighted normals and `p` their positions in the buffer's frame (x,
+/// y, z registers, lane = vertex; `orig`: the frame's origin `o` and scale `c`), stored into
+/// `o_ptr` (the span's output, three `f64` a vertex); `bad` gathers a
 /// non-finite output or `h` (as `x · 0`).
 ///
 /// # Safety
@@ -455,7 +458,7 @@ impl VertexNormalsOperator {
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 #[allow(clippy::too_many_arguments)]
-unsafe fn displace_four(vs: &[u32], first: usize, s: &[std::arch::x86_64::__m256d; 3], p: &[std::arch::x86_64::__m256d; 3], h: &[f64], orig: &[std::arch::x86_64::__m256d; 3], o_ptr: *mut f64, bad: std::arch::x86_64::__m256d) -> std::arch::x86_64::__m256d {
+unsafe fn displace_four(vs: &[u32], first: usize, s: &[std::arch::x86_64::__m256d; 3], p: &[std::arch::x86_64::__m256d; 3], h: &[f64], orig: &[std::arch::x86_64::__m256d; 4], o_ptr: *mut f64, bad: std::arch::x86_64::__m256d) -> std::arch::x86_64::__m256d {
     use std::arch::x86_64::*;
     let zero = _mm256_setzero_pd();
     let len2 = _mm256_fmadd_pd(s[0], s[0], _mm256_fmadd_pd(s[1], s[1], _mm256_mul_pd(s[2], s[2])));
@@ -464,7 +467,11 @@ unsafe fn displace_four(vs: &[u32], first: usize, s: &[std::arch::x86_64::__m256
     let hv = unsafe { _mm256_setr_pd(*h.get_unchecked(k[0]), *h.get_unchecked(k[1]), *h.get_unchecked(k[2]), *h.get_unchecked(k[3])) };
     // h / |s|, and 0 where the faces cancel out (`h` still enters the finiteness check).
     let f = _mm256_and_pd(_mm256_div_pd(hv, _mm256_sqrt_pd(len2)), _mm256_cmp_pd::<_CMP_GT_OQ>(len2, zero));
-    let o = [_mm256_fmadd_pd(f, s[0], _mm256_add_pd(orig[0], p[0])), _mm256_fmadd_pd(f, s[1], _mm256_add_pd(orig[1], p[1])), _mm256_fmadd_pd(f, s[2], _mm256_add_pd(orig[2], p[2]))];
+    let o = [
+        _mm256_fmadd_pd(f, s[0], _mm256_fmadd_pd(orig[3], p[0], orig[0])),
+        _mm256_fmadd_pd(f, s[1], _mm256_fmadd_pd(orig[3], p[1], orig[1])),
+        _mm256_fmadd_pd(f, s[2], _mm256_fmadd_pd(orig[3], p[2], orig[2])),
+    ];
     let bad = _mm256_fmadd_pd(o[0], zero, _mm256_fmadd_pd(o[1], zero, _mm256_fmadd_pd(o[2], zero, _mm256_fmadd_pd(hv, zero, bad))));
     // Back to xyz per vertex: (x, y) pairs from the interleaved x and y, z lane by lane.
     let (xy02, xy13) = (_mm256_unpacklo_pd(o[0], o[1]), _mm256_unpackhi_pd(o[0], o[1]));
@@ -498,7 +505,7 @@ unsafe fn displace_four(vs: &[u32], first: usize, s: &[std::arch::x86_64::__m256
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn displace_pair_f32(base32: *const f32, a: &[u32], b: &[u32], closed: bool, first: usize, h: &[f64], orig: &[std::arch::x86_64::__m256d; 3], o_ptr: *mut f64, bad: std::arch::x86_64::__m256d) -> std::arch::x86_64::__m256d {
+unsafe fn displace_pair_f32(base32: *const f32, a: &[u32], b: &[u32], closed: bool, first: usize, h: &[f64], orig: &[std::arch::x86_64::__m256d; 4], o_ptr: *mut f64, bad: std::arch::x86_64::__m256d) -> std::arch::x86_64::__m256d {
     use std::arch::x86_64::*;
     // SAFETY (all loads): the caller's contract.
     let load = |j: u32| unsafe { _mm_load_ps(base32.add(4 * j as usize)) };
@@ -745,6 +752,12 @@ mod tests {
                 }
             }
             four_vertex_pass_matches_the_plain_pass(&op, &v);
+            // The f32 buffer keeps unit-sized offsets at any scale (no underflow of its cross
+            // products for a tiny mesh, no overflow for a huge one).
+            for size in [1e-30, 1e30] {
+                let scaled: Vec<Vec3> = v.iter().map(|q| q.map(|x| x * size)).collect();
+                four_vertex_pass_matches_the_plain_pass(&op, &scaled);
+            }
             // The vector gather gives the scalar gather's bits (an isolated vertex included).
             #[cfg(target_arch = "x86_64")]
             if std::arch::is_x86_feature_detected!("avx2") {
@@ -769,8 +782,8 @@ mod tests {
             let r = span * SPAN..((span + 1) * SPAN).min(v.len());
             let mut got = vec![[f64::NAN; 3]; r.len()];
             let mut want = got.clone();
-            assert!(op.displace_span(span, v, [0.0; 3], &h[r.clone()], &mut got));
-            assert!(op.displace_span_portable(r.start, v, [0.0; 3], &h[r.clone()], &mut want));
+            assert!(op.displace_span(span, v, BufferFrame::IDENTITY, &h[r.clone()], &mut got));
+            assert!(op.displace_span_portable(r.start, v, BufferFrame::IDENTITY, &h[r.clone()], &mut want));
             for (i, (a, b)) in got.iter().zip(&want).enumerate() {
                 for k in 0..3 {
                     assert!((a[k] - b[k]).abs() <= 1e-13 * side, "vertex {}: {a:?} vs {b:?}", r.start + i);
@@ -781,11 +794,12 @@ mod tests {
             // position, and the normal's direction a few 2^-24 · side / (shortest edge) (the
             // rounded points; the vector build's f32 cross products add a few 2^-24 more),
             // times the displacement; 16 for the fans' shapes.
-            let origin = [0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), 0.5 * (lo[2] + hi[2])];
-            let padded: Vec<crate::Point4f> = v.iter().map(|&q| crate::Position::from_xyz([q[0] - origin[0], q[1] - origin[1], q[2] - origin[2]])).collect();
+            let frame = BufferFrame::of_points(v);
+            let (o, c) = (frame.origin, frame.scale);
+            let padded: Vec<crate::Point4f> = v.iter().map(|&q| crate::Position::from_xyz([(q[0] - o[0]) / c, (q[1] - o[1]) / c, (q[2] - o[2]) / c])).collect();
             let (mut got4, mut want4) = (vec![[f64::NAN; 3]; r.len()], vec![[f64::NAN; 3]; r.len()]);
-            assert!(op.displace_span(span, &padded, origin, &h[r.clone()], &mut got4));
-            assert!(op.displace_span_portable(r.start, &padded, origin, &h[r.clone()], &mut want4));
+            assert!(op.displace_span(span, &padded, frame, &h[r.clone()], &mut got4));
+            assert!(op.displace_span_portable(r.start, &padded, frame, &h[r.clone()], &mut want4));
             for (i, ((a, b), c)) in got4.iter().zip(&want4).zip(&want).enumerate() {
                 let tol = 2f64.powi(-24) * side * (1.0 + 16.0 * h[r.start + i].abs() / shortest);
                 for k in 0..3 {
@@ -795,9 +809,9 @@ mod tests {
             }
             let mut bad = h[r.clone()].to_vec();
             bad[r.len() / 2] = f64::NAN;
-            assert!(!op.displace_span(span, v, [0.0; 3], &bad, &mut got));
-            assert!(!op.displace_span_portable(r.start, v, [0.0; 3], &bad, &mut want));
-            assert!(!op.displace_span(span, &padded, origin, &bad, &mut got4));
+            assert!(!op.displace_span(span, v, BufferFrame::IDENTITY, &bad, &mut got));
+            assert!(!op.displace_span_portable(r.start, v, BufferFrame::IDENTITY, &bad, &mut want));
+            assert!(!op.displace_span(span, &padded, frame, &bad, &mut got4));
         }
     }
 
