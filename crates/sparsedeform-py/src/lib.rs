@@ -88,11 +88,26 @@ fn points_array(py: Python<'_>, n: usize) -> Bound<'_, PyArray2<f64>> {
     PyArray2::<f64>::zeros(py, [n, 3], false)
 }
 
-/// The rows of a C-contiguous (n, 3) float64 array (made by `points_array`).
-fn rows_mut<'a>(a: &'a mut numpy::PyReadwriteArray2<'_, f64>) -> &'a mut [Vec3] {
-    let flat = a.as_slice_mut().expect("a fresh array is contiguous");
+/// A new (f, n, 3) float64 array for the core to fill frame by frame (zeroed, as
+/// `points_array`).
+fn frames_array(py: Python<'_>, f: usize, n: usize) -> Bound<'_, PyArray3<f64>> {
+    PyArray3::<f64>::zeros(py, [f, n, 3], false)
+}
+
+/// `flat` (a multiple of 3 long) as points.
+fn as_rows(flat: &mut [f64]) -> &mut [Vec3] {
     // SAFETY: `[f64; 3]` has the size of three f64 and their alignment; the length is the rows'.
     unsafe { std::slice::from_raw_parts_mut(flat.as_mut_ptr() as *mut Vec3, flat.len() / 3) }
+}
+
+/// The rows of a C-contiguous (f, n, 3) float64 array (made by `frames_array`), f · n of them.
+fn frame_rows_mut<'a>(a: &'a mut numpy::PyReadwriteArray3<'_, f64>) -> &'a mut [Vec3] {
+    as_rows(a.as_slice_mut().expect("a fresh array is contiguous"))
+}
+
+/// The rows of a C-contiguous (n, 3) float64 array (made by `points_array`).
+fn rows_mut<'a>(a: &'a mut numpy::PyReadwriteArray2<'_, f64>) -> &'a mut [Vec3] {
+    as_rows(a.as_slice_mut().expect("a fresh array is contiguous"))
 }
 
 fn triangles_out<'py>(py: Python<'py>, f: &[[usize; 3]]) -> Bound<'py, PyArray2<i64>> {
@@ -300,13 +315,17 @@ impl Model {
         Ok(v)
     }
 
-    /// A batch: controls (F, K, 3) -> vertices (F, V, 3), the GIL released throughout.
+    /// A batch: controls (F, K, 3) -> vertices (F, V, 3), the GIL released throughout; each
+    /// frame is written straight into the result (no per-frame copy, no second batch).
     fn synthesize_batch<'py>(&self, py: Python<'py>, controls: PyReadonlyArray3<f64>) -> PyResult<Bound<'py, PyArray3<f64>>> {
         let c = frames(&controls, "controls")?;
         let nv = self.inner.rest().len();
-        let out = py.allow_threads(|| c.iter().map(|f| self.inner.synthesize(f)).collect::<Result<Vec<_>, Error>>()).map_err(to_py)?;
-        let flat: Vec<f64> = out.iter().flatten().flatten().copied().collect();
-        Ok(numpy::ndarray::Array3::from_shape_vec((out.len(), nv, 3), flat).expect("F×V×3").into_pyarray(py))
+        let out = frames_array(py, c.len(), nv);
+        let mut w = out.readwrite();
+        let rows = frame_rows_mut(&mut w);
+        py.allow_threads(|| c.iter().zip(rows.chunks_mut(nv.max(1))).try_for_each(|(f, o)| self.inner.synthesize_into(f, o).map(drop))).map_err(to_py)?;
+        drop(w);
+        Ok(out)
     }
 
     /// One frame with per-stage times in seconds: (vertices, {"rotations", "translations", "skinning"}).
@@ -500,16 +519,26 @@ impl Model {
         Ok((b, d))
     }
 
-    /// A batch: controls (F, K, 3) -> detailed vertices (F, V', 3), the GIL released throughout.
+    /// A batch: controls (F, K, 3) -> detailed vertices (F, V', 3), the GIL released throughout;
+    /// each frame is written straight into the result (one base buffer reused).
     fn synthesize_detailed_batch<'py>(&self, py: Python<'py>, controls: PyReadonlyArray3<f64>, mode: &str) -> PyResult<Bound<'py, PyArray3<f64>>> {
         let c = frames(&controls, "controls")?;
         let mode = DetailMode::parse(mode).map_err(to_py)?;
-        let out = py
-            .allow_threads(|| c.iter().map(|f| self.inner.synthesize_detailed(f, mode).map(|(_, d)| d)).collect::<Result<Vec<_>, Error>>())
-            .map_err(to_py)?;
-        let nv = self.inner.details().map_or(0, |d| d.n_detailed());
-        let flat: Vec<f64> = out.iter().flatten().flatten().copied().collect();
-        Ok(numpy::ndarray::Array3::from_shape_vec((out.len(), nv, 3), flat).expect("F×V'×3").into_pyarray(py))
+        let nf = self.inner.details().map_or(0, |d| d.n_detailed());
+        let out = frames_array(py, c.len(), nf);
+        let mut w = out.readwrite();
+        let rows = frame_rows_mut(&mut w);
+        py.allow_threads(|| {
+            let mut base = vec![[0.0; 3]; self.inner.rest().len()];
+            if nf == 0 {
+                // No detail layer: the core's error for the first frame (an empty batch is empty).
+                return c.first().map_or(Ok(()), |f| self.inner.synthesize_detailed_into(f, mode, &mut base, &mut []).map(drop));
+            }
+            c.iter().zip(rows.chunks_mut(nf)).try_for_each(|(f, o)| self.inner.synthesize_detailed_into(f, mode, &mut base, o).map(drop))
+        })
+        .map_err(to_py)?;
+        drop(w);
+        Ok(out)
     }
 
     /// One detailed frame with per-stage seconds: (base, detailed, {"rotations", "translations",
