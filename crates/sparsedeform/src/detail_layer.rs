@@ -526,7 +526,7 @@ impl DetailLayer {
     /// The displacements of the detailed vertices `first..first + h.len()` (`first` a multiple
     /// of [`BLOCK`]), a block of [`BLOCK`] at a time. On x86-64 CPUs with AVX2 and FMA the
     /// block's sum over the examples goes eight vertices a register in `f32` (the weights
-    /// rounded to `f32`: within (F + 2) · 2^-24 of Σ |q w| steps, at most 0.03 · Σ |w| of a
+    /// rounded to `f32`: within (F + 2) · 2^-24 of Σ |q w| steps, at most (F + 2) · 0.002 · Σ |w| of a
     /// step against the half step of the quantisation), then `mean + gain · step · s` in
     /// `f64`; the plain build gives the bits of [`Self::displacement`].
     fn chunk_displacements(&self, first: usize, w: &[f64], gains: Option<&[f32]>, h: &mut [f64]) {
