@@ -373,6 +373,7 @@ impl VertexNormalsOperator {
         while gi < g_end {
             // SAFETY: the group offsets are within `words`, by construction.
             let words = unsafe { g.words.get_unchecked(g.group_offsets[gi]..g.group_offsets[gi + 1]) };
+            // SAFETY: one flag a group, by construction.
             let closed = unsafe { *g.closed.get_unchecked(gi) };
             if P::PADDED && gi + 1 < g_end && g.closed[gi + 1] == closed && g.group_offsets[gi + 2] - g.group_offsets[gi + 1] == words.len() {
                 // Two groups of one shape (a span's groups are sorted by it): eight fans in
