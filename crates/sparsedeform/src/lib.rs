@@ -83,14 +83,23 @@ impl BufferFrame {
 
     /// The frame of `points`' bounding box (non-finite coordinates skipped): its centre, and
     /// the power of two nearest its largest side (1 where the box is empty or degenerate).
+    /// In parallel: every detailed frame runs it.
     pub fn of_points(points: &[Vec3]) -> Self {
-        let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-        for q in points {
-            for k in 0..3 {
-                lo[k] = if q[k] < lo[k] { q[k] } else { lo[k] };
-                hi[k] = if q[k] > hi[k] { q[k] } else { hi[k] };
+        use rayon::prelude::*;
+        let bounds = |points: &[Vec3]| {
+            let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+            for q in points {
+                for k in 0..3 {
+                    lo[k] = if q[k] < lo[k] { q[k] } else { lo[k] };
+                    hi[k] = if q[k] > hi[k] { q[k] } else { hi[k] };
+                }
             }
-        }
+            (lo, hi)
+        };
+        let (lo, hi) = points.par_chunks(8192).map(bounds).reduce(
+            || ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]),
+            |(a, b), (c, d)| (std::array::from_fn(|k| if c[k] < a[k] { c[k] } else { a[k] }), std::array::from_fn(|k| if d[k] > b[k] { d[k] } else { b[k] })),
+        );
         let ok = |k: usize| lo[k] <= hi[k] && (hi[k] - lo[k]).is_finite();
         let origin = std::array::from_fn(|k| if ok(k) { 0.5 * lo[k] + 0.5 * hi[k] } else { 0.0 });
         let side = (0..3).filter(|&k| ok(k)).map(|k| hi[k] - lo[k]).fold(0.0, f64::max);
