@@ -81,24 +81,16 @@ impl BufferFrame {
     /// The points as they are (`origin` 0, `scale` 1): a plain `f64` buffer.
     pub const IDENTITY: BufferFrame = BufferFrame { origin: [0.0; 3], scale: 1.0 };
 
-    /// The frame of `points`' bounding box (non-finite coordinates skipped): its centre, and
+    /// The frame of `points`' bounding box ([`mesh::bounding_box`] by chunks in parallel,
+    /// non-finite coordinates skipped): its centre, and
     /// the power of two nearest its largest side (1 where the box is empty or degenerate).
-    /// In parallel: every detailed frame runs it.
+    /// Every detailed frame runs it.
     pub fn of_points(points: &[Vec3]) -> Self {
         use rayon::prelude::*;
-        let bounds = |points: &[Vec3]| {
-            let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-            for q in points {
-                for k in 0..3 {
-                    lo[k] = if q[k] < lo[k] { q[k] } else { lo[k] };
-                    hi[k] = if q[k] > hi[k] { q[k] } else { hi[k] };
-                }
-            }
-            (lo, hi)
-        };
-        let (lo, hi) = points.par_chunks(8192).map(bounds).reduce(
+        // Each chunk's box (`f64::min`/`max` skip NaN; infinities are dropped below), merged.
+        let (lo, hi) = points.par_chunks(8192).map(mesh::bounding_box).reduce(
             || ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]),
-            |(a, b), (c, d)| (std::array::from_fn(|k| if c[k] < a[k] { c[k] } else { a[k] }), std::array::from_fn(|k| if d[k] > b[k] { d[k] } else { b[k] })),
+            |(a, b), (c, d)| (std::array::from_fn(|k| a[k].min(c[k])), std::array::from_fn(|k| b[k].max(d[k]))),
         );
         let ok = |k: usize| lo[k] <= hi[k] && (hi[k] - lo[k]).is_finite();
         let origin = std::array::from_fn(|k| if ok(k) { 0.5 * lo[k] + 0.5 * hi[k] } else { 0.0 });
