@@ -1143,31 +1143,50 @@ impl BoneRig {
     /// Every bone's predicted rotation for control positions `c` (#K), #B, and with a
     /// translation prior the predicted translations.
     fn predict(&self, c: &[Vec3], kp: usize, pose_local: bool) -> (Vec<Matrix3<f64>>, Option<Vec<Vector3<f64>>>) {
-        let mut both: Vec<(Matrix3<f64>, Option<Vector3<f64>>)> = vec![(Matrix3::identity(), None); self.bones.len()];
         type Prediction = (UnitQuaternion<f64>, Option<Vector3<f64>>);
-        let per_group: Vec<Vec<(usize, Prediction)>> = self
-            .groups
-            .par_iter()
-            .enumerate()
-            .map(|(g, members)| {
+        // Each group's predictions go to its own slice of one array in group order (the
+        // groups partition the bones), and each worker reuses its input and kernel buffers:
+        // no allocation per group (a frame has about one group per bone).
+        let mut flat: Vec<Prediction> = vec![(UnitQuaternion::identity(), None); self.bones.len()];
+        let mut slices: Vec<&mut [Prediction]> = Vec::with_capacity(self.groups.len());
+        let mut rest = flat.as_mut_slice();
+        for members in &self.groups {
+            let (head, tail) = std::mem::take(&mut rest).split_at_mut(members.len());
+            slices.push(head);
+            rest = tail;
+        }
+        slices.into_par_iter().zip(self.groups.par_iter()).enumerate().for_each_init(
+            || (Vec::new(), Vec::new()),
+            |(x, k), (g, (out, members))| {
                 let leader = &self.bones[members[0]];
                 if !pose_local {
                     // One model per bone, all with the leader's centres: one kernel step.
-                    let x: Vec<f64> = leader.inputs.iter().flat_map(|&s| c[s]).collect();
-                    let mut k = vec![0.0; leader.models[0].n_samples()];
+                    x.clear();
+                    for &s in &leader.inputs {
+                        x.extend_from_slice(&c[s]);
+                    }
+                    k.clear();
+                    k.resize(leader.models[0].n_samples(), 0.0);
                     let (a, b) = self.heads.kernels[g];
-                    let k_sum = KccaRegressor::kernel_from_head(self.heads.slice(a, b), &x, &mut k);
-                    return members.iter().map(|&j| (j, self.predict_single(j, &x, &k, k_sum))).collect();
+                    let k_sum = KccaRegressor::kernel_from_head(self.heads.slice(a, b), x, k);
+                    for (o, &j) in out.iter_mut().zip(members) {
+                        *o = self.predict_single(j, x, k, k_sum);
+                    }
+                    return;
                 }
                 let frame = leader.pose_frame(c, kp);
-                members.iter().map(|&j| (j, self.bones[j].predict_with(&self.heads, j, &frame))).collect()
-            })
-            .collect();
-        for (j, (q, t)) in per_group.into_iter().flatten() {
-            both[j] = (q.to_rotation_matrix().into_inner(), t);
+                for (o, &j) in out.iter_mut().zip(members) {
+                    *o = self.bones[j].predict_with(&self.heads, j, &frame);
+                }
+            },
+        );
+        let mut rotations = vec![Matrix3::identity(); self.bones.len()];
+        let mut prior = vec![None; self.bones.len()];
+        for (&j, (q, t)) in self.groups.iter().flatten().zip(flat) {
+            rotations[j] = q.to_rotation_matrix().into_inner();
+            prior[j] = t;
         }
-        let prior = both.iter().map(|e| e.1).collect::<Option<Vec<_>>>();
-        (both.into_iter().map(|e| e.0).collect(), prior)
+        (rotations, prior.into_iter().collect::<Option<Vec<_>>>())
     }
 }
 
