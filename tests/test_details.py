@@ -44,6 +44,32 @@ def test_detailed_synthesis_shapes_and_modes(detailed, examples, high):
     assert set(t) == {"rotations", "translations", "skinning", "subdivide", "normals_displace"}
 
 
+def test_synthesis_into_a_given_array_equals_the_new_one_and_checks_it(detailed, examples, high):
+    c = examples.vertices[:2][:, examples.controls]
+    out = np.full((high.n_vertices, 3), np.nan)
+    base_out = np.full((examples.n_vertices, 3), np.nan)
+    for f in range(2):  # the second frame overwrites the first's values (and the kept base buffer)
+        for mode in DETAIL_MODES:
+            assert detailed.synthesize(c[f], details=True, mode=mode, out=out) is out
+            np.testing.assert_array_equal(out, detailed.synthesize(c[f], details=True, mode=mode))
+        assert detailed.synthesize(c[f], out=base_out) is base_out
+        np.testing.assert_array_equal(base_out, detailed.synthesize(c[f]))
+    wrong = {"a base-sized array for details": (np.zeros((examples.n_vertices, 3)), True),
+             "float32": (np.zeros((high.n_vertices, 3), np.float32), True),
+             "Fortran order": (np.zeros((high.n_vertices, 3), order="F"), True),
+             "read-only": (np.zeros((high.n_vertices, 3)), True),
+             "a list": ([[0.0] * 3] * high.n_vertices, True),
+             "a detailed-sized array for the base": (np.zeros((high.n_vertices, 3)), False)}
+    wrong["read-only"][0].flags.writeable = False
+    for what, (bad, details) in wrong.items():
+        with pytest.raises(InputError, match="out must"):
+            detailed.synthesize(c[0], details=details, out=bad)
+    with pytest.raises(InputError, match="one frame"):
+        detailed.synthesize(c, details=True, out=out)
+    with pytest.raises(InputError, match="NaN|finite"):
+        detailed.synthesize(np.full_like(c[0], np.nan), details=True, out=out)
+
+
 def test_training_poses_get_their_details(detailed, examples, high):
     """At a training pose, predicted details are closer to the true high-res mesh, in normal
     angle, than no details and than the reference pose's static map."""

@@ -164,12 +164,17 @@ class Model:
         return cls(core)
 
     # ------------------------------------------------------------------ synthesis
-    def synthesize(self, controls, details: bool = False, mode: str = DEFAULT_DETAIL_MODE) -> np.ndarray:
+    def synthesize(self, controls, details: bool = False, mode: str = DEFAULT_DETAIL_MODE, out: Optional[np.ndarray] = None) -> np.ndarray:
         """Vertices for control positions: (K, 3) -> (V, 3), or a batch (F, K, 3) -> (F, V, 3).
 
         With ``details=True`` (a model trained with details) the detailed mesh instead:
         (K, 3) -> (V', 3) or (F, K, 3) -> (F, V', 3), faces :attr:`detailed_faces`, with the
         displacements of ``mode`` (one of :data:`DETAIL_MODES`, default ``predicted``).
+
+        ``out``: for one frame, a C-contiguous float64 array of the result's shape to write
+        into and return, so an animation loop allocates nothing per frame (a new array costs
+        the zeroing of its memory, about 0.2 ms for a 200K-vertex frame). If the synthesis
+        fails, ``out``'s contents are unspecified.
         """
         from .formats import as_real
 
@@ -177,6 +182,21 @@ class Model:
         if details:
             self._require_details()
             check_detail_mode(mode)
+        if out is not None:
+            if c.ndim != 2:
+                raise InputError(f"out is for one frame: controls must have shape (K, 3), got {c.shape}")
+            # The shape is checked by the core, which knows the vertex counts.
+            if not isinstance(out, np.ndarray) or out.dtype != np.float64 or out.ndim != 2 \
+                    or not out.flags.c_contiguous or not out.flags.writeable:
+                got = f"{'' if out.flags.writeable else 'read-only '}{out.dtype} {out.shape}" if isinstance(out, np.ndarray) else type(out).__name__
+                raise InputError(f"out must be a writeable C-contiguous float64 array of shape (N, 3), got {got}")
+            c = np.ascontiguousarray(c)
+            if details:
+                self._m.synthesize_detailed_out(c, mode, out)
+            else:
+                self._m.synthesize_out(c, out)
+            return out
+        if details:
             if c.ndim == 2:
                 return self._m.synthesize_detailed(np.ascontiguousarray(c), mode)[1]
             if c.ndim == 3:

@@ -110,6 +110,16 @@ fn rows_mut<'a>(a: &'a mut numpy::PyReadwriteArray2<'_, f64>) -> &'a mut [Vec3] 
     as_rows(a.as_slice_mut().expect("a fresh array is contiguous"))
 }
 
+/// The rows of a caller's output array `out` (`n` × 3 float64, C-contiguous, writeable),
+/// or an error naming what is wrong with it.
+fn out_rows<'a>(out: &'a mut numpy::PyReadwriteArray2<'_, f64>, n: usize, what: &str) -> PyResult<&'a mut [Vec3]> {
+    let shape = out.as_array().shape().to_vec();
+    if shape != [n, 3] {
+        return Err(InputError::new_err(format!("out must have the {what} shape ({n}, 3), got {shape:?}")));
+    }
+    out.as_slice_mut().map(as_rows).map_err(|_| InputError::new_err("out must be C-contiguous"))
+}
+
 fn triangles_out<'py>(py: Python<'py>, f: &[[usize; 3]]) -> Bound<'py, PyArray2<i64>> {
     let flat: Vec<i64> = f.iter().flatten().map(|&i| i as i64).collect();
     numpy::ndarray::Array2::from_shape_vec((f.len(), 3), flat).expect("T×3").into_pyarray(py)
@@ -280,6 +290,9 @@ fn frames(a: &PyReadonlyArray3<f64>, what: &str) -> PyResult<Vec<Vec<Vec3>>> {
 #[pyclass(frozen, module = "sparsedeform._core")]
 struct Model {
     inner: CoreModel,
+    /// The base buffer of `synthesize_detailed_out`, kept between frames (an animation
+    /// loop's frames then allocate nothing); a concurrent call makes its own.
+    base: std::sync::Mutex<Vec<Vec3>>,
 }
 
 impl Model {
@@ -301,7 +314,7 @@ impl Model {
         let f = triangles(&faces)?;
         let options = options.to_core()?;
         let inner = py.allow_threads(|| CoreModel::fit(&ex, &f, &controls, reference, &options)).map_err(to_py)?;
-        Ok(Self { inner })
+        Ok(Self { inner, base: Default::default() })
     }
 
     /// One frame: controls (K, 3) -> vertices (V, 3).
@@ -313,6 +326,35 @@ impl Model {
         py.allow_threads(|| self.inner.synthesize_into(&c, out)).map_err(to_py)?;
         drop(w);
         Ok(v)
+    }
+
+    /// One frame into the caller's (V, 3) float64 array `out` (C-contiguous): nothing is
+    /// allocated, so an animation loop can reuse one array.
+    fn synthesize_out(&self, py: Python<'_>, controls: PyReadonlyArray2<f64>, out: &Bound<'_, PyArray2<f64>>) -> PyResult<()> {
+        let c = points(&controls, "controls")?;
+        let mut w = out.try_readwrite().map_err(|e| InputError::new_err(format!("out: {e}")))?;
+        let rows = out_rows(&mut w, self.inner.rest().len(), "vertex")?;
+        py.allow_threads(|| self.inner.synthesize_into(&c, rows)).map_err(to_py)?;
+        Ok(())
+    }
+
+    /// One detailed frame into the caller's (V', 3) float64 array `out` (C-contiguous); the
+    /// base mesh goes to a buffer the model keeps.
+    fn synthesize_detailed_out(&self, py: Python<'_>, controls: PyReadonlyArray2<f64>, mode: &str, out: &Bound<'_, PyArray2<f64>>) -> PyResult<()> {
+        let c = points(&controls, "controls")?;
+        let mode = DetailMode::parse(mode).map_err(to_py)?;
+        let nf = self.inner.details().map_or(0, |d| d.n_detailed());
+        let mut w = out.try_readwrite().map_err(|e| InputError::new_err(format!("out: {e}")))?;
+        let rows = out_rows(&mut w, nf, "detailed vertex")?;
+        let nv = self.inner.rest().len();
+        py.allow_threads(|| {
+            let mut own = Vec::new();
+            let mut guard = self.base.try_lock().ok();
+            let base = guard.as_deref_mut().unwrap_or(&mut own);
+            base.resize(nv, [0.0; 3]);
+            self.inner.synthesize_detailed_into(&c, mode, base, rows).map(drop)
+        })
+        .map_err(to_py)
     }
 
     /// A batch: controls (F, K, 3) -> vertices (F, V, 3), the GIL released throughout; each
@@ -353,7 +395,7 @@ impl Model {
     #[staticmethod]
     fn from_bytes(py: Python<'_>, data: &[u8]) -> PyResult<Self> {
         let inner = py.allow_threads(|| CoreModel::from_bytes(data)).map_err(to_py)?;
-        Ok(Self { inner })
+        Ok(Self { inner, base: Default::default() })
     }
 
     #[getter]
@@ -452,7 +494,7 @@ impl Model {
     /// A copy whose Poisson translation solve uses another control weight β.
     fn with_beta(&self, py: Python<'_>, beta: f64) -> PyResult<Self> {
         let inner = py.allow_threads(|| self.inner.with_beta(beta)).map_err(to_py)?;
-        Ok(Self { inner })
+        Ok(Self { inner, base: Default::default() })
     }
 
     // ---- the fine-scale layer (§6.2): training with details and detailed synthesis ----
@@ -504,7 +546,7 @@ impl Model {
                 CoreModel::fit_detailed(&ex, &f, &controls, reference, &options, &source, &detail_options)
             })
             .map_err(to_py)?;
-        Ok(Self { inner })
+        Ok(Self { inner, base: Default::default() })
     }
 
     /// One frame: controls (K, 3) -> (base (V, 3), detailed (V', 3)) with detail `mode`.

@@ -2,6 +2,7 @@
 //! `cargo run --release -p sparsedeform --example frame_timing -- MODEL POSES.f64 [ROUNDS] [REF_OUT]`.
 //! POSES: raw little-endian f64, frames × K × 3. With REF_OUT: writes the detailed meshes
 //! there when it does not exist, else compares with it (largest difference over the bbox).
+//! `FT_GAP_MS`: an idle gap before each timed frame (default 0).
 use sparsedeform::model::Model;
 use sparsedeform::detail_layer::DetailMode;
 use std::time::Instant;
@@ -31,11 +32,15 @@ fn main() {
         return;
     }
     let rounds: usize = args.get(3).map_or(5, |s| s.parse().unwrap());
+    // FT_GAP_MS: an idle gap before each timed frame, as an application's own per-frame work
+    // leaves one (the worker threads fall asleep and the frame's first parallel stage wakes them).
+    let gap = std::time::Duration::from_secs_f64(std::env::var("FT_GAP_MS").map_or(0.0, |s| s.parse::<f64>().unwrap()) * 1e-3);
     let mut st: Vec<Vec<f64>> = vec![Vec::new(); 7];
     let mut bt: Vec<Vec<f64>> = vec![Vec::new(); 4];
     let mut outs = Vec::new();
     for r in 0..rounds {
         for p in &poses {
+            std::thread::sleep(gap);
             let t = Instant::now();
             let (_, d, times) = model.synthesize_detailed_timed(p, DetailMode::Predicted).unwrap();
             let wall = t.elapsed().as_secs_f64();
@@ -48,6 +53,7 @@ fn main() {
             if r == 0 {
                 outs.push(d);
             }
+            std::thread::sleep(gap);
             let t = Instant::now();
             let (_, times) = model.synthesize_timed(p).unwrap();
             let wall = t.elapsed().as_secs_f64();
