@@ -106,6 +106,22 @@ impl BufferFrame {
     }
 }
 
+/// The point at `p` (three `f64`) as one register `x, y, z, 0`: a 128-bit load and a scalar
+/// one, never reading past the point (the last point ends its buffer). The same lanes as
+/// `_mm256_maskload_pd` with the mask `-1, -1, -1, 0`, which AMD's Zen cores run slowly: the
+/// subdivision's rows took 1.7× as long with it.
+///
+/// # Safety
+/// The running CPU must support AVX; `p .. p + 3` must be readable.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+#[inline]
+pub(crate) unsafe fn load_xyz0(p: *const f64) -> std::arch::x86_64::__m256d {
+    use std::arch::x86_64::*;
+    // SAFETY: the caller's contract; `_mm_load_sd` zeroes the upper lane.
+    unsafe { _mm256_insertf128_pd::<1>(_mm256_castpd128_pd256(_mm_loadu_pd(p)), _mm_load_sd(p.add(2))) }
+}
+
 /// The layouts of points that the per-frame gathers read ([`Vec3`], [`Point4f`]); sealed:
 /// the vector passes load a padded point with an aligned 128-bit load, which only
 /// [`Point4f`]'s alignment makes sound.
@@ -151,6 +167,22 @@ mod sealed {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn load_xyz0_reads_each_point_and_a_zero_lane_up_to_the_buffer_end() {
+        if !std::arch::is_x86_feature_detected!("avx") {
+            return;
+        }
+        // A boxed slice of exactly the points: the last point's load ends the allocation.
+        let p: Box<[Vec3]> = (0..5).map(|i| [i as f64 + 0.5, -(i as f64) * 3.0, f64::from_bits(0x7ff8_0000_0000_0001 + i)]).collect();
+        for (i, q) in p.iter().enumerate() {
+            let mut lanes = [f64::NAN; 4];
+            // SAFETY: AVX is present (checked above); point `i` is three readable f64.
+            unsafe { std::arch::x86_64::_mm256_storeu_pd(lanes.as_mut_ptr(), load_xyz0(p.as_ptr().add(i) as *const f64)) };
+            assert_eq!(lanes.map(f64::to_bits), [q[0], q[1], q[2], 0.0].map(f64::to_bits), "point {i}");
+        }
+    }
 
     #[test]
     fn buffer_frame_is_the_box_centre_and_a_power_of_two_near_its_side() {

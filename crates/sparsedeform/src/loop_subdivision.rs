@@ -195,9 +195,8 @@ impl LoopSubdivision {
     #[target_feature(enable = "avx2,fma")]
     unsafe fn rows_into_avx2<P: Position>(&self, first: usize, coarse: &[Vec3], frame: BufferFrame, out: &mut [P]) {
         use std::arch::x86_64::*;
-        // Each point's xyz in one register (no read past a point: the last ends the buffer),
-        // the weighted sum in fused multiply-adds (a rounding difference from `rows_into`).
-        let mask = _mm256_setr_epi64x(-1, -1, -1, 0);
+        // Each point's xyz in one register (`load_xyz0`), the weighted sum in fused
+        // multiply-adds (a rounding difference from `rows_into`).
         let base = coarse.as_ptr() as *const f64;
         assert_eq!(coarse.len(), self.n_coarse, "coarse vertex count");
         assert!(first + out.len() < self.offsets.len(), "fine rows out of range");
@@ -231,7 +230,7 @@ impl LoopSubdivision {
                 let cols = self.columns.get_unchecked(at..start);
                 let mut s = _mm256_setzero_pd();
                 for (&c, &w) in cols.iter().zip(ws) {
-                    s = _mm256_fmadd_pd(_mm256_set1_pd(w), _mm256_maskload_pd(base.add(3 * c as usize), mask), s);
+                    s = _mm256_fmadd_pd(_mm256_set1_pd(w), crate::load_xyz0(base.add(3 * c as usize)), s);
                 }
                 let s = _mm256_mul_pd(_mm256_sub_pd(s, orig), inv_scale);
                 if P::PADDED {

@@ -260,14 +260,13 @@ impl VertexNormalsOperator {
     pub(crate) unsafe fn normal_at_avx2<P: Position>(&self, i: usize, vertices: &[P]) -> Vec3 {
         use std::arch::x86_64::*;
         debug_assert_eq!(vertices.len(), self.n_vertices());
-        // xyz lanes, no read past a vertex (the last one ends the buffer), or the padded
-        // point whole (its fourth lane zero), widened to f64.
-        let mask = _mm256_setr_epi64x(-1, -1, -1, 0);
+        // xyz lanes (`load_xyz0`), or the padded point whole (its fourth lane zero), widened
+        // to f64.
         let base = vertices.as_ptr() as *const f64;
         let base32 = vertices.as_ptr() as *const f32;
         // SAFETY (all loads): `i` and every fan entry are below `vertices.len()`; a padded
         // point is 16-byte aligned.
-        let load = |j: usize| unsafe { if P::PADDED { _mm256_cvtps_pd(_mm_load_ps(base32.add(4 * j))) } else { _mm256_maskload_pd(base.add(3 * j), mask) } };
+        let load = |j: usize| unsafe { if P::PADDED { _mm256_cvtps_pd(_mm_load_ps(base32.add(4 * j))) } else { crate::load_xyz0(base.add(3 * j)) } };
         let p = load(i);
         let mut s = _mm256_setzero_pd();
         let (mut prev_yzx, mut prev_zxy) = (s, s);
@@ -351,13 +350,12 @@ impl VertexNormalsOperator {
         use std::arch::x86_64::*;
         let first = span * SPAN;
         let g = &self.groups;
-        // xyz lanes, no read past a vertex (the last one ends the buffer), or a padded point.
-        let mask = _mm256_setr_epi64x(-1, -1, -1, 0);
+        // xyz lanes (`load_xyz0`), or a padded point.
         let base = vertices.as_ptr() as *const f64;
         let base32 = vertices.as_ptr() as *const f32;
         // SAFETY (all loads): every vertex and fan entry of a group is below `vertices.len()`;
         // a padded point is 16-byte aligned.
-        let load = |j: u32| unsafe { if P::PADDED { _mm256_cvtps_pd(_mm_load_ps(base32.add(4 * j as usize))) } else { _mm256_maskload_pd(base.add(3 * j as usize), mask) } };
+        let load = |j: u32| unsafe { if P::PADDED { _mm256_cvtps_pd(_mm_load_ps(base32.add(4 * j as usize))) } else { crate::load_xyz0(base.add(3 * j as usize)) } };
         let orig = [_mm256_set1_pd(origin[0]), _mm256_set1_pd(origin[1]), _mm256_set1_pd(origin[2]), _mm256_set1_pd(scale)];
         // Four vertices' x, y, z, lane = vertex.
         let soa = |v: &[u32]| {

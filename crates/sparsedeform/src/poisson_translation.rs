@@ -843,12 +843,10 @@ impl PoissonTranslation {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn edge_sums_avx2(&self, chunk: usize, frame: &[VertexFrame], target: &impl Fn(usize, &mut [Vector3<f64>]), g: &mut [[f64; 4]]) {
-        use std::arch::x86_64::*;
         const { assert!(std::mem::size_of::<Vector3<f64>>() == 24) };
         let (edges, lo) = self.chunk(chunk, g.len());
         assert!(frame.len() >= self.n_vertices, "edge chunk");
         let mut targets = [Vector3::zeros(); TARGET_BLOCK];
-        let mask = _mm256_setr_epi64x(-1, -1, -1, 0);
         for first in edges.clone().step_by(TARGET_BLOCK) {
             let n = TARGET_BLOCK.min(edges.end - first);
             target(first, &mut targets[..n]);
@@ -858,7 +856,7 @@ impl PoissonTranslation {
                 // SAFETY: targets i..i + 4 exist (three f64 each); AVX2 and FMA (the caller's
                 // contract); the ends as in `edge_sums_stretch_avx2`.
                 unsafe {
-                    let [a, b, c, d] = [0, 1, 2, 3].map(|j| _mm256_maskload_pd(tp.add(3 * (i + j)), mask));
+                    let [a, b, c, d] = [0, 1, 2, 3].map(|j| crate::load_xyz0(tp.add(3 * (i + j))));
                     let [x, y, z, _] = transpose4([a, b, c, d]);
                     self.rotate_add_avx2(first + i, [x, y, z], frame, lo, g);
                 }
