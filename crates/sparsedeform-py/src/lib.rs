@@ -82,8 +82,9 @@ fn points_out<'py>(py: Python<'py>, v: &[Vec3]) -> Bound<'py, PyArray2<f64>> {
 }
 
 /// A new (n, 3) float64 array for the core to fill: no copy of a result. Zeroed, not
-/// uninitialised (numpy's zeros are calloc'ed pages, which cost nothing until written, so
-/// no Rust reference ever points at uninitialised memory).
+/// uninitialised, so that no Rust reference ever points at uninitialised memory. The zeroing
+/// is not free where the allocator reuses memory (calloc then clears it: about 0.2 ms for
+/// a 200K-vertex detailed frame's two arrays); `Model.synthesize(..., out=)` avoids it.
 fn points_array(py: Python<'_>, n: usize) -> Bound<'_, PyArray2<f64>> {
     PyArray2::<f64>::zeros(py, [n, 3], false)
 }
