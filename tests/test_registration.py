@@ -496,3 +496,26 @@ def test_the_graph_start_is_taken_when_it_lies_closer_to_the_scan():
     assert reg.errors[0]["graph_used"] and full < 0.01, (full, got)
     reg = sd.register((v, f), [(fine_v, fine_f)], [(idx, v[idx])], include_template=False)
     assert reg.errors[0]["graph_used"] is False
+
+
+def test_an_unmarked_end_left_off_the_scan_is_turned_and_reported():
+    # The tube's last quarter turned by 110°, markers only before it: without the limb search
+    # the end sticks out straight, off the scan; with it (the default) the end is turned onto
+    # the scan and the errors say so. limb_search is a checked fitting option.
+    v, f = tube(41, 12, length=8.0, radius=0.4)
+    fine_v, fine_f = tube(61, 18, length=8.0, radius=0.4)
+    angle = np.radians(110)
+    truth, fine_truth = jointed(v, 6.0, angle), jointed(fine_v, 6.0, angle)
+    side = float(np.ptp(v, axis=0).max())
+    ring_x = np.linspace(0.0, 8.0, 41)
+    idx = np.asarray([i * 12 + j * 3 for i in range(0, 41, 4) if ring_x[i] < 5.5 for j in range(4)], dtype=np.int64)
+    err, turned = {}, {}
+    for search in (0, 120):
+        reg = sd.register((v, f), [(fine_truth, fine_f)], [(idx, truth[idx])], include_template=False, limb_search=search)
+        err[search] = rms(reg.transforms[0].inverse().apply(reg.examples.vertices[0]), truth, side)
+        turned[search] = reg.errors[0]["limbs_turned"]
+        assert reg.errors[0]["rejected_markers"] == []
+    assert turned == {0: 0, 120: 1}
+    assert err[120] < 0.35 * err[0], err
+    with pytest.raises(sd.InputError, match="limb search"):
+        sd.register((v, f), [(fine_truth, fine_f)], [(idx, truth[idx])], include_template=False, limb_search=200)

@@ -252,7 +252,8 @@ class Registration:
                  of vertices with an accepted closest point), ``iterations``,
                  ``rejected_markers`` (template vertices of markers dropped as wrong),
                  ``graph_used`` (whether the fit started from the deformation graph's stage
-                 rather than the linear marker stage), ``seconds``, ``scan_defects``
+                 rather than the linear marker stage), ``limbs_turned`` (off-scan regions the
+                 limb search turned, see ``limb_search``), ``seconds``, ``scan_defects``
     details    : the scans as detail meshes for the fine-scale layer: (vertices (V_s, 3),
                  faces (T_s, 3)) each, moved into the template's frame
     transforms : per example ``template_from_scan`` (apply ``.inverse()`` to go back)
@@ -381,8 +382,12 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
         closest points pull along the scan's normal only, the stiffness sets the tangential
         layout), ``start_shape`` (default True: near the markers the stiffness keeps the marker
         stage's local shape, the stretch the markers measured, and the template's far from
-        them; False: the template's everywhere), ``marker_outlier``,
-        ``marker_stretch``: a marker farther from more than half of its 6 geodesically nearest
+        them; False: the template's everywhere), ``marker_outlier``, ``limb_search`` (default
+        120: a region of the fit left off the scan, a limb without a marker turned the wrong
+        way, has its rotations about its joint searched up to this many degrees against the
+        part of the scan nothing explains, and the best one, when it halves the region's
+        distance, becomes four extra markers for a second fit, kept when it lies closer to
+        the scan; 0: off), ``marker_stretch``: a marker farther from more than half of its 6 geodesically nearest
         markers than this many times their geodesic distance on the template plus 5% of its
         size is dropped before the fit, default 2, 0 keeps every marker; bending does not
         change geodesic distances, so correct markers on a bent limb pass;
@@ -455,7 +460,7 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
     if include_template and retile_vertices is None:
         frames.append(np.array(mv, dtype=np.float64))
         errors.append({"name": tname, "rms_distance": 0.0, "marker_rms": 0.0, "matched": 1.0, "iterations": 0,
-                       "rejected_markers": [], "graph_used": False, "seconds": 0.0})
+                       "rejected_markers": [], "graph_used": False, "limbs_turned": 0, "seconds": 0.0})
         details.append((np.array(tv), np.array(tf)))
         transforms.append(RigidTransform(np.eye(3), np.zeros(3), 1.0))
         frame_names.append(tname)
@@ -473,7 +478,8 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
         errors.append({"name": name, "rms_distance": float(r["rms_distance"]), "marker_rms": float(r["marker_rms"]),
                        "matched": float(np.mean(r["matched"])), "iterations": int(r["iterations"]),
                        "rejected_markers": [int(i) for i in r["rejected_markers"]],
-                       "graph_used": bool(r["graph_used"]), "seconds": time.perf_counter() - t0})
+                       "graph_used": bool(r["graph_used"]), "limbs_turned": int(r["limbs_turned"]),
+                       "seconds": time.perf_counter() - t0})
         d = defects.get(name) or mesh_defects(sv, sf)
         errors[-1]["scan_defects"] = {"non_manifold_edges": int(len(d["non_manifold_edges"])),
                                       "degenerate_faces": int(len(d["degenerate_faces"])),

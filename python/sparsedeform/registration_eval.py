@@ -214,6 +214,7 @@ def evaluate_set(ex: ExampleSet, *, n_markers: int = 60, keep: float = 0.6, jitt
         log(f"  frame {f}: RMS {err:.5f} ({100 * err / motion:.1f}% of the motion), floor {floor:.5f}, "
             f"motion {motion:.4f}, roughness {rough:.5f} ({len(scans[k][0])} scan vertices, "
             f"{reg.errors[k + 1]['seconds']:.1f} s{', graph' if reg.errors[k + 1].get('graph_used') else ''}"
+            f"{', limbs turned ' + str(reg.errors[k + 1]['limbs_turned']) if reg.errors[k + 1].get('limbs_turned') else ''}"
             f"{f', dropped markers {dropped}' if dropped else ''})")
     rms = [p["rms"] for p in per_pose]
     shares = [p["share"] for p in per_pose]
@@ -225,6 +226,7 @@ def evaluate_set(ex: ExampleSet, *, n_markers: int = 60, keep: float = 0.6, jitt
            "max_share": float(np.max(shares)), "mean_share": float(np.mean(shares)), "over_bar": over,
            "dropped_markers": int(sum(len(p["rejected_markers"]) for p in per_pose)),
            "graph_frames": [p["frame"] for p in per_pose if p["fit"].get("graph_used")],
+           "limb_frames": [p["frame"] for p in per_pose if p["fit"].get("limbs_turned")],
            "register_seconds": seconds, "poses": per_pose, "mean_rms": float(np.mean(rms)),
            "max_rms": float(np.max(rms)), "bbox_side": side, "exact": bool(exact),
            "mean_floor": float(np.mean([p["floor"] for p in per_pose])),

@@ -911,6 +911,7 @@ fn register_scan<'py>(
         point_to_plane: o.point_to_plane,
         marker_outlier: o.marker_outlier,
         start_shape: o.start_shape,
+        limb_search: o.limb_search,
     };
     let options = RegisterOptions { with_scale: o.with_scale, marker_stretch: o.marker_stretch, wrong_marker_factor: o.wrong_marker_factor, fit };
     let r = py.allow_threads(|| core_register_scan(&template, &scan, &markers, &options)).map_err(to_py)?;
@@ -928,6 +929,7 @@ fn register_scan<'py>(
     d.set_item("iterations", r.fit.iterations)?;
     d.set_item("rejected_markers", r.fit.rejected_markers.clone())?;
     d.set_item("graph_used", r.fit.graph_used)?;
+    d.set_item("limbs_turned", r.fit.limbs_turned)?;
     Ok(d)
 }
 
@@ -950,6 +952,7 @@ fn fit_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     d.set_item("point_to_plane", o.point_to_plane)?;
     d.set_item("marker_outlier", o.marker_outlier)?;
     d.set_item("start_shape", o.start_shape)?;
+    d.set_item("limb_search", o.limb_search)?;
     d.set_item("marker_stretch", RegisterOptions::default().marker_stretch)?;
     d.set_item("wrong_marker_factor", RegisterOptions::default().wrong_marker_factor)?;
     Ok(d)
@@ -975,6 +978,7 @@ struct RegisterArgs {
     point_to_plane: f64,
     marker_outlier: f64,
     start_shape: bool,
+    limb_search: f64,
     marker_stretch: f64,
     wrong_marker_factor: f64,
 }

@@ -46,6 +46,17 @@
 //!    sparse Cholesky (faer, symbolic step once) with three right-hand sides, or one
 //!    3V × 3V system with a point-to-plane share.
 //!
+//! 3. **Turned limbs** (`limb_search`, ours): a segment without a marker that the stages
+//!    above carried straight on (a hoof, a folded lower leg) lies off the scan, where no
+//!    closest point is accepted to pull it round. Each such region (vertices farther than
+//!    `max(0.02 · side, 2 mean edges)` from the scan) is turned about candidate joints (the
+//!    border of the region grown by 0–16 rings) by sampled rotations, scored against the part
+//!    of the scan that no fitted vertex explains; when the best turn halves its distance, four
+//!    of its vertices, turned, become extra markers and stages 0–2 run again. The refit is
+//!    kept when it lies closer to the scan. On the horse sets with 40 random markers this
+//!    brings the poses whose hooves had no marker from 23–25% of their motion to under 15%
+//!    (docs/registration-results.md).
+//!
 //! The stiffness falls over the schedule (Amberg, Romdhani & Vetter 2007, "Optimal step
 //! nonrigid ICP"), and the marker pull with it, so the fit ends on the surface and imprecise
 //! or wrong markers lose their grip. A match is rejected when it lies on the scan's boundary
@@ -156,6 +167,16 @@ pub struct FitOptions {
     /// (docs/registration-results.md). Default true; false: the template's edges everywhere
     /// (the method before).
     pub start_shape: bool,
+    /// Turned limbs (ours): after the fit, a connected region of the template that lies off
+    /// the scan (every vertex farther than `max(0.02 · side, 2 mean edges)` from it, at least
+    /// 0.5% and at most a quarter of the vertices) is a segment without a marker that the fit
+    /// left behind or turned the wrong way; the ICP cannot turn it back from there. Its
+    /// rotations about its joint (the centroid of the fitted vertices bordering it) are
+    /// searched up to this many degrees, against the part of the scan that no fitted vertex
+    /// explains; when one puts it at most half as far from that part as it is, four of its
+    /// vertices, turned, become extra markers and the fit runs again. The second fit is kept
+    /// when it lies closer to the scan ([`TemplateFit::limbs_turned`]). 0: off. Default 120.
+    pub limb_search: f64,
 }
 
 impl Default for FitOptions {
@@ -175,6 +196,7 @@ impl Default for FitOptions {
             point_to_plane: 1.0,
             start_shape: true,
             marker_outlier: 0.0,
+            limb_search: 120.0,
         }
     }
 }
@@ -203,12 +225,47 @@ pub struct TemplateFit {
     /// Whether the fit started from the deformation graph's stage (see
     /// [`FitOptions::graph_nodes`]); false: from the linear thin-plate marker stage.
     pub graph_used: bool,
+    /// Off-scan regions turned by [`FitOptions::limb_search`] in the kept fit (0: the first
+    /// fit was kept).
+    pub limbs_turned: usize,
 }
 
 /// Fits `template` (#V) onto `scan` guided by `markers` (≥ 3, distinct vertices); see the
 /// module docs. The template must be edge-manifold without zero-area triangles.
 pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], options: &FitOptions) -> Result<TemplateFit> {
     validate(template, markers, options)?;
+    let fit = fit_once(template, scan, markers, options)?;
+    if options.limb_search == 0.0 {
+        return Ok(fit);
+    }
+    let turned = turned_limbs(template, scan, &fit, markers, options.limb_search);
+    if turned.is_empty() {
+        return Ok(fit);
+    }
+    // The user's markers the first fit kept, and the turned regions' vertices.
+    let kept: Vec<Marker> = markers.iter().filter(|m| !fit.rejected_markers.contains(&m.vertex)).copied().collect();
+    let mut all = kept.clone();
+    all.extend(turned.iter().flatten());
+    let Ok(mut refit) = fit_once(template, scan, &all, options) else { return Ok(fit) };
+    if scan_rms(scan, &refit.vertices) >= scan_rms(scan, &fit.vertices) {
+        return Ok(fit);
+    }
+    // Reported over the user's markers only.
+    let side = template.largest_side();
+    let kept: Vec<&Marker> = kept.iter().filter(|m| !refit.rejected_markers.contains(&m.vertex)).collect();
+    let marker_sq: f64 = kept.iter().map(|m| (p(&refit.vertices, m.vertex) - Vector3::from(m.point)).norm_squared()).sum();
+    refit.marker_rms = (marker_sq / kept.len().max(1) as f64).sqrt() / side;
+    let user: Vec<usize> = markers.iter().map(|m| m.vertex).collect();
+    let mut rejected = fit.rejected_markers.clone();
+    rejected.extend(refit.rejected_markers.iter().filter(|v| user.contains(v)));
+    refit.rejected_markers = rejected;
+    refit.iterations += fit.iterations;
+    refit.limbs_turned = turned.len();
+    Ok(refit)
+}
+
+/// One fit: the marker stage (and the graph's start), then the ICP; the module docs.
+fn fit_once(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], options: &FitOptions) -> Result<TemplateFit> {
     let n = template.n_vertices();
     let rest = template.vertices();
     let faces = template.faces();
@@ -520,7 +577,201 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
     let rms_distance = if count > 0 { (sum / count as f64).sqrt() / side } else { f64::INFINITY };
     let marker_sq: f64 = markers.iter().map(|m| (p(&x, m.vertex) - Vector3::from(m.point)).norm_squared()).sum();
     let marker_rms = (marker_sq / markers.len() as f64).sqrt() / side;
-    Ok(TemplateFit { vertices: x, distances: matches.distances, matched: matches.accepted, rms_distance, marker_rms, iterations, rejected_markers, graph_used })
+    Ok(TemplateFit { vertices: x, distances: matches.distances, matched: matches.accepted, rms_distance, marker_rms, iterations, rejected_markers, graph_used, limbs_turned: 0 })
+}
+
+/// The extra markers of [`FitOptions::limb_search`] for `fit`, four a turned region (none
+/// when no region qualifies or a step cannot be built: the first fit then stands).
+fn turned_limbs(template: &TriMesh, scan: &ScanSurface, fit: &TemplateFit, markers: &[Marker], max_degrees: f64) -> Vec<Vec<Marker>> {
+    let n = template.n_vertices();
+    let side = template.largest_side();
+    let tau = (0.02 * side).max(2.0 * template.mean_edge_length());
+    let x = &fit.vertices;
+    let adj = template.vertex_neighbours();
+    let mut marked = vec![false; n];
+    for m in markers {
+        marked[m.vertex] = true;
+    }
+    // Connected regions of off-scan vertices.
+    let off: Vec<bool> = fit.distances.iter().map(|&d| d > tau).collect();
+    let mut region_of = vec![usize::MAX; n];
+    let mut regions: Vec<Vec<usize>> = Vec::new();
+    for s in 0..n {
+        if !off[s] || region_of[s] != usize::MAX {
+            continue;
+        }
+        let mut r = vec![s];
+        region_of[s] = regions.len();
+        let mut k = 0;
+        while k < r.len() {
+            for &j in &adj[r[k]] {
+                if off[j] && region_of[j] == usize::MAX {
+                    region_of[j] = regions.len();
+                    r.push(j);
+                }
+            }
+            k += 1;
+        }
+        regions.push(r);
+    }
+    let (lo, hi) = ((n / 200).max(10), n / 4);
+    let candidates: Vec<usize> = (0..regions.len()).filter(|&c| (lo..=hi).contains(&regions[c].len())).collect();
+    if candidates.is_empty() {
+        return Vec::new();
+    }
+    // The part of the scan no fitted vertex explains: its triangles with a vertex farther
+    // than `tau` from the fitted surface.
+    let Ok(fitted) = TriMesh::new(x.to_vec(), template.faces().to_vec()).and_then(|m| ScanSurface::new(&m)) else { return Vec::new() };
+    let sv = scan.mesh().vertices();
+    let far: Vec<bool> = sv.par_iter().with_min_len(256).map(|&q| fitted.closest_point(q).distance > tau).collect();
+    let mut index = vec![usize::MAX; sv.len()];
+    let (mut uv, mut uf) = (Vec::new(), Vec::new());
+    for t in scan.mesh().faces().iter().filter(|t| t.iter().any(|&v| far[v])) {
+        uf.push(t.map(|v| {
+            if index[v] == usize::MAX {
+                index[v] = uv.len();
+                uv.push(sv[v]);
+            }
+            index[v]
+        }));
+    }
+    if uf.is_empty() {
+        return Vec::new();
+    }
+    let Ok(target) = TriMesh::new(uv, uf).and_then(|m| ScanSurface::new(&m)) else { return Vec::new() };
+    let rotations = rotation_samples(max_degrees);
+    let cap = 0.1 * side;
+    let mut out = Vec::new();
+    for c in candidates {
+        let r = &regions[c];
+        // The joint lies where the region meets the fitted part, or further up the limb
+        // when the fit bent it partway: pivots at the border of the region grown by 0, 2,
+        // 4, 8 and 16 rings of edges (a quarter of the template at most).
+        let mut grown = vec![false; n];
+        for &i in r {
+            grown[i] = true;
+        }
+        let (mut front, mut size, mut rings) = (r.clone(), r.len(), 0);
+        let mut pivots = Vec::new();
+        for target_rings in [0, 2, 4, 8, 16] {
+            while rings < target_rings && size <= hi {
+                let mut next = Vec::new();
+                for &i in &front {
+                    for &j in &adj[i] {
+                        if !grown[j] {
+                            grown[j] = true;
+                            next.push(j);
+                        }
+                    }
+                }
+                size += next.len();
+                front = next;
+                rings += 1;
+            }
+            if size > hi || front.is_empty() {
+                break;
+            }
+            // The border: the vertices just outside the grown region.
+            let mut border: Vec<usize> = front.iter().flat_map(|&i| adj[i].iter().copied()).filter(|&j| !grown[j]).collect();
+            border.sort_unstable();
+            border.dedup();
+            if border.is_empty() {
+                break;
+            }
+            pivots.push(border.iter().map(|&j| p(x, j)).sum::<Vector3<f64>>() / border.len() as f64);
+        }
+        let offsets = |pivot: &Vector3<f64>, count: usize| -> Vec<Vector3<f64>> { (0..count.min(r.len())).map(|k| p(x, r[k * r.len() / count.min(r.len())]) - pivot).collect() };
+        let score = |pivot: &Vector3<f64>, rot: &Matrix3<f64>, q: &[Vector3<f64>]| -> f64 {
+            let s: f64 = q.iter().map(|d| target.closest_point((pivot + rot * d).into()).distance.min(cap).powi(2)).sum();
+            (s / q.len() as f64).sqrt()
+        };
+        let Some(first) = pivots.first() else { continue };
+        let identity = score(first, &Matrix3::identity(), &offsets(first, 1000));
+        // Per pivot, coarse over every rotation with 100 of the region's vertices, then the
+        // 8 best again with up to 1,000; the best pair over the pivots.
+        let mut best: Option<(f64, usize, usize)> = None;
+        for (pi, pivot) in pivots.iter().enumerate() {
+            let coarse = offsets(pivot, 100);
+            let mut scored: Vec<(f64, usize)> = rotations.par_iter().enumerate().skip(1).map(|(k, rot)| (score(pivot, rot, &coarse), k)).collect();
+            scored.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+            let fine = offsets(pivot, 1000);
+            for &(_, k) in scored.iter().take(8) {
+                let e = score(pivot, &rotations[k], &fine);
+                if best.is_none_or(|b| e < b.0) {
+                    best = Some((e, k, pi));
+                }
+            }
+        }
+        let Some((mut e, k, pi)) = best else { continue };
+        let pivot = pivots[pi];
+        // Refined about the best sample: small turns of 4° and then 2° about 50 axes.
+        let mut rot = rotations[k];
+        let fine = offsets(&pivot, 1000);
+        for step in [4.0, 2.0] {
+            let small = small_rotations(step);
+            if let Some((es, r2)) = small.par_iter().map(|d| d * rot).map(|r2| (score(&pivot, &r2, &fine), r2)).min_by(|a, b| a.0.total_cmp(&b.0)) {
+                if es < e {
+                    (e, rot) = (es, r2);
+                }
+            }
+        }
+        if e > 0.5 * identity {
+            continue;
+        }
+        // Four of its vertices: the farthest from the joint, then farthest-point picks among
+        // those at least 0.3 of that far (away from the joint, where the turn shows most).
+        let reach: Vec<f64> = r.iter().map(|&i| (p(x, i) - pivot).norm()).collect();
+        let top = reach.iter().cloned().fold(0.0, f64::max);
+        let turned = |i: usize| pivot + rot * (p(x, r[i]) - pivot);
+        let mut pick = vec![reach.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).expect("a region").0];
+        while pick.len() < 4.min(r.len()) {
+            let next = (0..r.len())
+                .filter(|&i| reach[i] >= 0.3 * top && !pick.contains(&i))
+                .map(|i| (pick.iter().map(|&j| (turned(i) - turned(j)).norm()).fold(f64::INFINITY, f64::min), i))
+                .max_by(|a, b| a.0.total_cmp(&b.0));
+            match next {
+                Some((_, i)) => pick.push(i),
+                None => break,
+            }
+        }
+        let extra: Vec<Marker> = pick.into_iter().filter(|&i| !marked[r[i]]).map(|i| Marker { vertex: r[i], point: turned(i).into() }).collect();
+        if !extra.is_empty() {
+            out.push(extra);
+        }
+    }
+    out
+}
+
+/// The identity, then rotations about 400 evenly spread axes (a Fibonacci sphere) by 10°,
+/// 20°, … up to `max_degrees`.
+fn rotation_samples(max_degrees: f64) -> Vec<Matrix3<f64>> {
+    let mut out = vec![Matrix3::identity()];
+    let n = 400;
+    for i in 0..n {
+        let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+        let t = std::f64::consts::PI * (1.0 + 5f64.sqrt()) * (i as f64 + 0.5);
+        let r = (1.0 - z * z).max(0.0).sqrt();
+        let axis = nalgebra::Unit::new_normalize(Vector3::new(r * t.cos(), r * t.sin(), z));
+        let mut a = 10.0;
+        while a <= max_degrees + 1e-9 {
+            out.push(*nalgebra::Rotation3::from_axis_angle(&axis, a.to_radians()).matrix());
+            a += 10.0;
+        }
+    }
+    out
+}
+
+/// Turns by `degrees` about 50 evenly spread axes.
+fn small_rotations(degrees: f64) -> Vec<Matrix3<f64>> {
+    let n = 50;
+    (0..n)
+        .map(|i| {
+            let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+            let t = std::f64::consts::PI * (1.0 + 5f64.sqrt()) * (i as f64 + 0.5);
+            let r = (1.0 - z * z).max(0.0).sqrt();
+            *nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(Vector3::new(r * t.cos(), r * t.sin(), z)), degrees.to_radians()).matrix()
+        })
+        .collect()
 }
 
 /// RMS distance of `x` (#V) to the scan surface, over every vertex.
@@ -645,6 +896,9 @@ fn validate(template: &TriMesh, markers: &[Marker], options: &FitOptions) -> Res
     }
     if !(0.0..=1.0).contains(&options.point_to_plane) {
         return Err(Error::InvalidInput(format!("the point-to-plane share must be in [0, 1], got {}", options.point_to_plane)));
+    }
+    if !(0.0..=180.0).contains(&options.limb_search) {
+        return Err(Error::InvalidInput(format!("the limb search must be in [0, 180] degrees, got {}", options.limb_search)));
     }
     if !(options.max_normal_angle > 0.0 && options.max_normal_angle <= 180.0) {
         return Err(Error::InvalidInput(format!("the normal angle must be in (0, 180] degrees, got {}", options.max_normal_angle)));
@@ -937,6 +1191,37 @@ pub(crate) mod tests {
         assert!(full.graph_used && ef <= eg && ef < 0.01, "default {ef}, short ICP {eg}");
     }
 
+
+    #[test]
+    fn an_end_segment_without_markers_left_off_the_scan_is_turned_onto_it() {
+        // The tube's last quarter turned by 110° at x = 6, markers only up to x = 5.5: both
+        // starts carry the end straight on, off the scan, where no closest point pulls it
+        // round. The limb search turns it onto the part of the scan nothing explains.
+        let (nu, nv, len, joint, angle) = (41, 12, 8.0, 6.0, 110f64.to_radians());
+        let template = capsule(nu, nv, len, 0.4);
+        let fine = capsule(61, 18, len, 0.4);
+        let truth: Vec<Vec3> = template.vertices().iter().map(|&q| jointed(q, joint, angle)).collect();
+        let scan = ScanSurface::new(&fine.with_vertices(fine.vertices().iter().map(|&q| jointed(q, joint, angle)).collect()).unwrap()).unwrap();
+        let markers = markers_of(&truth, &ring_markers(nu, nv, len, 0.0..5.5, 4));
+        let side = template.largest_side();
+        let off = fit_template(&template, &scan, &markers, &FitOptions { limb_search: 0.0, ..FitOptions::default() }).unwrap();
+        let on = fit_template(&template, &scan, &markers, &FitOptions::default()).unwrap();
+        let (e_off, e_on) = (rms(&off.vertices, &truth) / side, rms(&on.vertices, &truth) / side);
+        assert_eq!(off.limbs_turned, 0);
+        // The end lies on the scan again; along this featureless tube it may still slide (with
+        // true markers on the end instead: 0.015).
+        let end_gap = |f: &TemplateFit| template.vertices().iter().zip(&f.distances).filter(|(q, _)| q[0] > 7.0).map(|(_, &d)| d).fold(0.0, f64::max);
+        assert!(end_gap(&off) > 1.0 && end_gap(&on) < 0.05, "the end off the scan by {} (searched), {} (not)", end_gap(&on), end_gap(&off));
+        assert!(on.limbs_turned == 1 && e_on < 0.35 * e_off, "searched {e_on}, not searched {e_off}");
+        // The markers reported are the user's own.
+        assert!(on.rejected_markers.is_empty() && on.marker_rms < 1e-3, "{}", on.marker_rms);
+        // A turn beyond the search's range is not found; the first fit then stands.
+        let narrow = fit_template(&template, &scan, &markers, &FitOptions { limb_search: 40.0, ..FitOptions::default() }).unwrap();
+        assert_eq!(narrow.limbs_turned, 0);
+        assert_eq!(narrow.vertices, off.vertices);
+        let bad = fit_template(&template, &scan, &markers, &FitOptions { limb_search: 200.0, ..FitOptions::default() });
+        assert!(bad.unwrap_err().to_string().contains("limb search"));
+    }
 
     #[test]
     fn recovers_a_smooth_bend_on_another_tessellation() {
