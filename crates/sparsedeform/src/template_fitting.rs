@@ -171,8 +171,9 @@ pub struct FitOptions {
     /// the scan (every vertex farther than `max(0.02 · side, 2 mean edges)` from it, at least
     /// 0.5% and at most a quarter of the vertices) is a segment without a marker that the fit
     /// left behind or turned the wrong way; the ICP cannot turn it back from there. Its
-    /// rotations about its joint (the centroid of the fitted vertices bordering it) are
-    /// searched up to this many degrees, against the part of the scan that no fitted vertex
+    /// rotations about candidate joints (the centroids of the borders of the region grown by
+    /// 0, 2, 4, 8 and 16 rings) are searched up to this many degrees, in 10° steps about 400
+    /// axes and then refined, against the part of the scan that no fitted vertex
     /// explains; when one puts it at most half as far from that part as it is, four of its
     /// vertices, turned, become extra markers and the fit runs again. The second fit is kept
     /// when it lies closer to the scan ([`TemplateFit::limbs_turned`]). 0: off. Default 120.
