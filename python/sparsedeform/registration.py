@@ -387,10 +387,11 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
         way, has its rotations about its joint searched up to this many degrees against the
         part of the scan nothing explains, and the best one, when it halves the region's
         distance, becomes four extra markers for a second fit, kept when it lies closer to
-        the scan; 0: off), ``marker_stretch``: a marker farther from more than half of its 6 geodesically nearest
-        markers than this many times their geodesic distance on the template plus 5% of its
-        size is dropped before the fit, default 2, 0 keeps every marker; bending does not
-        change geodesic distances, so correct markers on a bent limb pass;
+        the scan; 0: off), ``marker_stretch``: a marker farther from more than half of its 6
+        geodesically nearest markers than this many times their geodesic distance on the
+        template plus 5% of its size is dropped before the fit, default 2, 0 keeps every
+        marker; bending does not change geodesic distances, so correct markers on a bent limb
+        pass;
         ``wrong_marker_factor``: the older leave-one-out 3D thin-plate test, default 0 (off)).
     """
     unknown = sorted(set(fit_options) - set(FIT_DEFAULTS))
