@@ -254,8 +254,7 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
     // Reported over the user's markers only.
     let side = template.largest_side();
     let kept: Vec<&Marker> = kept.iter().filter(|m| !refit.rejected_markers.contains(&m.vertex)).collect();
-    let marker_sq: f64 = kept.iter().map(|m| (p(&refit.vertices, m.vertex) - Vector3::from(m.point)).norm_squared()).sum();
-    refit.marker_rms = (marker_sq / kept.len().max(1) as f64).sqrt() / side;
+    refit.marker_rms = marker_rms(&refit.vertices, &kept, side);
     let user: Vec<usize> = markers.iter().map(|m| m.vertex).collect();
     let mut rejected = fit.rejected_markers.clone();
     rejected.extend(refit.rejected_markers.iter().filter(|v| user.contains(v)));
@@ -576,8 +575,7 @@ fn fit_once(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], options:
         }
     }
     let rms_distance = if count > 0 { (sum / count as f64).sqrt() / side } else { f64::INFINITY };
-    let marker_sq: f64 = markers.iter().map(|m| (p(&x, m.vertex) - Vector3::from(m.point)).norm_squared()).sum();
-    let marker_rms = (marker_sq / markers.len() as f64).sqrt() / side;
+    let marker_rms = marker_rms(&x, &markers.iter().collect::<Vec<_>>(), side);
     Ok(TemplateFit { vertices: x, distances: matches.distances, matched: matches.accepted, rms_distance, marker_rms, iterations, rejected_markers, graph_used, limbs_turned: 0 })
 }
 
@@ -743,16 +741,11 @@ fn turned_limbs(template: &TriMesh, scan: &ScanSurface, fit: &TemplateFit, marke
     out
 }
 
-/// The identity, then rotations about 400 evenly spread axes (a Fibonacci sphere) by 10°,
+/// The identity, then rotations about 400 evenly spread axes ([`fibonacci_axes`]) by 10°,
 /// 20°, … up to `max_degrees`.
 fn rotation_samples(max_degrees: f64) -> Vec<Matrix3<f64>> {
     let mut out = vec![Matrix3::identity()];
-    let n = 400;
-    for i in 0..n {
-        let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
-        let t = std::f64::consts::PI * (1.0 + 5f64.sqrt()) * (i as f64 + 0.5);
-        let r = (1.0 - z * z).max(0.0).sqrt();
-        let axis = nalgebra::Unit::new_normalize(Vector3::new(r * t.cos(), r * t.sin(), z));
+    for axis in fibonacci_axes(400) {
         let mut a = 10.0;
         while a <= max_degrees + 1e-9 {
             out.push(*nalgebra::Rotation3::from_axis_angle(&axis, a.to_radians()).matrix());
@@ -764,15 +757,23 @@ fn rotation_samples(max_degrees: f64) -> Vec<Matrix3<f64>> {
 
 /// Turns by `degrees` about 50 evenly spread axes.
 fn small_rotations(degrees: f64) -> Vec<Matrix3<f64>> {
-    let n = 50;
-    (0..n)
-        .map(|i| {
-            let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
-            let t = std::f64::consts::PI * (1.0 + 5f64.sqrt()) * (i as f64 + 0.5);
-            let r = (1.0 - z * z).max(0.0).sqrt();
-            *nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(Vector3::new(r * t.cos(), r * t.sin(), z)), degrees.to_radians()).matrix()
-        })
-        .collect()
+    fibonacci_axes(50).map(|axis| *nalgebra::Rotation3::from_axis_angle(&axis, degrees.to_radians()).matrix()).collect()
+}
+
+/// `n` unit axes evenly spread over the sphere (a Fibonacci sphere).
+fn fibonacci_axes(n: usize) -> impl Iterator<Item = nalgebra::Unit<Vector3<f64>>> {
+    (0..n).map(move |i| {
+        let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+        let t = std::f64::consts::PI * (1.0 + 5f64.sqrt()) * (i as f64 + 0.5);
+        let r = (1.0 - z * z).max(0.0).sqrt();
+        nalgebra::Unit::new_normalize(Vector3::new(r * t.cos(), r * t.sin(), z))
+    })
+}
+
+/// RMS distance of the marker vertices of `x` from their points, over `side`.
+fn marker_rms(x: &[Vec3], markers: &[&Marker], side: f64) -> f64 {
+    let sq: f64 = markers.iter().map(|m| (p(x, m.vertex) - Vector3::from(m.point)).norm_squared()).sum();
+    (sq / markers.len().max(1) as f64).sqrt() / side
 }
 
 /// RMS distance of `x` (#V) to the scan surface, over every vertex.
