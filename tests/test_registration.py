@@ -513,9 +513,9 @@ def test_an_unmarked_end_left_off_the_scan_is_turned_and_reported():
     for search in (0, 120):
         reg = sd.register((v, f), [(fine_truth, fine_f)], [(idx, truth[idx])], include_template=False, limb_search=search)
         err[search] = rms(reg.transforms[0].inverse().apply(reg.examples.vertices[0]), truth, side)
-        turned[search] = reg.errors[0]["limbs_turned"]
+        turned[search] = (reg.errors[0]["limbs_turned"], reg.errors[0]["limbs_tried"])
         assert reg.errors[0]["rejected_markers"] == []
-    assert turned == {0: 0, 120: 1}
+    assert turned == {0: (0, 0), 120: (1, 1)}
     assert err[120] < 0.35 * err[0], err
     with pytest.raises(sd.InputError, match="limb search"):
         sd.register((v, f), [(fine_truth, fine_f)], [(idx, truth[idx])], include_template=False, limb_search=200)

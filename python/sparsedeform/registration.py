@@ -253,7 +253,9 @@ class Registration:
                  ``rejected_markers`` (template vertices of markers dropped as wrong),
                  ``graph_used`` (whether the fit started from the deformation graph's stage
                  rather than the linear marker stage), ``limbs_turned`` (off-scan regions the
-                 limb search turned, see ``limb_search``), ``seconds``, ``scan_defects``
+                 limb search turned, see ``limb_search``), ``limbs_tried`` (regions turned
+                 and refitted, the refit kept or not: more than ``limbs_turned`` when a second
+                 fit ran and was dropped), ``seconds``, ``scan_defects``
     details    : the scans as detail meshes for the fine-scale layer: (vertices (V_s, 3),
                  faces (T_s, 3)) each, moved into the template's frame
     transforms : per example ``template_from_scan`` (apply ``.inverse()`` to go back)
@@ -461,7 +463,8 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
     if include_template and retile_vertices is None:
         frames.append(np.array(mv, dtype=np.float64))
         errors.append({"name": tname, "rms_distance": 0.0, "marker_rms": 0.0, "matched": 1.0, "iterations": 0,
-                       "rejected_markers": [], "graph_used": False, "limbs_turned": 0, "seconds": 0.0})
+                       "rejected_markers": [], "graph_used": False, "limbs_turned": 0, "limbs_tried": 0,
+                       "seconds": 0.0})
         details.append((np.array(tv), np.array(tf)))
         transforms.append(RigidTransform(np.eye(3), np.zeros(3), 1.0))
         frame_names.append(tname)
@@ -480,7 +483,7 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
                        "matched": float(np.mean(r["matched"])), "iterations": int(r["iterations"]),
                        "rejected_markers": [int(i) for i in r["rejected_markers"]],
                        "graph_used": bool(r["graph_used"]), "limbs_turned": int(r["limbs_turned"]),
-                       "seconds": time.perf_counter() - t0})
+                       "limbs_tried": int(r["limbs_tried"]), "seconds": time.perf_counter() - t0})
         d = defects.get(name) or mesh_defects(sv, sf)
         errors[-1]["scan_defects"] = {"non_manifold_edges": int(len(d["non_manifold_edges"])),
                                       "degenerate_faces": int(len(d["degenerate_faces"])),

@@ -215,6 +215,7 @@ def evaluate_set(ex: ExampleSet, *, n_markers: int = 60, keep: float = 0.6, jitt
             f"motion {motion:.4f}, roughness {rough:.5f} ({len(scans[k][0])} scan vertices, "
             f"{reg.errors[k + 1]['seconds']:.1f} s{', graph' if reg.errors[k + 1].get('graph_used') else ''}"
             f"{', limbs turned ' + str(reg.errors[k + 1]['limbs_turned']) if reg.errors[k + 1].get('limbs_turned') else ''}"
+            f"{', refit dropped' if reg.errors[k + 1].get('limbs_tried', 0) > reg.errors[k + 1].get('limbs_turned', 0) else ''}"
             f"{f', dropped markers {dropped}' if dropped else ''})")
     rms = [p["rms"] for p in per_pose]
     shares = [p["share"] for p in per_pose]
@@ -227,6 +228,8 @@ def evaluate_set(ex: ExampleSet, *, n_markers: int = 60, keep: float = 0.6, jitt
            "dropped_markers": int(sum(len(p["rejected_markers"]) for p in per_pose)),
            "graph_frames": [p["frame"] for p in per_pose if p["fit"].get("graph_used")],
            "limb_frames": [p["frame"] for p in per_pose if p["fit"].get("limbs_turned")],
+           "dropped_refit_frames": [p["frame"] for p in per_pose
+                                    if p["fit"].get("limbs_tried", 0) > p["fit"].get("limbs_turned", 0)],
            "register_seconds": seconds, "poses": per_pose, "mean_rms": float(np.mean(rms)),
            "max_rms": float(np.max(rms)), "bbox_side": side, "exact": bool(exact),
            "mean_floor": float(np.mean([p["floor"] for p in per_pose])),

@@ -930,6 +930,7 @@ fn register_scan<'py>(
     d.set_item("rejected_markers", r.fit.rejected_markers.clone())?;
     d.set_item("graph_used", r.fit.graph_used)?;
     d.set_item("limbs_turned", r.fit.limbs_turned)?;
+    d.set_item("limbs_tried", r.fit.limbs_tried)?;
     Ok(d)
 }
 

@@ -51,7 +51,8 @@
 //!    closest point is accepted to pull it round. Each such region (vertices farther than
 //!    `max(0.02 · side, 2 mean edges)` from the scan) is turned about candidate joints (the
 //!    border of the region grown by 0–16 rings) by sampled rotations, scored against the part
-//!    of the scan that no fitted vertex explains; when the best turn halves its distance, four
+//!    of the scan that no fitted vertex explains, and the best refined as a rigid motion by
+//!    a few ICP steps against that part; when the best turn halves its distance, four
 //!    of its vertices, turned, become extra markers and stages 0–2 run again. The refit is
 //!    kept when it lies closer to the scan. On the horse sets with 40 random markers this
 //!    brings the poses whose hooves had no marker from 23–25% of their motion to under 15%
@@ -82,6 +83,7 @@ use crate::deformation_graph::{DeformationGraph, GraphPose, Target};
 use crate::laplacian::lumped_mass;
 use crate::mesh::p;
 use crate::normals::{vertex_normals_of, NormalWeighting};
+use crate::rigid_alignment::{rigid_alignment, AlignOptions};
 use crate::{Error, Result, TriMesh, Vec3};
 use faer::linalg::solvers::SolveCore;
 use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
@@ -173,10 +175,12 @@ pub struct FitOptions {
     /// left behind or turned the wrong way; the ICP cannot turn it back from there. Its
     /// rotations about candidate joints (the centroids of the borders of the region grown by
     /// 0, 2, 4, 8 and 16 rings) are searched up to this many degrees, in 10° steps about 400
-    /// axes and then refined, against the part of the scan that no fitted vertex
+    /// axes, then refined by 4° and 2° steps and by rigid ICP steps (the joint then free;
+    /// the turn kept within this range), against the part of the scan that no fitted vertex
     /// explains; when one puts it at most half as far from that part as it is, four of its
     /// vertices, turned, become extra markers and the fit runs again. The second fit is kept
-    /// when it lies closer to the scan ([`TemplateFit::limbs_turned`]). 0: off. Default 120.
+    /// when it lies closer to the scan ([`TemplateFit::limbs_turned`],
+    /// [`TemplateFit::limbs_tried`]). 0: off. Default 120.
     pub limb_search: f64,
 }
 
@@ -229,6 +233,10 @@ pub struct TemplateFit {
     /// Off-scan regions turned by [`FitOptions::limb_search`] in the kept fit (0: the first
     /// fit was kept).
     pub limbs_turned: usize,
+    /// Off-scan regions the limb search turned and refitted, whether the refit was kept or
+    /// not: `limbs_tried > limbs_turned` means a second fit ran and was dropped (it costs
+    /// about one fit's time).
+    pub limbs_tried: usize,
 }
 
 /// Fits `template` (#V) onto `scan` guided by `markers` (≥ 3, distinct vertices); see the
@@ -247,9 +255,10 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
     let kept: Vec<Marker> = markers.iter().filter(|m| !fit.rejected_markers.contains(&m.vertex)).copied().collect();
     let mut all = kept.clone();
     all.extend(turned.iter().flatten());
-    let Ok(mut refit) = fit_once(template, scan, &all, options) else { return Ok(fit) };
+    let tried = turned.len();
+    let Ok(mut refit) = fit_once(template, scan, &all, options) else { return Ok(TemplateFit { limbs_tried: tried, ..fit }) };
     if scan_rms(scan, &refit.vertices) >= scan_rms(scan, &fit.vertices) {
-        return Ok(fit);
+        return Ok(TemplateFit { limbs_tried: tried, ..fit });
     }
     // Reported over the user's markers only.
     let side = template.largest_side();
@@ -260,7 +269,8 @@ pub fn fit_template(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], 
     rejected.extend(refit.rejected_markers.iter().filter(|v| user.contains(v)));
     refit.rejected_markers = rejected;
     refit.iterations += fit.iterations;
-    refit.limbs_turned = turned.len();
+    refit.limbs_turned = tried;
+    refit.limbs_tried = tried;
     Ok(refit)
 }
 
@@ -576,7 +586,7 @@ fn fit_once(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], options:
     }
     let rms_distance = if count > 0 { (sum / count as f64).sqrt() / side } else { f64::INFINITY };
     let marker_rms = marker_rms(&x, &markers.iter().collect::<Vec<_>>(), side);
-    Ok(TemplateFit { vertices: x, distances: matches.distances, matched: matches.accepted, rms_distance, marker_rms, iterations, rejected_markers, graph_used, limbs_turned: 0 })
+    Ok(TemplateFit { vertices: x, distances: matches.distances, matched: matches.accepted, rms_distance, marker_rms, iterations, rejected_markers, graph_used, limbs_turned: 0, limbs_tried: 0 })
 }
 
 /// The extra markers of [`FitOptions::limb_search`] for `fit`, four a turned region (none
@@ -591,28 +601,7 @@ fn turned_limbs(template: &TriMesh, scan: &ScanSurface, fit: &TemplateFit, marke
     for m in markers {
         marked[m.vertex] = true;
     }
-    // Connected regions of off-scan vertices.
-    let off: Vec<bool> = fit.distances.iter().map(|&d| d > tau).collect();
-    let mut region_of = vec![usize::MAX; n];
-    let mut regions: Vec<Vec<usize>> = Vec::new();
-    for s in 0..n {
-        if !off[s] || region_of[s] != usize::MAX {
-            continue;
-        }
-        let mut r = vec![s];
-        region_of[s] = regions.len();
-        let mut k = 0;
-        while k < r.len() {
-            for &j in &adj[r[k]] {
-                if off[j] && region_of[j] == usize::MAX {
-                    region_of[j] = regions.len();
-                    r.push(j);
-                }
-            }
-            k += 1;
-        }
-        regions.push(r);
-    }
+    let regions = off_scan_regions(&adj, &fit.distances, tau);
     let (lo, hi) = ((n / 200).max(10), n / 4);
     let candidates: Vec<usize> = (0..regions.len()).filter(|&c| (lo..=hi).contains(&regions[c].len())).collect();
     if candidates.is_empty() {
@@ -714,6 +703,30 @@ fn turned_limbs(template: &TriMesh, scan: &ScanSurface, fit: &TemplateFit, marke
                 }
             }
         }
+        // Then as a free rigid motion: point-to-point ICP steps of the turned region against
+        // the unexplained scan (matches nearer than `cap`), kept while the score falls and
+        // the turn stays within `max_degrees`; this frees the pivot the samples fixed and the
+        // 2° grid.
+        let mut shift = pivot - rot * pivot;
+        let src: Vec<Vector3<f64>> = fine.iter().map(|d| pivot + d).collect();
+        for _ in 0..10 {
+            let y: Vec<Vec3> = src.iter().map(|q| (rot * q + shift).into()).collect();
+            let hits: Vec<_> = y.par_iter().map(|&q| target.closest_point(q)).collect();
+            let w: Vec<f64> = hits.iter().map(|h| if h.distance < cap { 1.0 } else { 0.0 }).collect();
+            let c: Vec<Vec3> = hits.iter().map(|h| h.point).collect();
+            let Ok(step) = rigid_alignment(&y, &c, &AlignOptions { weights: Some(&w), ..AlignOptions::default() }) else { break };
+            let (r2, t2) = (step.rotation * rot, step.rotation * shift + step.translation);
+            // The search's range bounds the refined turn too.
+            let angle = ((r2.trace() - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees();
+            if angle > max_degrees {
+                break;
+            }
+            let es = score(&t2, &r2, &src);
+            if es >= e {
+                break;
+            }
+            (e, rot, shift) = (es, r2, t2);
+        }
         if e > 0.5 * identity {
             continue;
         }
@@ -721,7 +734,7 @@ fn turned_limbs(template: &TriMesh, scan: &ScanSurface, fit: &TemplateFit, marke
         // those at least 0.3 of that far (away from the joint, where the turn shows most).
         let reach: Vec<f64> = r.iter().map(|&i| (p(x, i) - pivot).norm()).collect();
         let top = reach.iter().cloned().fold(0.0, f64::max);
-        let turned = |i: usize| pivot + rot * (p(x, r[i]) - pivot);
+        let turned = |i: usize| rot * p(x, r[i]) + shift;
         let mut pick = vec![reach.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).expect("a region").0];
         while pick.len() < 4.min(r.len()) {
             let next = (0..r.len())
@@ -739,6 +752,31 @@ fn turned_limbs(template: &TriMesh, scan: &ScanSurface, fit: &TemplateFit, marke
         }
     }
     out
+}
+
+/// Connected regions (over `adj`) of the vertices farther than `tau` from the scan.
+fn off_scan_regions(adj: &[Vec<usize>], distances: &[f64], tau: f64) -> Vec<Vec<usize>> {
+    let mut taken = vec![false; distances.len()];
+    let mut regions = Vec::new();
+    for s in 0..distances.len() {
+        if distances[s] <= tau || taken[s] {
+            continue;
+        }
+        taken[s] = true;
+        let mut r = vec![s];
+        let mut k = 0;
+        while k < r.len() {
+            for &j in &adj[r[k]] {
+                if distances[j] > tau && !taken[j] {
+                    taken[j] = true;
+                    r.push(j);
+                }
+            }
+            k += 1;
+        }
+        regions.push(r);
+    }
+    regions
 }
 
 /// The identity, then rotations about 400 evenly spread axes ([`fibonacci_axes`]) by 10°,
@@ -1195,6 +1233,17 @@ pub(crate) mod tests {
 
 
     #[test]
+    fn off_scan_regions_are_the_connected_runs_beyond_tau() {
+        // A path 0-1-...-8: 2..=4 and 7 lie beyond tau, 5 and 6 do not.
+        let adj: Vec<Vec<usize>> = (0..9).map(|i: usize| [i.wrapping_sub(1), i + 1].into_iter().filter(|&j| j < 9).collect()).collect();
+        let d = [0.0, 0.3, 1.1, 1.2, 1.1, 0.3, 1.0, 1.6, 0.0];
+        let mut r = off_scan_regions(&adj, &d, 1.0);
+        r.iter_mut().for_each(|c| c.sort_unstable());
+        assert_eq!(r, vec![vec![2, 3, 4], vec![7]]);
+        assert!(off_scan_regions(&adj, &d, 1.6).is_empty());
+    }
+
+    #[test]
     fn an_end_segment_without_markers_left_off_the_scan_is_turned_onto_it() {
         // The tube's last quarter turned by 110° at x = 6, markers only up to x = 5.5: both
         // starts carry the end straight on, off the scan, where no closest point pulls it
@@ -1209,17 +1258,17 @@ pub(crate) mod tests {
         let off = fit_template(&template, &scan, &markers, &FitOptions { limb_search: 0.0, ..FitOptions::default() }).unwrap();
         let on = fit_template(&template, &scan, &markers, &FitOptions::default()).unwrap();
         let (e_off, e_on) = (rms(&off.vertices, &truth) / side, rms(&on.vertices, &truth) / side);
-        assert_eq!(off.limbs_turned, 0);
+        assert_eq!((off.limbs_turned, off.limbs_tried), (0, 0));
         // The end lies on the scan again; along this featureless tube it may still slide (with
         // true markers on the end instead: 0.015).
         let end_gap = |f: &TemplateFit| template.vertices().iter().zip(&f.distances).filter(|(q, _)| q[0] > 7.0).map(|(_, &d)| d).fold(0.0, f64::max);
         assert!(end_gap(&off) > 1.0 && end_gap(&on) < 0.05, "the end off the scan by {} (searched), {} (not)", end_gap(&on), end_gap(&off));
-        assert!(on.limbs_turned == 1 && e_on < 0.35 * e_off, "searched {e_on}, not searched {e_off}");
+        assert!(on.limbs_turned == 1 && on.limbs_tried == 1 && e_on < 0.35 * e_off, "searched {e_on}, not searched {e_off}");
         // The markers reported are the user's own.
         assert!(on.rejected_markers.is_empty() && on.marker_rms < 1e-3, "{}", on.marker_rms);
         // A turn beyond the search's range is not found; the first fit then stands.
         let narrow = fit_template(&template, &scan, &markers, &FitOptions { limb_search: 40.0, ..FitOptions::default() }).unwrap();
-        assert_eq!(narrow.limbs_turned, 0);
+        assert_eq!((narrow.limbs_turned, narrow.limbs_tried), (0, 0));
         assert_eq!(narrow.vertices, off.vertices);
         let bad = fit_template(&template, &scan, &markers, &FitOptions { limb_search: 200.0, ..FitOptions::default() });
         assert!(bad.unwrap_err().to_string().contains("limb search"));
