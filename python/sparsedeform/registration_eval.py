@@ -208,14 +208,16 @@ def evaluate_set(ex: ExampleSet, *, n_markers: int = 60, keep: float = 0.6, jitt
         motion = rms_error(rigid_align(v0, truth).apply(v0), truth, v0)
         rough = local_roughness(v0, truth, faces)
         dropped = reg.errors[k + 1]["rejected_markers"]
+        # A refit tried and not kept (it cost a second fit).
+        refit_dropped = reg.errors[k + 1].get("limbs_tried", 0) > reg.errors[k + 1].get("limbs_turned", 0)
         per_pose.append({"frame": f, "rms": err, "floor": floor, "motion": motion, "share": err / motion,
                          "roughness": rough, "scan_vertices": int(len(scans[k][0])), "rejected_markers": dropped,
-                         "fit": reg.errors[k + 1]})
+                         "refit_dropped": refit_dropped, "fit": reg.errors[k + 1]})
         log(f"  frame {f}: RMS {err:.5f} ({100 * err / motion:.1f}% of the motion), floor {floor:.5f}, "
             f"motion {motion:.4f}, roughness {rough:.5f} ({len(scans[k][0])} scan vertices, "
             f"{reg.errors[k + 1]['seconds']:.1f} s{', graph' if reg.errors[k + 1].get('graph_used') else ''}"
             f"{', limbs turned ' + str(reg.errors[k + 1]['limbs_turned']) if reg.errors[k + 1].get('limbs_turned') else ''}"
-            f"{', refit dropped' if reg.errors[k + 1].get('limbs_tried', 0) > reg.errors[k + 1].get('limbs_turned', 0) else ''}"
+            f"{', refit dropped' if refit_dropped else ''}"
             f"{f', dropped markers {dropped}' if dropped else ''})")
     rms = [p["rms"] for p in per_pose]
     shares = [p["share"] for p in per_pose]
@@ -228,8 +230,7 @@ def evaluate_set(ex: ExampleSet, *, n_markers: int = 60, keep: float = 0.6, jitt
            "dropped_markers": int(sum(len(p["rejected_markers"]) for p in per_pose)),
            "graph_frames": [p["frame"] for p in per_pose if p["fit"].get("graph_used")],
            "limb_frames": [p["frame"] for p in per_pose if p["fit"].get("limbs_turned")],
-           "dropped_refit_frames": [p["frame"] for p in per_pose
-                                    if p["fit"].get("limbs_tried", 0) > p["fit"].get("limbs_turned", 0)],
+           "dropped_refit_frames": [p["frame"] for p in per_pose if p["refit_dropped"]],
            "register_seconds": seconds, "poses": per_pose, "mean_rms": float(np.mean(rms)),
            "max_rms": float(np.max(rms)), "bbox_side": side, "exact": bool(exact),
            "mean_floor": float(np.mean([p["floor"] for p in per_pose])),

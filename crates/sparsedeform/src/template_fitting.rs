@@ -78,7 +78,7 @@
 //! large articulations are followed. Its system is V × V with three right-hand sides, 16×
 //! fewer unknowns than Amberg's: an 8K-vertex fit takes seconds on 2 cores.
 
-use crate::closest_point::{MeshDefects, ScanSurface};
+use crate::closest_point::{MeshDefects, ScanSurface, SurfaceHit};
 use crate::deformation_graph::{DeformationGraph, GraphPose, Target};
 use crate::laplacian::lumped_mass;
 use crate::mesh::p;
@@ -709,23 +709,29 @@ fn turned_limbs(template: &TriMesh, scan: &ScanSurface, fit: &TemplateFit, marke
         // 2° grid.
         let mut shift = pivot - rot * pivot;
         let src: Vec<Vector3<f64>> = fine.iter().map(|d| pivot + d).collect();
-        for _ in 0..10 {
+        // The region moved by (rot, shift) and its closest points on the target: one query
+        // each, serving both the score of a step and the next step's matches.
+        let place = |rot: &Matrix3<f64>, shift: &Vector3<f64>| -> (Vec<Vec3>, Vec<SurfaceHit>) {
             let y: Vec<Vec3> = src.iter().map(|q| (rot * q + shift).into()).collect();
-            let hits: Vec<_> = y.par_iter().map(|&q| target.closest_point(q)).collect();
+            let hits = y.par_iter().map(|&q| target.closest_point(q)).collect();
+            (y, hits)
+        };
+        let (mut y, mut hits) = place(&rot, &shift);
+        for _ in 0..10 {
             let w: Vec<f64> = hits.iter().map(|h| if h.distance < cap { 1.0 } else { 0.0 }).collect();
             let c: Vec<Vec3> = hits.iter().map(|h| h.point).collect();
             let Ok(step) = rigid_alignment(&y, &c, &AlignOptions { weights: Some(&w), ..AlignOptions::default() }) else { break };
             let (r2, t2) = (step.rotation * rot, step.rotation * shift + step.translation);
             // The search's range bounds the refined turn too.
-            let angle = ((r2.trace() - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees();
-            if angle > max_degrees {
+            if nalgebra::Rotation3::from_matrix_unchecked(r2).angle().to_degrees() > max_degrees {
                 break;
             }
-            let es = score(&t2, &r2, &src);
+            let (y2, hits2) = place(&r2, &t2);
+            let es = (hits2.iter().map(|h| h.distance.min(cap).powi(2)).sum::<f64>() / hits2.len() as f64).sqrt();
             if es >= e {
                 break;
             }
-            (e, rot, shift) = (es, r2, t2);
+            (e, rot, shift, y, hits) = (es, r2, t2, y2, hits2);
         }
         if e > 0.5 * identity {
             continue;
