@@ -17,6 +17,9 @@ def test_this_build_against_itself(examples):
     # The other build is this one: the meshes must agree exactly and every stage is timed.
     r = run_compare(examples, sys.executable, bones=40, frames=2, rounds=2, details="smooth", subdivisions=1)
     assert r["max_difference_over_bbox"] == 0.0
+    # The same package file on both sides: the report says the ratios time one build twice.
+    assert r["same_build"] is True and r["this"]["file"] == r["other"]["file"]
+    assert format_table(r).startswith("warning: both builds import the same sparsedeform")
     assert r["detailed_vertices"] == 11514 and r["vertices"] == 2880
     for kind, stages in (("base", {"rotations", "translations", "skinning"}),
                          ("detailed", {"rotations", "translations", "skinning", "subdivide", "normals_displace"})):
@@ -34,6 +37,15 @@ def test_the_cli_writes_the_report(hand_dir, tmp_path):
     r = json.loads(out.read_text())
     assert r["max_difference_over_bbox"] == 0.0 and "detailed" not in r
     assert "| total |" in p.stdout
+    assert r["same_build"] is True and "warning: both builds import the same sparsedeform" in p.stderr
+
+
+def test_same_build_is_told_apart_by_the_package_file(tmp_path):
+    from sparsedeform.bench_compare import _same_package
+    a, b = tmp_path / "a" / "__init__.py", tmp_path / "b" / "__init__.py"
+    assert _same_package({"file": str(a)}, {"file": str(tmp_path / "a" / ".." / "a" / "__init__.py")})
+    assert not _same_package({"file": str(a)}, {"file": str(b)})
+    assert not _same_package({"file": str(a)}, {})  # an old worker that does not say
 
 
 def test_bad_input_is_an_error(examples, tmp_path):

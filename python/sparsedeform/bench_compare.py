@@ -125,6 +125,19 @@ class _Worker:
                 pass
 
 
+def _same_package(this: dict, other: dict) -> bool:
+    """Whether both workers imported the same ``sparsedeform`` package file."""
+    try:
+        return Path(this["file"]).resolve() == Path(other["file"]).resolve()
+    except (KeyError, TypeError, OSError):
+        return False
+
+
+def _same_build_warning(info: dict) -> str:
+    return (f"both builds import the same sparsedeform ({info.get('file')}), so this times one build against "
+            "itself; the other build's Python inherits this environment, PYTHONPATH included")
+
+
 def _round_medians(stages: list[dict]) -> dict:
     for s in stages:
         # Builds before the fused detail pass timed its two halves apart.
@@ -152,7 +165,10 @@ def run_compare(examples, other, controls=None, *, method: Optional[str] = None,
     per kind (``base``, ``detailed``) the per-stage ms of both builds (``this_ms``,
     ``other_ms``: medians over the rounds of the per-round medians), ``ratio`` (median over
     rounds of ``other / this`` per stage; ``total`` is the sum of the stages, ``wall`` the
-    whole call from Python), ``max_difference_over_bbox``, and the model and machine facts.
+    whole call from Python), ``max_difference_over_bbox``, ``same_build`` (both workers imported
+    the same package file, e.g. through an inherited ``PYTHONPATH``: the ratios then time one
+    build against itself, and ``progress`` and :func:`format_table` say so), and the model and
+    machine facts.
     """
     from .bench import interpolated_poses, machine_info, subdivided_examples
     from .details import check_detail_mode, resolve_details
@@ -198,6 +214,9 @@ def run_compare(examples, other, controls=None, *, method: Optional[str] = None,
         try:
             workers.append(_Worker(sys.executable, tmp / "model.sdm", tmp / "poses.npy", mode, "this"))
             workers.append(_Worker(other_python, tmp / "model.sdm", tmp / "poses.npy", mode, "other"))
+            same_build = _same_package(workers[0].info, workers[1].info)
+            if same_build:
+                say(f"warning: {_same_build_warning(workers[0].info)}")
             per_round = {k: {"this": [], "other": []} for k in kinds}
             for r in range(int(rounds)):
                 order = workers if r % 2 == 0 else workers[::-1]
@@ -228,6 +247,7 @@ def run_compare(examples, other, controls=None, *, method: Optional[str] = None,
         "rounds": int(rounds),
         "train_seconds": train_seconds,
         "max_difference_over_bbox": float(np.max(np.abs(a - b)) / side) if a.shape == b.shape else None,
+        "same_build": same_build,
         **machine_info(),
     }
     if details is not None:
@@ -252,7 +272,7 @@ def run_compare(examples, other, controls=None, *, method: Optional[str] = None,
 
 def format_table(result: dict) -> str:
     """A Markdown table per kind: stage, other ms, this ms, ratio."""
-    lines = []
+    lines = [f"warning: {_same_build_warning(result['this'])}", ""] if result.get("same_build") else []
     for kind in ("base", "detailed"):
         if kind not in result:
             continue
