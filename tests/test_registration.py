@@ -129,6 +129,28 @@ def test_a_smooth_bend_is_recovered():
     assert reg.errors[0]["rms_distance"] < 1e-3
 
 
+def test_the_stiffness_weights_come_from_the_intrinsic_delaunay_triangulation():
+    # A tube whose ring 10 is turned by half a step and pulled within 0.01 of ring 11: a band
+    # of obtuse slivers, whose own cotangent weights are negative (clamped) or huge. By default
+    # the stiffness takes its edges and weights from the intrinsic Delaunay triangulation
+    # (flipped diagonals, all weights non-negative); `intrinsic_weights=False` keeps the
+    # mesh's own. Both recover the bend; they are different fits.
+    assert sd.registration.FIT_DEFAULTS["intrinsic_weights"] is True
+    v, f = tube(21, 16)
+    a = 2 * np.pi * (np.arange(16) + 0.5) / 16
+    v[160:176] = np.stack([np.full(16, v[176, 0] - 0.01), 0.5 * np.cos(a), 0.5 * np.sin(a)], 1)
+    fine_v, fine_f = tube(41, 30)
+    truth = bend(v)
+    side = float(np.ptp(v, axis=0).max())
+    fits = {}
+    for iw in (True, False):
+        reg = sd.register((v, f), [(bend(fine_v), fine_f)], [markers_of(truth, 12)], include_template=False,
+                          intrinsic_weights=iw)
+        fits[iw] = reg.examples.vertices[0]
+        assert rms(fits[iw], reg.transforms[0].apply(truth), side) < 0.03, iw
+    assert not np.allclose(fits[True], fits[False], atol=1e-6)
+
+
 def test_bad_input_is_reported():
     v, f = tube(8, 8)
     m = markers_of(v, 5)

@@ -384,7 +384,10 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
         closest points pull along the scan's normal only, the stiffness sets the tangential
         layout), ``start_shape`` (default True: near the markers the stiffness keeps the marker
         stage's local shape, the stretch the markers measured, and the template's far from
-        them; False: the template's everywhere), ``marker_outlier``, ``limb_search`` (default
+        them; False: the template's everywhere), ``intrinsic_weights`` (default True: the
+        stiffness's edges and cotangent weights come from the template's intrinsic Delaunay
+        triangulation, all non-negative, so that strips of sliver triangles do not distort
+        it; False: the mesh's own edges and weights), ``marker_outlier``, ``limb_search`` (default
         120: a region of the fit left off the scan, a limb without a marker turned the wrong
         way, has its rotations about its joint searched up to this many degrees against the
         part of the scan nothing explains, and the best one, when it halves the region's
@@ -404,7 +407,7 @@ def register(template: MeshLike, scans: Sequence[MeshLike], markers, *, names: O
     for k in lists:
         opts[k] = [float(s) for s in opts[k]]
     # The core's option types: the counts as int, flags as bool, the rest as float.
-    counts, flags = ("marker_rings", "marker_iterations", "graph_nodes", "iterations"), ("reject_boundary", "start_shape")
+    counts, flags = ("marker_rings", "marker_iterations", "graph_nodes", "iterations"), ("reject_boundary", "start_shape", "intrinsic_weights")
     core_options = {k: (v if k in lists else int(v) if k in counts else bool(v) if k in flags else float(v))
                     for k, v in opts.items()}
     core_options["with_scale"] = bool(with_scale)

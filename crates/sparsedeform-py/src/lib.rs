@@ -911,6 +911,7 @@ fn register_scan<'py>(
         point_to_plane: o.point_to_plane,
         marker_outlier: o.marker_outlier,
         start_shape: o.start_shape,
+        intrinsic_weights: o.intrinsic_weights,
         limb_search: o.limb_search,
     };
     let options = RegisterOptions { with_scale: o.with_scale, marker_stretch: o.marker_stretch, wrong_marker_factor: o.wrong_marker_factor, fit };
@@ -953,6 +954,7 @@ fn fit_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     d.set_item("point_to_plane", o.point_to_plane)?;
     d.set_item("marker_outlier", o.marker_outlier)?;
     d.set_item("start_shape", o.start_shape)?;
+    d.set_item("intrinsic_weights", o.intrinsic_weights)?;
     d.set_item("limb_search", o.limb_search)?;
     d.set_item("marker_stretch", RegisterOptions::default().marker_stretch)?;
     d.set_item("wrong_marker_factor", RegisterOptions::default().wrong_marker_factor)?;
@@ -979,6 +981,7 @@ struct RegisterArgs {
     point_to_plane: f64,
     marker_outlier: f64,
     start_shape: bool,
+    intrinsic_weights: bool,
     limb_search: f64,
     marker_stretch: f64,
     wrong_marker_factor: f64,

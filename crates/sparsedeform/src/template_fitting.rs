@@ -4,7 +4,13 @@
 //! # Method: a deformation graph, a thin-plate marker stage, then ARAP non-rigid ICP
 //! The unknowns are the template's new positions `x` (`#V × 3`); `p` is the template, `L`
 //! its Laplacian with cotangent weights `w_ij` (clamped positive, normalised to a mean vertex
-//! sum of 1), `z_k` the marker points of the template vertices `v_k`.
+//! sum of 1), `z_k` the marker points of the template vertices `v_k`. The neighbours `N(i)`
+//! and weights are those of the template's intrinsic Delaunay triangulation
+//! (`intrinsic_weights`, [`crate::intrinsic`]): the same edges where the mesh is Delaunay, a
+//! flipped diagonal (rest vector: the chord) where it is not. Its interior cotangent weights
+//! are never negative, so a strip of obtuse slivers (a face's closed lips) neither carries huge
+//! weights nor has its long edges clamped out of the energy (60 k-means markers: face-poses
+//! 0.0187 → 0.0145, horse-poses 0.0067 → 0.0064; docs/registration-results.md).
 //!
 //! 0. **Large rotations, coarse** (`graph_nodes`, 200 by default): an embedded deformation
 //!    graph ([`crate::deformation_graph`], per-node rotations) solved from the markers, then
@@ -53,7 +59,8 @@
 //!    border of the region grown by 0–16 rings) by sampled rotations, scored against the part
 //!    of the scan that no fitted vertex explains, and the best refined as a rigid motion by
 //!    a few ICP steps against that part; when the best turn halves its distance, four
-//!    of its vertices, turned, become extra markers and stages 0–2 run again. The refit is
+//!    of its vertices that the turn puts on that part, turned, become extra markers and
+//!    stages 0–2 run again. The refit is
 //!    kept when it lies closer to the scan. On the horse sets with 40 random markers this
 //!    brings the poses whose hooves had no marker from 23–25% of their motion to under 15%
 //!    (docs/registration-results.md).
@@ -169,6 +176,13 @@ pub struct FitOptions {
     /// (docs/registration-results.md). Default true; false: the template's edges everywhere
     /// (the method before).
     pub start_shape: bool,
+    /// The stiffness's edges and cotangent weights come from the template's intrinsic
+    /// Delaunay triangulation ([`crate::intrinsic`], ours): every interior weight is then
+    /// non-negative, and a strip of long sliver triangles (a face's closed lips) neither
+    /// dominates the energy with huge cotangents nor drops out of it with negative ones
+    /// clamped. A flipped edge's rest vector is the chord between its two vertices. Default
+    /// true; false: the mesh's own edges and cotangent weights (the method before).
+    pub intrinsic_weights: bool,
     /// Turned limbs (ours): after the fit, a connected region of the template that lies off
     /// the scan (every vertex farther than `max(0.02 · side, 2 mean edges)` from it, at least
     /// 0.5% and at most a quarter of the vertices) is a segment without a marker that the fit
@@ -200,6 +214,7 @@ impl Default for FitOptions {
             reject_boundary: true,
             point_to_plane: 1.0,
             start_shape: true,
+            intrinsic_weights: true,
             marker_outlier: 0.0,
             limb_search: 120.0,
         }
@@ -279,7 +294,7 @@ fn fit_once(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], options:
     let n = template.n_vertices();
     let rest = template.vertices();
     let faces = template.faces();
-    let (nbr_offsets, nbr, weight) = arap_weights(template);
+    let (nbr_offsets, nbr, weight) = arap_weights(template, options.intrinsic_weights);
     let mass = lumped_mass(template);
     let mean_mass = mass.iter().sum::<f64>() / n as f64;
     let mean_edge = template.mean_edge_length();
@@ -594,7 +609,8 @@ fn fit_once(template: &TriMesh, scan: &ScanSurface, markers: &[Marker], options:
 fn turned_limbs(template: &TriMesh, scan: &ScanSurface, fit: &TemplateFit, markers: &[Marker], max_degrees: f64) -> Vec<Vec<Marker>> {
     let n = template.n_vertices();
     let side = template.largest_side();
-    let tau = (0.02 * side).max(2.0 * template.mean_edge_length());
+    let mean_edge = template.mean_edge_length();
+    let tau = (0.02 * side).max(2.0 * mean_edge);
     let x = &fit.vertices;
     let adj = template.vertex_neighbours();
     let mut marked = vec![false; n];
@@ -738,13 +754,20 @@ fn turned_limbs(template: &TriMesh, scan: &ScanSurface, fit: &TemplateFit, marke
         }
         // Four of its vertices: the farthest from the joint, then farthest-point picks among
         // those at least 0.3 of that far (away from the joint, where the turn shows most).
+        // Only vertices that the turn puts on the unexplained scan (within half a mean edge of
+        // it) qualify: a marker off the scan (a tube's cap apex, sunk by the first fit and
+        // carried along by the turn) would hold its vertex there through the second fit.
+        let on_scan: Vec<bool> = r.par_iter().map(|&i| target.closest_point((rot * p(x, i) + shift).into()).distance <= 0.5 * mean_edge).collect();
         let reach: Vec<f64> = r.iter().map(|&i| (p(x, i) - pivot).norm()).collect();
         let top = reach.iter().cloned().fold(0.0, f64::max);
         let turned = |i: usize| rot * p(x, r[i]) + shift;
-        let mut pick = vec![reach.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).expect("a region").0];
+        let Some(first) = (0..r.len()).filter(|&i| on_scan[i]).max_by(|&a, &b| reach[a].total_cmp(&reach[b])) else {
+            continue;
+        };
+        let mut pick = vec![first];
         while pick.len() < 4.min(r.len()) {
             let next = (0..r.len())
-                .filter(|&i| reach[i] >= 0.3 * top && !pick.contains(&i))
+                .filter(|&i| on_scan[i] && reach[i] >= 0.3 * top && !pick.contains(&i))
                 .map(|i| (pick.iter().map(|&j| (turned(i) - turned(j)).norm()).fold(f64::INFINITY, f64::min), i))
                 .max_by(|a, b| a.0.total_cmp(&b.0));
             match next {
@@ -990,21 +1013,49 @@ fn check_finite(x: &[Vec3]) -> Result<()> {
 
 /// Symmetric neighbour lists with the clamped, normalised cotangent weights: vertex `i`'s
 /// neighbours are `nbr[offsets[i]..offsets[i + 1]]`, weights `weight[..]`.
-fn arap_weights(mesh: &TriMesh) -> (Vec<usize>, Vec<usize>, Vec<f64>) {
+fn arap_weights(mesh: &TriMesh, intrinsic: bool) -> (Vec<usize>, Vec<usize>, Vec<f64>) {
     let v = mesh.vertices();
-    let edges = mesh.edges();
-    let mut w = vec![0.0; edges.len()];
-    for t in mesh.faces() {
-        for k in 0..3 {
-            let (i, j, o) = (t[(k + 1) % 3], t[(k + 2) % 3], t[k]);
-            let (a, b) = (p(v, i) - p(v, o), p(v, j) - p(v, o));
-            let cross = a.cross(&b).norm();
-            if cross > 0.0 {
-                let e = edges.binary_search(&crate::mesh::sorted_edge(i, j)).expect("a face edge is an edge");
-                w[e] += 0.5 * a.dot(&b) / cross;
+    let (edges, mut w) = if intrinsic {
+        // Per intrinsic edge half the sum of its cotangents; two intrinsic edges between the
+        // same pair of vertices (possible after flips) are summed, a loop is skipped.
+        let it = crate::intrinsic::IntrinsicTriangulation::delaunay(mesh);
+        let mut pairs: Vec<([usize; 2], f64)> = Vec::with_capacity(3 * it.faces().len());
+        for (f, t) in it.faces().iter().enumerate() {
+            let cot = it.cotangents(f);
+            for k in 0..3 {
+                let (i, j) = (t[(k + 1) % 3], t[(k + 2) % 3]);
+                if i != j {
+                    pairs.push((crate::mesh::sorted_edge(i, j), 0.5 * cot[k]));
+                }
             }
         }
-    }
+        pairs.sort_by(|a, b| a.0.cmp(&b.0));
+        let (mut edges, mut w): (Vec<[usize; 2]>, Vec<f64>) = (Vec::new(), Vec::new());
+        for (e, x) in pairs {
+            if edges.last() == Some(&e) {
+                *w.last_mut().expect("pushed with the edge") += x;
+            } else {
+                edges.push(e);
+                w.push(x);
+            }
+        }
+        (edges, w)
+    } else {
+        let edges = mesh.edges();
+        let mut w = vec![0.0; edges.len()];
+        for t in mesh.faces() {
+            for k in 0..3 {
+                let (i, j, o) = (t[(k + 1) % 3], t[(k + 2) % 3], t[k]);
+                let (a, b) = (p(v, i) - p(v, o), p(v, j) - p(v, o));
+                let cross = a.cross(&b).norm();
+                if cross > 0.0 {
+                    let e = edges.binary_search(&crate::mesh::sorted_edge(i, j)).expect("a face edge is an edge");
+                    w[e] += 0.5 * a.dot(&b) / cross;
+                }
+            }
+        }
+        (edges, w)
+    };
     // Obtuse triangles give negative cotangent weights, which would make the ARAP energy
     // indefinite; a small positive floor keeps every edge in play.
     let mean_abs = w.iter().map(|x: &f64| x.abs()).sum::<f64>() / w.len().max(1) as f64;
@@ -1237,6 +1288,57 @@ pub(crate) mod tests {
         assert!(full.graph_used && ef <= eg && ef < 0.01, "default {ef}, short ICP {eg}");
     }
 
+
+    /// The weight of the pair `(i, j)` in [`arap_weights`]' neighbour lists, if they are neighbours.
+    fn pair_weight(w: &(Vec<usize>, Vec<usize>, Vec<f64>), i: usize, j: usize) -> Option<f64> {
+        let (offsets, nbr, weight) = w;
+        (offsets[i]..offsets[i + 1]).find(|&k| nbr[k] == j).map(|k| weight[k])
+    }
+
+    #[test]
+    fn intrinsic_weights_are_the_mesh_own_where_it_is_delaunay() {
+        // A patch of near-equilateral triangles is Delaunay: no flip, the same neighbours and
+        // the same cotangent weights either way.
+        let (m, n) = (7, 6);
+        let v: Vec<Vec3> = (0..n).flat_map(|j| (0..m).map(move |i| [i as f64 + 0.5 * (j % 2) as f64, 0.866 * j as f64, 0.1 * (i * j) as f64 / 30.0])).collect();
+        let mut f = Vec::new();
+        for j in 0..n - 1 {
+            for i in 0..m - 1 {
+                let (a, b, c, d) = (j * m + i, j * m + i + 1, (j + 1) * m + i, (j + 1) * m + i + 1);
+                if j % 2 == 0 { f.extend([[a, b, c], [b, d, c]]) } else { f.extend([[a, b, d], [a, d, c]]) }
+            }
+        }
+        let mesh = TriMesh::new(v, f).unwrap();
+        let (own, intrinsic) = (arap_weights(&mesh, false), arap_weights(&mesh, true));
+        assert_eq!((&own.0, &own.1), (&intrinsic.0, &intrinsic.1));
+        assert!(own.2.iter().zip(&intrinsic.2).all(|(a, b)| (a - b).abs() <= 1e-12 * a.abs()), "{:?} {:?}", own.2, intrinsic.2);
+    }
+
+    #[test]
+    fn intrinsic_weights_replace_a_sliver_pair_long_diagonal() {
+        // Two slivers on the long diagonal 0-1 of a flat rhombus, with a triangle on each outer
+        // side so that the diagonal is interior: its opposite angles (about 169° each) sum past
+        // π. The mesh's own weights give 0-1 a negative cotangent (clamped to the small floor)
+        // and the short sides huge ones; the intrinsic triangulation flips 0-1 to 2-3, and
+        // every weight is the Delaunay one, none negative.
+        let v = vec![[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.1, 0.0], [0.0, -0.1, 0.0], [0.0, 1.5, 0.0], [0.0, -1.5, 0.0]];
+        let f = vec![[0, 1, 2], [1, 0, 3], [2, 1, 4], [0, 2, 4], [1, 3, 5], [3, 0, 5]];
+        let mesh = TriMesh::new(v, f).unwrap();
+        let (own, intrinsic) = (arap_weights(&mesh, false), arap_weights(&mesh, true));
+        assert!(pair_weight(&own, 0, 1).is_some() && pair_weight(&own, 2, 3).is_none());
+        assert!(pair_weight(&intrinsic, 0, 1).is_none());
+        let w23 = pair_weight(&intrinsic, 2, 3).expect("the flipped diagonal");
+        assert_eq!(pair_weight(&intrinsic, 3, 2), Some(w23));
+        assert!(intrinsic.2.iter().all(|&x| x > 0.0));
+        // The mesh is flat, so the flip is exact: the weights are the cotangent weights of the
+        // triangles 0-3-2 and 1-2-3. 2-3 faces the angles 2·atan(0.1) at 0 and 1 (cot 4.95
+        // each), 0-2 the angles at 3 (cot 0.1) and at 4 (cot 1.5): a ratio of 4.95 / 0.8.
+        let w02 = pair_weight(&intrinsic, 0, 2).unwrap();
+        assert!((w23 / w02 - 4.95 / 0.8).abs() < 1e-9, "{w23} / {w02}");
+        // The mesh's own: the long diagonal's cotangents (−4.95 each) are clamped to the floor.
+        let own01 = pair_weight(&own, 0, 1).unwrap();
+        assert!(own.2.iter().all(|&x| x >= own01) && own01 < 0.1 * pair_weight(&own, 0, 2).unwrap());
+    }
 
     #[test]
     fn off_scan_regions_are_the_connected_runs_beyond_tau() {
