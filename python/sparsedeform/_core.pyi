@@ -184,6 +184,7 @@ class RegisterOptions(TypedDict):
     point_to_plane: float
     marker_outlier: float
     start_shape: bool
+    intrinsic_weights: bool
     limb_search: float
     marker_stretch: float
     wrong_marker_factor: float

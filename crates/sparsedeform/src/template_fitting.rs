@@ -192,7 +192,8 @@ pub struct FitOptions {
     /// axes, then refined by 4° and 2° steps and by rigid ICP steps (the joint then free;
     /// the turn kept within this range), against the part of the scan that no fitted vertex
     /// explains; when one puts it at most half as far from that part as it is, four of its
-    /// vertices, turned, become extra markers and the fit runs again. The second fit is kept
+    /// vertices that it puts on that part (within half a mean edge), turned, become extra
+    /// markers and the fit runs again. The second fit is kept
     /// when it lies closer to the scan ([`TemplateFit::limbs_turned`],
     /// [`TemplateFit::limbs_tried`]). 0: off. Default 120.
     pub limb_search: f64,
@@ -1011,7 +1012,8 @@ fn check_finite(x: &[Vec3]) -> Result<()> {
     }
 }
 
-/// Symmetric neighbour lists with the clamped, normalised cotangent weights: vertex `i`'s
+/// Symmetric neighbour lists with the clamped, normalised cotangent weights of the mesh's
+/// intrinsic Delaunay triangulation (`intrinsic`) or of its own triangles: vertex `i`'s
 /// neighbours are `nbr[offsets[i]..offsets[i + 1]]`, weights `weight[..]`.
 fn arap_weights(mesh: &TriMesh, intrinsic: bool) -> (Vec<usize>, Vec<usize>, Vec<f64>) {
     let v = mesh.vertices();
@@ -1029,7 +1031,7 @@ fn arap_weights(mesh: &TriMesh, intrinsic: bool) -> (Vec<usize>, Vec<usize>, Vec
                 }
             }
         }
-        pairs.sort_by(|a, b| a.0.cmp(&b.0));
+        pairs.sort_by_key(|e| e.0);
         let (mut edges, mut w): (Vec<[usize; 2]>, Vec<f64>) = (Vec::new(), Vec::new());
         for (e, x) in pairs {
             if edges.last() == Some(&e) {
